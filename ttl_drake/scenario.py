@@ -1,0 +1,307 @@
+"""Typed scenario files: one YAML file describes one diagram you can run.
+
+Loaded with ``pydrake.common.yaml.yaml_load_typed`` (unknown keys and wrong types fail there),
+then every field with a ``range`` is checked here, so a bad file fails before anything is built
+and the error names the field. Union fields pick their type with a YAML tag, e.g.
+``path: !WalkPath {waypoints: [[0, 0], [4, 0]]}``.
+
+Frames: world W is z-up with the ground at z = 0. Angles in files are degrees.
+"""
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pydrake.common.yaml import yaml_load, yaml_load_typed
+from pydrake.systems.analysis import SimulatorConfig
+
+DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "diagrams" / "default.yaml"
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be run; the message names the file and the field."""
+
+
+def _bounded(default, lo: float, hi: float, **kwargs):
+    """A dataclass field whose value must lie in [lo, hi] (checked by ValidateScenario)."""
+    return field(default=default, metadata={"range": (lo, hi)}, **kwargs)
+
+
+def _vector(default: list[float], size: int, lo: float = -math.inf, hi: float = math.inf):
+    """A list-of-floats field with a fixed length and optional element bounds."""
+    return field(default_factory=lambda: list(default), metadata={"size": size, "range": (lo, hi)})
+
+
+@dataclass(kw_only=True)
+class CameraSpec:
+    # Full sensor resolution; the paper's Zenmuse X3 records 1280x720.
+    width: int = _bounded(1280, 16, 4096)
+    height: int = _bounded(720, 16, 4096)
+    # Vertical field of view of the (fixed) lens.
+    fov_y_deg: float = _bounded(50.0, 10.0, 150.0)
+    # Resolution the perception stages process (the paper downsizes to 304x176).
+    processing_width: int = _bounded(304, 16, 4096)
+    processing_height: int = _bounded(176, 16, 4096)
+    # Frame rate of the camera (video and detector input).
+    fps: float = _bounded(30.0, 1.0, 120.0)
+    # Render clipping range [m].
+    near: float = _bounded(0.1, 0.01, 10.0)
+    far: float = _bounded(100.0, 1.0, 1000.0)
+    # VTK render backend: "EGL" works headless; "GLX" needs a display.
+    render_backend: str = "EGL"
+
+
+@dataclass(kw_only=True)
+class GimbalSpec:
+    # First-order response time constant of yaw and pitch [s].
+    time_constant: float = _bounded(0.08, 0.0, 2.0)
+    # Slew-rate limit of each axis [deg/s].
+    max_rate_deg: float = _bounded(120.0, 1.0, 1000.0)
+    # Pitch range, negative is looking down (Zenmuse X3: -90 to +30).
+    pitch_min_deg: float = _bounded(-90.0, -90.0, 0.0)
+    pitch_max_deg: float = _bounded(30.0, 0.0, 90.0)
+    # Gimbal pivot in the airframe body frame [m] (hangs under the centre).
+    mount_offset: list[float] = _vector([0.06, 0.0, -0.08], 3, -1.0, 1.0)
+    # Update period of the gimbal's stabilization loop [s].
+    period: float = _bounded(0.005, 1e-4, 0.1)
+
+
+@dataclass(kw_only=True)
+class SimVehicle:
+    """The simulated quadrotor (pydrake.examples.QuadrotorPlant)."""
+
+    # Control loop period of the trajectory-tracking controller [s].
+    controller_period: float = _bounded(0.004, 1e-4, 0.05)
+
+
+@dataclass(kw_only=True)
+class Native:
+    """The clip's own root motion, rotated to start at `position` facing `heading_deg`."""
+
+    position: list[float] = _vector([0.0, 0.0], 2, -1000.0, 1000.0)
+    heading_deg: float = _bounded(0.0, -360.0, 360.0)
+
+
+@dataclass(kw_only=True)
+class Standing:
+    """The clip played in place (its horizontal root travel removed)."""
+
+    position: list[float] = _vector([0.0, 0.0], 2, -1000.0, 1000.0)
+    heading_deg: float = _bounded(0.0, -360.0, 360.0)
+
+
+@dataclass(kw_only=True)
+class Turning:
+    """In place, the body turning at a constant rate."""
+
+    position: list[float] = _vector([0.0, 0.0], 2, -1000.0, 1000.0)
+    heading_deg: float = _bounded(0.0, -360.0, 360.0)
+    yaw_rate_deg: float = _bounded(20.0, -180.0, 180.0)
+
+
+@dataclass(kw_only=True)
+class WalkPath:
+    """In place, carried along a polyline of (x, y) waypoints, facing the direction of travel."""
+
+    waypoints: list[list[float]] = field(default_factory=lambda: [[0.0, 0.0], [4.0, 0.0]])
+    # Ground speed [m/s]; 0 means the clip's own average speed.
+    speed: float = _bounded(0.0, 0.0, 5.0)
+    # Return to the first waypoint and repeat.
+    closed: bool = False
+
+
+@dataclass(kw_only=True)
+class SubjectSpec:
+    # Motion clip in models/motions/ (see `ttl-drake clips`).
+    clip: str = "dance_b"
+    # Stature of the subject [m]; the paper's search range is 1.4-2.2 m.
+    height: float = _bounded(1.75, 1.4, 2.2)
+    # Playback speed factor of the clip.
+    speed: float = _bounded(1.0, 0.05, 5.0)
+    # Where the body goes.
+    path: Native | Standing | Turning | WalkPath = field(default_factory=Standing)
+    # Clothing colours, RGB in [0, 1] (BlazePose needs a visible face and limbs).
+    skin_rgb: list[float] = _vector([0.87, 0.70, 0.58], 3, 0.0, 1.0)
+    shirt_rgb: list[float] = _vector([0.80, 0.18, 0.16], 3, 0.0, 1.0)
+    trousers_rgb: list[float] = _vector([0.15, 0.22, 0.45], 3, 0.0, 1.0)
+
+
+@dataclass(kw_only=True)
+class ScriptedOrbit:
+    """Ground-truth shortcut until planning lands: orbit the subject's start position."""
+
+    radius: float = _bounded(5.0, 1.5, 50.0)
+    # Altitude of the drone above the ground [m]; never below the 1 m safety floor.
+    altitude: float = _bounded(2.0, 1.0, 100.0)
+    # Angular rate once up to speed [deg/s]; positive is counter-clockwise seen from above.
+    angular_rate_deg: float = _bounded(14.0, -60.0, 60.0)
+    # Start angle about the subject, from the subject's facing direction [deg].
+    start_azimuth_deg: float = _bounded(0.0, -360.0, 360.0)
+    # Time to ramp up (and down) the angular rate smoothly [s].
+    ramp_time: float = _bounded(3.0, 0.1, 60.0)
+    # Speed limit of the drone [m/s] (paper: 1.5); the orbit is rejected if it exceeds it.
+    max_speed: float = _bounded(1.5, 0.1, 20.0)
+
+
+@dataclass(kw_only=True)
+class SceneSpec:
+    ground_rgb: list[float] = _vector([0.42, 0.55, 0.33], 3, 0.0, 1.0)
+    sky_rgb: list[float] = _vector([0.62, 0.76, 0.92], 3, 0.0, 1.0)
+    # A few boxes scattered around for parallax and context.
+    num_props: int = _bounded(12, 0, 200)
+
+
+@dataclass(kw_only=True)
+class OutputSpec:
+    # Write the camera video (MP4).
+    video: bool = True
+    # MP4 codec: "mp4v" (fast, plays in desktop players) or "vp09" (plays in browsers too, ~10x
+    # slower to encode on this CPU).
+    video_codec: str = "mp4v"
+    # Draw the ground-truth skeleton (projected) on the video.
+    overlay_ground_truth: bool = True
+    # Rate of the signal logs [Hz].
+    log_rate: float = _bounded(30.0, 1.0, 1000.0)
+
+
+@dataclass(kw_only=True)
+class Scenario:
+    # Simulated time [s].
+    duration: float = _bounded(20.0, 0.0, 3600.0)
+    random_seed: int = _bounded(0, 0, 2**31 - 1)
+    simulator: SimulatorConfig = field(
+        default_factory=lambda: SimulatorConfig(integration_scheme="runge_kutta3", accuracy=1e-3)
+    )
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    gimbal: GimbalSpec = field(default_factory=GimbalSpec)
+    vehicle: SimVehicle = field(default_factory=SimVehicle)
+    subject: SubjectSpec = field(default_factory=SubjectSpec)
+    flight: ScriptedOrbit = field(default_factory=ScriptedOrbit)
+    scene: SceneSpec = field(default_factory=SceneSpec)
+    output: OutputSpec = field(default_factory=OutputSpec)
+
+
+def LoadScenario(filename: str | Path | None = None, *, data: str | None = None) -> Scenario:
+    """Loads and validates a scenario; with no arguments, the embedded default.
+
+    Raises:
+        ScenarioError: naming the file and the offending field.
+    """
+    if data is None:
+        filename = Path(filename) if filename is not None else DEFAULT_SCENARIO
+        if not filename.is_file():
+            raise ScenarioError(f"scenario file not found: {filename}")
+        data = filename.read_text()
+    where = str(filename) if filename is not None else "<string>"
+    try:
+        scenario = yaml_load_typed(schema=Scenario, data=data)
+    except Exception as e:
+        # Drake's message names unknown fields and tags, but not a scalar that failed to parse.
+        detail = _find_unparsable_scalar(data) or str(e)
+        raise ScenarioError(f"{where}: {detail}") from e
+    ValidateScenario(scenario, where=where)
+    return scenario
+
+
+def ValidateScenario(scenario: Scenario, *, where: str = "scenario") -> None:
+    """Checks every bounded field and the cross-field rules; raises ScenarioError."""
+    problems = list(_check_fields(scenario, "")) + list(_check_rules(scenario))
+    if problems:
+        raise ScenarioError(f"{where}: " + "; ".join(problems))
+
+
+def _check_fields(obj, prefix: str):
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        path = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            yield from _check_fields(value, path + ".")
+            continue
+        size = f.metadata.get("size")
+        lo, hi = f.metadata.get("range", (-math.inf, math.inf))
+        values = value if isinstance(value, list) else [value]
+        if size is not None and len(values) != size:
+            yield f"{path} must have {size} elements, got {len(values)}"
+        for v in values:
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                continue
+            if not math.isfinite(v) or not lo <= v <= hi:
+                yield f"{path} = {value} is outside [{lo}, {hi}]"
+                break
+
+
+def _check_rules(s: Scenario):
+    if s.camera.processing_width > s.camera.width or s.camera.processing_height > s.camera.height:
+        yield "camera.processing_width/height must not exceed camera.width/height"
+    if s.camera.near >= s.camera.far:
+        yield "camera.near must be less than camera.far"
+    if s.gimbal.pitch_min_deg >= s.gimbal.pitch_max_deg:
+        yield "gimbal.pitch_min_deg must be less than gimbal.pitch_max_deg"
+    if s.camera.render_backend not in ("EGL", "GLX"):
+        yield f"camera.render_backend = {s.camera.render_backend!r} must be 'EGL' or 'GLX'"
+    if s.output.video_codec not in ("mp4v", "vp09"):
+        yield f"output.video_codec = {s.output.video_codec!r} must be 'mp4v' or 'vp09'"
+    path = s.subject.path
+    if isinstance(path, WalkPath):
+        if len(path.waypoints) < 2:
+            yield "subject.path.waypoints needs at least 2 points"
+        for i, w in enumerate(path.waypoints):
+            if len(w) != 2 or not all(math.isfinite(x) for x in w):
+                yield f"subject.path.waypoints[{i}] = {w} must be 2 finite numbers (x, y)"
+    # The orbit's top speed is radius times angular rate: refuse rather than fly too fast.
+    orbit_speed = s.flight.radius * math.radians(abs(s.flight.angular_rate_deg))
+    if orbit_speed > s.flight.max_speed:
+        yield (
+            f"flight: radius {s.flight.radius} m x angular_rate {s.flight.angular_rate_deg} deg/s gives "
+            f"{orbit_speed:.2f} m/s, above flight.max_speed {s.flight.max_speed} m/s"
+        )
+    if s.simulator.integration_scheme not in _INTEGRATION_SCHEMES:
+        scheme = s.simulator.integration_scheme
+        yield f"simulator.integration_scheme = {scheme!r} is not one of {_INTEGRATION_SCHEMES}"
+
+
+_INTEGRATION_SCHEMES = (
+    "explicit_euler",
+    "implicit_euler",
+    "semi_explicit_euler",
+    "runge_kutta2",
+    "runge_kutta3",
+    "runge_kutta5",
+    "bogacki_shampine3",
+    "radau1",
+    "radau3",
+    "velocity_implicit_euler",
+    "convex",
+)
+
+
+def _find_unparsable_scalar(data: str) -> str | None:
+    """Walks the raw YAML beside the schema to name a scalar of the wrong type."""
+    try:
+        raw = yaml_load(data=data)
+    except Exception as e:
+        return f"not valid YAML: {e}"
+    return _walk_scalars(raw, Scenario, "")
+
+
+def _walk_scalars(raw, schema, prefix: str) -> str | None:
+    if not isinstance(raw, dict) or not dataclasses.is_dataclass(schema):
+        return None
+    hints = typing.get_type_hints(schema)
+    for key, value in raw.items():
+        hint = hints.get(key)
+        path = f"{prefix}{key}"
+        if hint is None:
+            return f"unknown field {path}"
+        if hint in (float, int) and not isinstance(value, bool):
+            try:
+                hint(value)
+            except (TypeError, ValueError):
+                return f"{path} = {value!r} is not a number"
+        elif dataclasses.is_dataclass(hint):
+            found = _walk_scalars(value, hint, path + ".")
+            if found:
+                return found
+    return None
