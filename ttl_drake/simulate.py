@@ -48,6 +48,7 @@ def run_simulation(
         total=scenario.duration,
         unit="sim s",
         disable=not progress,
+        mininterval=1.0,
         bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]",
     ) as bar:
         for k in range(1, steps + 1):

@@ -1,0 +1,47 @@
+"""Scenario files: the default loads; broken files fail before anything runs, naming the field."""
+
+import pytest
+
+from ttl_drake.scenario import DEFAULT_SCENARIO, LoadScenario, ScenarioError, Standing, WalkPath
+
+
+def test_default_scenario_loads_with_paper_camera():
+    s = LoadScenario()
+    assert DEFAULT_SCENARIO.name == "default.yaml"
+    assert (s.camera.width, s.camera.height) == (1280, 720)  # the paper's Zenmuse X3 video
+    assert (s.camera.processing_width, s.camera.processing_height) == (304, 176)  # paper Sec. V
+    assert s.duration == 20.0
+    assert isinstance(s.subject.path, Standing)
+
+
+def test_tagged_union_selects_path_type():
+    s = LoadScenario(data="subject: {path: !WalkPath {waypoints: [[0, 0], [3, 0], [3, 3]], speed: 1.2}}")
+    assert isinstance(s.subject.path, WalkPath)
+    assert s.subject.path.waypoints[2] == [3.0, 3.0]
+
+
+@pytest.mark.parametrize(
+    "data, field",
+    [
+        ("subject: {height: 2.5}", "subject.height"),  # outside the paper's 1.4-2.2 m
+        ("subject: {heigth: 1.8}", "heigth"),  # unknown key (typo)
+        ("camera: {fov_y_deg: wide}", "camera.fov_y_deg"),  # not a number
+        ("subject: {path: !Flying {}}", "path"),  # unknown tag
+        ("gimbal: {mount_offset: [0, 0]}", "gimbal.mount_offset"),  # wrong length
+        ("flight: {altitude: 0.5}", "flight.altitude"),  # below the 1 m safety floor
+        ("flight: {radius: 10, angular_rate_deg: 30}", "flight.max_speed"),  # 5.2 m/s orbit > 1.5 m/s
+        ("camera: {processing_width: 2000}", "camera.processing_width"),
+        ("subject: {path: !WalkPath {waypoints: [[0, 0]]}}", "subject.path.waypoints"),
+        ("output: {video_codec: h264}", "output.video_codec"),
+        ("simulator: {integration_scheme: magic}", "simulator.integration_scheme"),
+        ("duration: [1, 2]", "duration"),
+    ],
+)
+def test_broken_scenario_names_the_field(data, field):
+    with pytest.raises(ScenarioError, match=field.replace(".", r"\.")):
+        LoadScenario(data=data)
+
+
+def test_missing_file_is_a_scenario_error(tmp_path):
+    with pytest.raises(ScenarioError, match="not found"):
+        LoadScenario(tmp_path / "nope.yaml")

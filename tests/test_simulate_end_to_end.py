@@ -1,0 +1,61 @@
+"""End to end: `ttl-drake simulate` on a short scenario writes a complete, sensible run folder."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from ttl_drake.cli import main
+from ttl_drake.scenario import LoadScenario
+from ttl_drake.simulate import run_simulation
+
+SHORT = """
+duration: 2.0
+camera: {width: 320, height: 180, processing_width: 160, processing_height: 90, fps: 15}
+flight: {radius: 4.0, altitude: 2.5, ramp_time: 0.5}
+"""
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    summary = run_simulation(LoadScenario(data=SHORT), out, progress=False)
+    return out, summary
+
+
+def test_run_folder_has_every_artefact(run):
+    out, summary = run
+    for name in ("camera.mp4", "signals.npz", "flight.png", "summary.json", "diagram.dot"):
+        assert (out / name).stat().st_size > 0, name
+    assert json.loads((out / "summary.json").read_text()) == summary
+    video = cv2.VideoCapture(str(out / "camera.mp4"))
+    frames = 0
+    while video.read()[0]:
+        frames += 1
+    assert frames in (30, 31)  # 2 s at 15 fps
+    assert int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 320
+
+
+def test_flight_matches_the_scripted_orbit(run):
+    out, summary = run
+    s = np.load(out / "signals.npz")
+    state, subject = s["vehicle_state"], s["subject_position_W"]
+    horizontal = np.linalg.norm(state[:, :2] - subject[0, :2], axis=1)
+    # Radius and altitude from the scenario, by hand: the drone stays on the 4 m circle at 2.5 m.
+    np.testing.assert_allclose(horizontal, 4.0, atol=0.05)
+    np.testing.assert_allclose(state[:, 2], 2.5, atol=0.05)
+    assert summary["tracking_error_m"]["rms"] < 0.05
+    assert summary["drone_altitude_min_m"] >= 1.0  # the safety floor
+    assert summary["drone_speed_max_mps"] <= 1.5
+    assert summary["subject_fully_in_frame_fraction"] == 1.0  # the gimbal keeps the subject framed
+    assert set(summary["ground_truth_shortcuts"]) >= {"flight", "gimbal_aim"}
+
+
+def test_cli_rejects_a_broken_scenario_before_running(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("subject: {height: 3.1}\n")
+    out = tmp_path / "out"
+    assert main(["simulate", str(bad), "--out", str(out)]) == 2
+    assert "subject.height" in capsys.readouterr().err
+    assert not out.exists()
