@@ -46,8 +46,10 @@ class Skeleton3d:
         joints: (14, 3) in the camera frame C (x right, y down, z forward), normalized.
         valid: False until the lifter has a full window of complete 2D skeletons.
         time: capture time of the newest 2D skeleton it was lifted from [s].
+        source: that newest 2D skeleton (localization needs the pair, Eq. 2-3).
     """
 
     joints: np.ndarray = field(default_factory=lambda: _nan((NUM_JOINTS, 3)))
     valid: bool = False
     time: float = float("nan")
+    source: Skeleton2d | None = None

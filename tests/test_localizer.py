@@ -1,0 +1,135 @@
+"""ScaleEstimator and SubjectLocalizer systems in isolation, on synthetic ground truth."""
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from ttl_drake import skeleton as sk
+from ttl_drake.localization.camera_pose_history import PoseHistory
+from ttl_drake.localization.localizer import (
+    LOC_HEIGHT,
+    LOC_POSITION,
+    LOC_STATUS,
+    SCALE_ALPHA,
+    SCALE_HEIGHT,
+    SCALE_VALID,
+    LocalizationStatus,
+    ScaleEstimator,
+    SubjectLocalizer,
+)
+from ttl_drake.motion.clips import load_clip, retarget_height
+from ttl_drake.perception.messages import Skeleton2d, Skeleton3d
+from ttl_drake.world.gimbal import camera_rotation, look_angles
+
+F, CX, CY = 772.0, 639.5, 359.5
+K = np.array([[F, 0, CX], [0, F, CY], [0, 0, 1.0]])
+PERIOD = 2.0 / 14  # 15 frames in 2 s
+
+
+def _views(height=1.75, distance=5.0, displacement=1.2, frames=15, nav_scale=1.0):
+    """A static subject seen from a camera sliding sideways; returns poses and the nav history."""
+    c = retarget_height(load_clip("walk"), height)
+    body = c.positions[0] - np.array([*sk.mid_hip(c.positions[0])[:2], 0.0])
+    centre = body.mean(axis=0)
+    history = PoseHistory()
+    poses = []
+    for i, s in enumerate(np.linspace(-displacement / 2, displacement / 2, frames)):
+        t = (i + 1) * PERIOD
+        p = np.array([-distance, s, 2.5])
+        R = camera_rotation(*look_angles(p, centre)).matrix()
+        P_C = (body - p) @ R
+        uv = F * P_C[:, :2] / P_C[:, 2:3] + [CX, CY]
+        # The navigation system may report the camera's motion wrongly scaled (nav_scale).
+        history = history.appended(t, R, nav_scale * p, horizon=10.0)
+        source = Skeleton2d(
+            uv=uv, confidence=np.ones(14), observed=np.ones(14, bool), person_found=True, time=t
+        )
+        poses.append(Skeleton3d(joints=sk.normalize_pose(P_C), valid=True, time=t, source=source))
+    return poses, history, centre
+
+
+def _run(dut, poses, history, extra=None):
+    context = dut.CreateDefaultContext()
+    dut.GetInputPort("camera_pose_history").FixValue(context, history)
+    if extra:
+        extra(context)
+    sim = Simulator(dut, context)
+    for pose in poses:
+        dut.GetInputPort("pose_3d_normalized").FixValue(context, pose)
+        sim.AdvanceTo(pose.time + 0.5 * PERIOD)
+    return context
+
+
+def test_scale_from_the_sideways_manoeuvre():
+    poses, history, _ = _views(height=1.75)
+    dut = ScaleEstimator(K, PERIOD)
+    context = _run(dut, poses, history)
+    scale = dut.GetOutputPort("scale").Eval(context)
+    assert scale[SCALE_VALID] == 1.0
+    assert scale[SCALE_HEIGHT] == pytest.approx(1.75, abs=0.04)
+    # alpha: the normalization divisor of the true camera-frame pose (weak perspective: within 1 %).
+    c = retarget_height(load_clip("walk"), 1.75).positions[0]
+    assert scale[SCALE_ALPHA] == pytest.approx(np.std(c - c.mean(axis=0)), rel=0.01)
+
+
+def test_scale_is_invalid_until_the_window_is_full():
+    poses, history, _ = _views()
+    dut = ScaleEstimator(K, PERIOD)
+    context = _run(dut, poses[:14], history)
+    assert dut.GetOutputPort("scale").Eval(context)[SCALE_VALID] == 0.0
+
+
+def test_out_of_range_height_slides_the_window():
+    # The navigation claims 1.5x the true motion: the implied subject is 2.6 m tall.
+    poses, history, _ = _views(height=1.75, nav_scale=1.5)
+    dut = ScaleEstimator(K, PERIOD)
+    context = _run(dut, poses, history)
+    state = dut.state_of(context)
+    assert dut.GetOutputPort("scale").Eval(context)[SCALE_VALID] == 0.0
+    assert "height" in state.last_reason
+    assert len(state.window) == 14  # slid by one frame, as the paper restarts
+
+
+def test_nan_navigation_pose_is_rejected_not_propagated():
+    poses, good, _ = _views()
+    rows = good.rows.copy()
+    rows[:, 10:13] = np.nan  # the vehicle reports NaN positions
+    dut = ScaleEstimator(K, PERIOD)
+    context = _run(dut, poses, PoseHistory(rows))
+    state = dut.state_of(context)
+    assert state.rejected_inputs == len(poses)
+    assert "navigation" in state.last_reason
+    assert dut.GetOutputPort("scale").Eval(context)[SCALE_VALID] == 0.0
+
+
+def test_localizer_places_the_subject_and_reports_lost():
+    poses, history, centre = _views()
+    c = retarget_height(load_clip("walk"), 1.75).positions[0]
+    alpha = np.std(c - c.mean(axis=0))
+    dut = SubjectLocalizer(K, PERIOD, lost_timeout=0.5)
+
+    def fix_scale(context):
+        dut.GetInputPort("scale").FixValue(context, [alpha, 1.75, 1.0, 0.0, 1.0])
+
+    context = _run(dut, poses, history, fix_scale)
+    loc = dut.GetOutputPort("localization").Eval(context)
+    assert loc[LOC_STATUS] == LocalizationStatus.LOCALIZED
+    assert np.linalg.norm(loc[LOC_POSITION] - centre) < 0.05  # 1 % of the 5 m distance
+    assert loc[LOC_HEIGHT] == 1.75
+    # No more detections: after the timeout the status says LOST and the position is held.
+    Simulator(dut, context).AdvanceTo(context.get_time() + 1.0)
+    loc2 = dut.GetOutputPort("localization").Eval(context)
+    assert loc2[LOC_STATUS] == LocalizationStatus.LOST
+    np.testing.assert_array_equal(loc2[LOC_POSITION], loc[LOC_POSITION])
+
+
+def test_localizer_waits_for_a_valid_scale():
+    poses, history, _ = _views()
+    dut = SubjectLocalizer(K, PERIOD)
+
+    def no_scale(context):
+        dut.GetInputPort("scale").FixValue(context, [np.nan, np.nan, 0.0, np.nan, 0.0])
+
+    context = _run(dut, poses, history, no_scale)
+    loc = dut.GetOutputPort("localization").Eval(context)
+    assert loc[LOC_STATUS] == LocalizationStatus.INITIALIZING

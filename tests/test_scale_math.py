@@ -1,0 +1,182 @@
+"""Scale, depth and localization math (paper Eq. 1-6) against synthetic ground truth."""
+
+import numpy as np
+import pytest
+
+from ttl_drake import skeleton as sk
+from ttl_drake.localization.scale_math import (
+    estimate_scale,
+    normalized_stature,
+    scale_anchored,
+    scale_eq5,
+    scale_least_squares,
+    scale_ratios,
+    scale_with_smoothness,
+    subject_position,
+    weak_perspective_translation,
+)
+from ttl_drake.motion.clips import load_clip, retarget_height
+from ttl_drake.world.gimbal import camera_rotation, look_angles
+
+F = 772.0  # 1280x720 at 50 deg vertical field of view
+
+
+def _body(height=1.75, frame=0, clip="walk"):
+    c = retarget_height(load_clip(clip), height)
+    return c.positions[frame] - np.array([*sk.mid_hip(c.positions[frame])[:2], 0.0])
+
+
+def _camera(p_W, target):
+    yaw, pitch = look_angles(p_W, target)
+    return camera_rotation(yaw, pitch).matrix(), np.asarray(p_W, float)
+
+
+def _to_camera(R, T, joints_W):
+    return (joints_W - T) @ R  # R^T (p - T) row-wise
+
+
+def _project(P_C, weak=False):
+    """Pinhole (or weak perspective: every joint at the centroid's depth), written out by hand."""
+    z = np.full(len(P_C), P_C[:, 2].mean()) if weak else P_C[:, 2]
+    return F * P_C[:, :2] / z[:, None]
+
+
+def _sideways_frames(
+    distance, displacement=1.2, frames=15, height=1.75, nav_noise=0.0, px_noise=0.0, weak=False, seed=0
+):
+    """A static subject; the camera slides sideways at 2.5 m altitude aiming at it (the paper manoeuvre)."""
+    rng = np.random.default_rng(seed)
+    body = _body(height)
+    centre = body.mean(axis=0)
+    R_w, T_hat, T_w, statures = [], [], [], []
+    for s in np.linspace(-displacement / 2, displacement / 2, frames):
+        p = np.array([-distance, s, 2.5])
+        R, T = _camera(p, centre)
+        P_C = _to_camera(R, T, body)
+        uv = _project(P_C, weak) + rng.normal(0, px_noise, (14, 2))
+        P_hat = sk.normalize_pose(P_C)
+        T_hat.append(weak_perspective_translation(uv, P_hat, F, F))
+        R_w.append(R)
+        T_w.append(T + rng.normal(0, nav_noise, 3))
+        statures.append(normalized_stature(P_hat))
+    alpha_true = np.std(body - body.mean(axis=0))  # the normalization's divisor
+    return np.array(R_w), np.array(T_hat), np.array(T_w), np.array(statures), alpha_true, centre
+
+
+def test_weak_perspective_translation_is_exact_under_weak_perspective():
+    body = _body()
+    R, T = _camera([-5.0, 1.0, 3.0], body.mean(axis=0))
+    P_C = _to_camera(R, T, body)
+    alpha = np.std(P_C - P_C.mean(axis=0))
+    T_hat = weak_perspective_translation(_project(P_C, weak=True), sk.normalize_pose(P_C), F, F)
+    np.testing.assert_allclose(alpha * T_hat, P_C.mean(axis=0), rtol=1e-9, atol=1e-12)
+
+
+def test_weak_perspective_translation_close_under_full_perspective():
+    body = _body()
+    R, T = _camera([-5.0, 1.0, 3.0], body.mean(axis=0))
+    P_C = _to_camera(R, T, body)
+    alpha = np.std(P_C - P_C.mean(axis=0))
+    T_hat = weak_perspective_translation(_project(P_C), sk.normalize_pose(P_C), F, F)
+    assert np.linalg.norm(alpha * T_hat - P_C.mean(axis=0)) / 5.0 < 0.02
+
+
+def test_flipped_pose_is_rejected():
+    body = _body()
+    R, T = _camera([-5.0, 0.0, 2.0], body.mean(axis=0))
+    P_C = _to_camera(R, T, body)
+    with pytest.raises(ValueError, match="weak-perspective"):
+        weak_perspective_translation(-_project(P_C), sk.normalize_pose(P_C), F, F)
+
+
+@pytest.mark.parametrize("estimator", [scale_anchored, scale_least_squares, scale_eq5])
+def test_exact_scale_and_position_from_noise_free_weak_projections(estimator):
+    R_w, T_hat, T_w, _, alpha_true, centre = _sideways_frames(5.0, weak=True)
+    alpha = estimator(R_w, T_hat, T_w)
+    assert alpha == pytest.approx(alpha_true, rel=1e-9)
+    for R, Th, T in zip(R_w, T_hat, T_w, strict=True):
+        np.testing.assert_allclose(subject_position(alpha, R, Th, T), centre, atol=1e-9)
+
+
+def test_height_from_normalized_stature():
+    # The chain-based stature of the true (metric) pose, times nothing, is the subject's height
+    # within the anthropometric ankle-height prior (3.9 % of stature vs the clip's own 3.1 %).
+    for h in (1.5, 1.75, 2.1):
+        assert normalized_stature(_body(h)) == pytest.approx(h, rel=0.015)
+    R_w, T_hat, T_w, statures, _, _ = _sideways_frames(5.0, height=1.62, weak=True)
+    est = estimate_scale(R_w, T_hat, T_w, statures)
+    assert est.valid and est.height == pytest.approx(1.62, rel=0.015)
+
+
+def test_full_eq1_is_exact_under_full_perspective():
+    # With perspective projections of a static subject, F = G = 0 at the truth: Eq. 1 recovers it
+    # exactly, starting from the (weak-perspective-biased) closed form.
+    rng = np.random.default_rng(1)
+    body = _body()
+    centre = body.mean(axis=0)
+    p_v, P_hat, R_w, T_w = [], [], [], []
+    for s in np.linspace(-0.6, 0.6, 15):
+        R, T = _camera([-4.0, s, 2.5], centre + rng.normal(0, 0.05, 3))
+        P_C = _to_camera(R, T, body)
+        p_v.append(_project(P_C))
+        P_hat.append(sk.normalize_pose(P_C))
+        R_w.append(R)
+        T_w.append(T)
+    alpha_true = np.std(body - body.mean(axis=0))
+    T_hat = np.array([weak_perspective_translation(a, b, F, F) for a, b in zip(p_v, P_hat, strict=True)])
+    alpha0 = scale_least_squares(np.array(R_w), T_hat, np.array(T_w))
+    alpha, T = scale_with_smoothness(
+        np.array(p_v), np.array(P_hat), np.array(R_w), np.array(T_w), F, F, 1e3, alpha0
+    )
+    assert abs(alpha0 / alpha_true - 1) > 1e-4  # the closed form is biased here...
+    assert alpha == pytest.approx(alpha_true, rel=1e-6)  # ...Eq. 1 is not
+
+
+def _median_localization_error(distance, nav_noise, trials=40):
+    errors = []
+    for seed in range(trials):
+        R_w, T_hat, T_w, statures, _, centre = _sideways_frames(
+            distance, nav_noise=nav_noise, px_noise=1.5, seed=seed
+        )
+        alpha = scale_anchored(R_w, T_hat, T_w)
+        # Localize with the last frame's (noisy) navigation pose, as the pipeline does after init.
+        errors.append(np.linalg.norm(subject_position(alpha, R_w[-1], T_hat[-1], T_w[-1]) - centre))
+    return float(np.median(errors))
+
+
+def test_error_grows_with_nav_noise_and_distance_like_fig3():
+    assert _median_localization_error(5.0, 0.12) > _median_localization_error(5.0, 0.0)
+    assert _median_localization_error(11.0, 0.08) > _median_localization_error(3.0, 0.08)
+
+
+def test_out_of_range_height_invalidates_the_window():
+    R_w, T_hat, T_w, statures, _, _ = _sideways_frames(5.0, weak=True)
+    est = estimate_scale(R_w, T_hat, T_w, statures * 1.5)  # a 2.6 m "subject"
+    assert not est.valid and "height" in est.reason
+
+
+def test_no_camera_motion_invalidates_the_window():
+    R_w, T_hat, T_w, statures, _, _ = _sideways_frames(5.0, displacement=0.05, weak=True)
+    est = estimate_scale(R_w, T_hat, T_w, statures)
+    assert not est.valid and "moved" in est.reason
+
+
+def test_noisy_ratios_fail_the_variance_check():
+    R_w, T_hat, T_w, statures, _, _ = _sideways_frames(5.0, nav_noise=0.6, seed=3)
+    assert np.var(scale_ratios(R_w, T_hat, T_w)) > 0.4
+    est = estimate_scale(R_w, T_hat, T_w, statures)
+    assert not est.valid and "variance" in est.reason
+    # A clean window passes the same check.
+    R_w, T_hat, T_w, statures, _, _ = _sideways_frames(5.0, nav_noise=0.02, px_noise=1.0, seed=3)
+    assert estimate_scale(R_w, T_hat, T_w, statures).valid
+
+
+def test_anchored_beats_per_step_estimators_under_pixel_noise():
+    errors = {f: [] for f in (scale_anchored, scale_least_squares, scale_eq5)}
+    for seed in range(30):
+        R_w, T_hat, T_w, _, alpha_true, _ = _sideways_frames(5.0, nav_noise=0.04, px_noise=1.5, seed=seed)
+        for f in errors:
+            errors[f].append(abs(f(R_w, T_hat, T_w) / alpha_true - 1))
+    medians = {f.__name__: np.median(e) for f, e in errors.items()}
+    assert medians["scale_anchored"] < 0.05
+    assert medians["scale_anchored"] < min(medians["scale_least_squares"], medians["scale_eq5"])

@@ -1,0 +1,237 @@
+"""ScaleEstimator (paper Sec. III-B) and SubjectLocalizer (Sec. III-C, Eq. 6) as LeafSystems.
+
+Both consume the lifter's ``pose_3d_normalized`` (which carries the 2D skeleton it was lifted
+from) and pair it with the camera pose at that skeleton's capture time from
+``camera_pose_history``. Inputs that cannot be used (no person, an incomplete skeleton, a NaN or
+missing navigation pose) are skipped and counted; they never reach the outputs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from enum import IntEnum
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from ttl_drake.localization.camera_pose_history import PoseHistory
+from ttl_drake.localization.scale_math import (
+    estimate_scale,
+    normalized_stature,
+    subject_position,
+    weak_perspective_translation,
+)
+from ttl_drake.perception.messages import Skeleton3d
+
+# Layout of the ScaleEstimator's `scale` output.
+SCALE_ALPHA, SCALE_HEIGHT, SCALE_VALID, SCALE_UNCERTAINTY, SCALE_WINDOWS = range(5)
+SCALE_SIZE = 5
+
+
+class LocalizationStatus(IntEnum):
+    INITIALIZING = 0  # no valid scale yet: the initialization manoeuvre is under way
+    LOCALIZED = 1
+    LOST = 2  # no usable detection (or navigation pose) for longer than the timeout
+
+
+# Layout of the SubjectLocalizer's `localization` output.
+LOC_POSITION = slice(0, 3)
+LOC_HEIGHT, LOC_STATUS, LOC_FIX_TIME = 3, 4, 5
+LOC_SIZE = 6
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One usable frame: the camera pose at capture and the pose's weak-perspective translation."""
+
+    time: float
+    R_WC: np.ndarray
+    p_WC: np.ndarray
+    T_hat: np.ndarray
+    stature: float  # of the normalized pose, in its units
+
+
+def observe(pose: Skeleton3d, history: PoseHistory, K: np.ndarray) -> tuple[Observation | None, str]:
+    """Turns a lifted pose into an Observation, or says why it can't be used."""
+    if not pose.valid or pose.source is None:
+        return None, "no valid 3D pose"
+    skeleton = pose.source
+    if not skeleton.person_found or not skeleton.complete:
+        return None, "no complete 2D skeleton"
+    if not np.all(np.isfinite(pose.joints)):
+        return None, "non-finite 3D pose"
+    X_WC = history.at(pose.time)
+    if X_WC is None:
+        return None, f"no finite navigation pose at t = {pose.time:.3f} s"
+    p_v = skeleton.uv - K[:2, 2]
+    try:
+        T_hat = weak_perspective_translation(p_v, pose.joints, K[0, 0], K[1, 1])
+    except ValueError as e:
+        return None, str(e)
+    return Observation(
+        pose.time, X_WC.rotation().matrix(), X_WC.translation(), T_hat, normalized_stature(pose.joints)
+    ), "ok"
+
+
+@dataclass(frozen=True)
+class ScaleState:
+    window: tuple[Observation, ...] = ()
+    alpha: float = float("nan")
+    height: float = float("nan")
+    uncertainty: float = float("nan")
+    windows_accepted: int = 0
+    weight: float = 0.0  # sum of the accepted windows' weights
+    last_reason: str = "waiting for detections"
+    rejected_inputs: int = 0
+    last_input_time: float = -np.inf  # newest pose looked at, used or not
+    history: tuple = field(default=())  # (time, alpha, height, valid, reason) per window attempt
+
+
+class ScaleEstimator(LeafSystem):
+    """Estimates the subject's scale alpha and height from the camera's motion (Eq. 1-5).
+
+    .. pydrake_system::
+
+        name: ScaleEstimator
+        input_ports:
+        - pose_3d_normalized
+        - camera_pose_history
+        output_ports:
+        - scale
+
+    ``scale`` = [alpha, height (m), valid (0/1), uncertainty of alpha, windows accepted].
+
+    A window holds ``window_size`` frames spread over ``window_duration`` (paper: 15 frames in
+    2 s). A window whose height is outside 1.4-2.2 m, whose ratio variance exceeds 0.4 or whose
+    camera hardly moved is rejected and slides on by one frame (paper). Accepted windows keep
+    refining the estimate: their alphas are averaged, weighted by the squared camera travel
+    (more motion, more information).
+    """
+
+    def __init__(
+        self, K, period: float, window_size: int = 15, window_duration: float = 2.0, method: str = "anchored"
+    ):
+        super().__init__()
+        self._K = np.asarray(K, float)
+        self._window_size = window_size
+        self._min_spacing = 0.9 * window_duration / (window_size - 1)
+        self._method = method
+        self._pose = self.DeclareAbstractInputPort("pose_3d_normalized", AbstractValue.Make(Skeleton3d()))
+        self._history = self.DeclareAbstractInputPort(
+            "camera_pose_history", AbstractValue.Make(PoseHistory())
+        )
+        self._state = self.DeclareAbstractState(AbstractValue.Make(ScaleState()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        self.DeclareVectorOutputPort(
+            "scale",
+            BasicVector(SCALE_SIZE),
+            self._calc_scale,
+            prerequisites_of_calc={self.abstract_state_ticket(self._state)},
+        )
+
+    def state_of(self, context) -> ScaleState:
+        return context.get_abstract_state(self._state).get_value()
+
+    def _update(self, context, state):
+        s: ScaleState = context.get_abstract_state(self._state).get_value()
+        pose = self._pose.Eval(context)
+        if not pose.time > s.last_input_time:
+            return  # nothing new
+        if s.window and pose.time < s.window[-1].time + self._min_spacing:
+            return  # too soon after the window's last frame for its spacing: wait for a later one
+        s = replace(s, last_input_time=pose.time)
+        obs, reason = observe(pose, self._history.Eval(context), self._K)
+        if obs is None:
+            s = replace(s, rejected_inputs=s.rejected_inputs + 1, last_reason=reason)
+            state.get_mutable_abstract_state(self._state).set_value(s)
+            return
+        window = (*s.window, obs)
+        if len(window) >= self._window_size:
+            s = self._estimate(s, window[-self._window_size :])
+        else:
+            s = replace(s, window=window)
+        state.get_mutable_abstract_state(self._state).set_value(s)
+
+    def _estimate(self, s: ScaleState, window: tuple[Observation, ...]) -> ScaleState:
+        R = np.array([o.R_WC for o in window])
+        T_hat = np.array([o.T_hat for o in window])
+        T_w = np.array([o.p_WC for o in window])
+        est = estimate_scale(R, T_hat, T_w, [o.stature for o in window], method=self._method)
+        record = (window[-1].time, est.alpha, est.height, est.valid, est.reason)
+        if not est.valid:
+            # Paper: slide the window and try again.
+            return replace(s, window=window[1:], last_reason=est.reason, history=(*s.history, record))
+        w = float(np.sum((T_w[-1] - T_w[0]) ** 2))
+        alpha = est.alpha if s.weight == 0 else (s.alpha * s.weight + est.alpha * w) / (s.weight + w)
+        height = est.height if s.weight == 0 else (s.height * s.weight + est.height * w) / (s.weight + w)
+        return ScaleState(
+            window=(),  # the next window starts afresh: independent windows average properly
+            alpha=alpha,
+            height=height,
+            uncertainty=est.uncertainty / np.sqrt(s.windows_accepted + 1),
+            windows_accepted=s.windows_accepted + 1,
+            weight=s.weight + w,
+            last_reason="ok",
+            rejected_inputs=s.rejected_inputs,
+            last_input_time=s.last_input_time,
+            history=(*s.history, record),
+        )
+
+    def _calc_scale(self, context, output):
+        s = self.state_of(context)
+        valid = s.windows_accepted > 0
+        output.SetFromVector([s.alpha, s.height, float(valid), s.uncertainty, s.windows_accepted])
+
+
+class SubjectLocalizer(LeafSystem):
+    """Localizes the subject in world every frame once the scale is known (Eq. 6).
+
+    .. pydrake_system::
+
+        name: SubjectLocalizer
+        input_ports:
+        - pose_3d_normalized
+        - camera_pose_history
+        - scale
+        output_ports:
+        - localization
+
+    ``localization`` = [p_WS (3), height (m), status (LocalizationStatus), time of the fix (s)],
+    where p_WS is the centroid of the subject's joints. Without a usable detection for
+    ``lost_timeout`` seconds the status becomes LOST and the last position is held.
+    """
+
+    def __init__(self, K, period: float, lost_timeout: float = 1.0):
+        super().__init__()
+        self._K = np.asarray(K, float)
+        self._lost_timeout = lost_timeout
+        self._pose = self.DeclareAbstractInputPort("pose_3d_normalized", AbstractValue.Make(Skeleton3d()))
+        self._history = self.DeclareAbstractInputPort(
+            "camera_pose_history", AbstractValue.Make(PoseHistory())
+        )
+        self._scale = self.DeclareVectorInputPort("scale", SCALE_SIZE)
+        initial = np.full(LOC_SIZE, np.nan)
+        initial[LOC_STATUS] = LocalizationStatus.INITIALIZING
+        self._loc = self.DeclareDiscreteState(initial)
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        self.DeclareStateOutputPort("localization", self._loc)
+
+    def _update(self, context, discrete_state):
+        loc = np.array(context.get_discrete_state(self._loc).get_value())
+        scale = self._scale.Eval(context)
+        if scale[SCALE_VALID] < 0.5 or not np.isfinite(scale[SCALE_ALPHA]):
+            return  # still initializing
+        pose = self._pose.Eval(context)
+        obs, _ = observe(pose, self._history.Eval(context), self._K)
+        t = context.get_time()
+        if obs is not None and (not np.isfinite(loc[LOC_FIX_TIME]) or obs.time > loc[LOC_FIX_TIME]):
+            loc[LOC_POSITION] = subject_position(scale[SCALE_ALPHA], obs.R_WC, obs.T_hat, obs.p_WC)
+            loc[LOC_HEIGHT] = scale[SCALE_HEIGHT]
+            loc[LOC_STATUS] = LocalizationStatus.LOCALIZED
+            loc[LOC_FIX_TIME] = obs.time
+        elif not np.isfinite(loc[LOC_FIX_TIME]) or t - loc[LOC_FIX_TIME] > self._lost_timeout:
+            loc[LOC_STATUS] = (
+                LocalizationStatus.LOST if np.isfinite(loc[LOC_FIX_TIME]) else LocalizationStatus.INITIALIZING
+            )
+        discrete_state.set_value(self._loc, loc)

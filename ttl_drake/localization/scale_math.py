@@ -1,0 +1,214 @@
+"""Scale, depth and position of the subject from a moving camera (paper Sec. III-B, III-C).
+
+Notation follows the paper:
+
+* ``p_v``: the 2D joints in the image frame v (pixels, origin at the principal point).
+* ``P_hat``: the normalized 3D pose in camera coordinates (zero mean, unit std; from the lifter).
+* ``alpha``: the scale from normalized units to metres (one per subject).
+* ``T_hat``: the pose's centroid in camera coordinates divided by alpha (Eq. 3), so the camera-
+  frame centroid is ``alpha * T_hat``.
+* ``R_w, T_w``: the camera's rotation and position in world (from the drone's navigation system
+  and the gimbal), i.e. X_WC.
+
+The subject's world position is the centroid of its joints (``alpha R_w T_hat + T_w``, Eq. 6).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ttl_drake import skeleton as sk
+
+# Ankle height as a fraction of stature (Drillis & Contini's anthropometric table: 0.039 H): the
+# 14-joint chain ends at the ankles, the stature at the soles.
+ANKLE_HEIGHT_FRACTION = 0.039
+# The paper's plausible stature range for an adult [m].
+HEIGHT_RANGE = (1.4, 2.2)
+# The paper's threshold on the variance of the per-step scale ratios (Eq. 5). The ratios are in
+# metres per normalized unit (our normalization is the paper's: zero mean, unit std), about 0.32
+# for a 1.75 m person, so 0.4 rejects windows whose steps are dominated by noise. (Dividing by the
+# mean would not work: ratios of pure noise have a relative variance of only ~0.2.)
+RATIO_VARIANCE_THRESHOLD = 0.4
+
+
+def weak_perspective_translation(p_v: np.ndarray, P_hat: np.ndarray, fx: float, fy: float) -> np.ndarray:
+    """T_hat (Eq. 3): the camera-frame centroid of the joints per unit of scale alpha.
+
+    Weak perspective: every joint shares the centroid's depth T_z, so
+    p_n - p_bar = (alpha / T_z) H (P_hat_n - P_bar). The least-squares image scale
+    s = alpha / T_z gives gamma = 1 / s = sum |H dP|^2 / sum (p_n - p_bar) . H dP, the depth
+    T_z = alpha gamma, and the centroid's image position p_bar sets its x and y:
+    T_hat = (gamma p_bar_x / fx, gamma p_bar_y / fy, gamma). (The paper's Eq. 3 adds P_bar to
+    x and y to get the translation of the pose's origin instead of its centroid; a normalized
+    pose has P_bar = 0, so the two agree.)
+
+    Args:
+        p_v: (N, 2) joints in pixels relative to the principal point.
+        P_hat: (N, 3) normalized 3D joints in camera coordinates (x right, y down, z forward).
+    Raises:
+        ValueError: if the pose projects to a point or flips (no positive image scale).
+    """
+    p_v, P_hat = np.asarray(p_v, float), np.asarray(P_hat, float)
+    H = np.array([[fx, 0.0, 0.0], [0.0, fy, 0.0]])
+    p_bar = p_v.mean(axis=0)
+    HdP = (P_hat - P_hat.mean(axis=0)) @ H.T
+    denominator = np.sum((p_v - p_bar) * HdP)
+    if not np.isfinite(denominator) or denominator <= 1e-9:
+        raise ValueError("2D and 3D poses do not agree: no positive weak-perspective scale")
+    gamma = np.sum(HdP**2) / denominator
+    return np.array([gamma * p_bar[0] / fx, gamma * p_bar[1] / fy, gamma])
+
+
+def subject_position(alpha: float, R_w: np.ndarray, T_hat: np.ndarray, T_w: np.ndarray) -> np.ndarray:
+    """Eq. 6: the subject's world position P_w = alpha R_w T_hat + T_w."""
+    return alpha * np.asarray(R_w) @ np.asarray(T_hat) + np.asarray(T_w)
+
+
+@dataclass(frozen=True)
+class ScaleEstimate:
+    """One window's scale estimate and why it is (not) usable."""
+
+    alpha: float
+    height: float  # stature [m] = alpha x the normalized skeleton's stature
+    valid: bool
+    reason: str  # "ok", or what failed
+    ratio_variance: float  # variance of the per-step ratios (Eq. 5 check)
+    uncertainty: float  # 1-sigma of alpha from the ratio spread [normalized units -> m]
+
+
+def _steps(R_w, T_hat, T_w):
+    """Per-step camera-frame displacement directions d_t and camera displacements Delta_t (Eq. 4)."""
+    q = np.einsum("tij,tj->ti", np.asarray(R_w, float), np.asarray(T_hat, float))  # R_t T_hat_t
+    return np.diff(q, axis=0), np.diff(np.asarray(T_w, float), axis=0)
+
+
+def scale_ratios(R_w, T_hat, T_w) -> np.ndarray:
+    """The per-step ratios |T_{t-1} - T_t| / |R_t T_hat_t - R_{t-1} T_hat_{t-1}| averaged by Eq. 5."""
+    d, delta = _steps(R_w, T_hat, T_w)
+    return np.linalg.norm(delta, axis=1) / np.maximum(np.linalg.norm(d, axis=1), 1e-12)
+
+
+def scale_eq5(R_w, T_hat, T_w) -> float:
+    """Eq. 5: the mean of the per-step ratios."""
+    return float(np.mean(scale_ratios(R_w, T_hat, T_w)))
+
+
+def scale_least_squares(R_w, T_hat, T_w) -> float:
+    """Eq. 4 solved in closed form: min_alpha sum |alpha d_t + Delta_t|^2 -> alpha = -sum d.Delta / sum |d|^2.
+
+    Unlike Eq. 5 it weighs each step by how much it moved and uses the directions, so a step whose
+    image motion is mostly noise counts little.
+    """
+    d, delta = _steps(R_w, T_hat, T_w)
+    denominator = np.sum(d * d)
+    if denominator <= 1e-12:
+        return float("nan")
+    return float(-np.sum(d * delta) / denominator)
+
+
+def scale_anchored(R_w, T_hat, T_w) -> float:
+    """Eq. 4 over all pairs of the window, not only consecutive frames: min over alpha and the
+    subject's position P of sum_t |alpha R_t T_hat_t + T_t - P|^2 (the static-subject case of Eq. 1,
+    where G = 0). Closed form: alpha = -sum (q_t - q_bar) . (T_t - T_bar) / sum |q_t - q_bar|^2.
+
+    Why: the per-step differences of Eq. 4/5 compare 8 cm camera steps with the depth noise of
+    each frame, and noise in the regressor biases alpha low (1.5 px of joint noise at 5 m: -35 %);
+    spanning the whole 1.2 m manoeuvre makes the same noise a 0.3 % effect.
+    """
+    q = np.einsum("tij,tj->ti", np.asarray(R_w, float), np.asarray(T_hat, float))
+    dq = q - q.mean(axis=0)
+    dT = np.asarray(T_w, float) - np.mean(T_w, axis=0)
+    denominator = np.sum(dq * dq)
+    if denominator <= 1e-12:
+        return float("nan")
+    return float(-np.sum(dq * dT) / denominator)
+
+
+SCALE_METHODS = {"anchored": scale_anchored, "least_squares": scale_least_squares, "eq5": scale_eq5}
+
+
+def scale_with_smoothness(
+    p_v, P_hat, R_w, T_w, fx, fy, lam: float, alpha0: float, iterations: int = 15
+) -> tuple:
+    """Eq. 1: min over alpha, T_0..T_tau of F + lambda G, by Gauss-Newton from the closed form.
+
+    F is the reprojection error of alpha P_hat_t + T_t under full perspective (pixels^2), G the
+    squared world displacement of the subject between frames (m^2), so lambda is in px^2 / m^2.
+    Returns (alpha, T (tau+1, 3) camera-frame centroids).
+    """
+    p_v, P_hat = np.asarray(p_v, float), np.asarray(P_hat, float)
+    R_w, T_w = np.asarray(R_w, float), np.asarray(T_w, float)
+    n = len(p_v)
+    T_hat = np.array([weak_perspective_translation(p_v[t], P_hat[t], fx, fy) for t in range(n)])
+    x = np.concatenate([[alpha0], (alpha0 * T_hat).ravel()])
+    sqrt_lam = np.sqrt(lam)
+
+    def residuals(x):
+        alpha, T = x[0], x[1:].reshape(n, 3)
+        X = alpha * P_hat + T[:, None, :]  # (n, N, 3) camera-frame joints
+        z = np.maximum(X[..., 2], 1e-3)
+        proj = np.stack([fx * X[..., 0] / z, fy * X[..., 1] / z], axis=-1)
+        world = np.einsum("tij,tj->ti", R_w, T) + T_w
+        return np.concatenate([(proj - p_v).ravel(), sqrt_lam * np.diff(world, axis=0).ravel()])
+
+    for _ in range(iterations):
+        r = residuals(x)
+        # Forward-difference Jacobian: 1 + 3 (tau + 1) unknowns, cheap at tau = 15.
+        J = np.empty((len(r), len(x)))
+        for k in range(len(x)):
+            h = 1e-6 * max(1.0, abs(x[k]))
+            xk = x.copy()
+            xk[k] += h
+            J[:, k] = (residuals(xk) - r) / h
+        step = np.linalg.lstsq(J, -r, rcond=None)[0]
+        x = x + step
+        if np.linalg.norm(step) < 1e-9 * (1 + np.linalg.norm(x)):
+            break
+    return float(x[0]), x[1:].reshape(n, 3)
+
+
+def normalized_stature(P_hat: np.ndarray) -> float:
+    """Stature of a (normalized) 3D pose in its own units: the joint chain ankle-knee-hip, hip
+    centre to shoulder centre, shoulder centre to crown, plus the ankle's height (anthropometric).
+
+    Bone lengths do not change with posture, so this works for a bending or dancing subject.
+    """
+    P = np.asarray(P_hat, float)
+    leg = [
+        np.linalg.norm(sk.joint(P, f"{s}_hip") - sk.joint(P, f"{s}_knee"))
+        + np.linalg.norm(sk.joint(P, f"{s}_knee") - sk.joint(P, f"{s}_foot"))
+        for s in ("left", "right")
+    ]
+    spine = np.linalg.norm(sk.mid_shoulder(P) - sk.mid_hip(P))
+    neck_head = np.linalg.norm(sk.joint(P, "head") - sk.mid_shoulder(P))
+    return float((np.mean(leg) + spine + neck_head) / (1.0 - ANKLE_HEIGHT_FRACTION))
+
+
+def estimate_scale(R_w, T_hat, T_w, statures, method: str = "anchored") -> ScaleEstimate:
+    """Scale of one window with the paper's acceptance tests (height range, ratio variance).
+
+    Args:
+        R_w, T_hat, T_w: (tau+1, 3, 3), (tau+1, 3), (tau+1, 3) per frame.
+        statures: normalized statures of the window's poses (normalized_stature).
+        method: "anchored" (Eq. 4 over the whole window), "least_squares" (Eq. 4, consecutive
+            frames) or "eq5" (the paper's ratio mean).
+    """
+    ratios = scale_ratios(R_w, T_hat, T_w)
+    alpha = SCALE_METHODS[method](R_w, T_hat, T_w)
+    variance = float(np.var(ratios))
+    uncertainty = float(np.std(ratios) / np.sqrt(max(len(ratios), 1)))
+    height = float(alpha * np.median(statures)) if np.isfinite(alpha) else float("nan")
+    moved = np.linalg.norm(np.asarray(T_w)[-1] - np.asarray(T_w)[0])
+    if not np.isfinite(alpha) or alpha <= 0:
+        reason = "no scale: the camera did not move relative to the subject"
+    elif moved < 0.2:
+        reason = f"the camera moved only {moved:.2f} m in the window (needs >= 0.2 m)"
+    elif not HEIGHT_RANGE[0] <= height <= HEIGHT_RANGE[1]:
+        reason = f"height {height:.2f} m outside {HEIGHT_RANGE[0]}-{HEIGHT_RANGE[1]} m"
+    elif variance > RATIO_VARIANCE_THRESHOLD:
+        reason = f"ratio variance {variance:.2f} > {RATIO_VARIANCE_THRESHOLD}"
+    else:
+        reason = "ok"
+    return ScaleEstimate(alpha, height, reason == "ok", reason, variance, uncertainty)
