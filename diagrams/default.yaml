@@ -16,7 +16,7 @@ subject:
   path: !Standing
     position: [0.0, 0.0]
     heading_deg: 0.0
-flight:
+flight: !ScriptedOrbit
   radius: 5.0
   altitude: 2.0
   angular_rate_deg: 14.0

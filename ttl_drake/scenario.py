@@ -146,6 +146,117 @@ class ScriptedOrbit:
 
 
 @dataclass(kw_only=True)
+class View:
+    """Set the virtual camera (frame o: azimuth 0 = the real camera's view when the subject was
+    first localized). Fields left out keep their value."""
+
+    at: float = _bounded(0.0, 0.0, 3600.0)
+    azimuth_deg: float | None = None
+    elevation_deg: float | None = None
+    # Virtual camera distance [m at the model's estimated scale].
+    distance: float | None = None
+    # Zoom factor of the virtual camera's field of view (2: subject twice as large).
+    zoom: float | None = None
+
+
+@dataclass(kw_only=True)
+class Track:
+    """Switch to subject-oriented tracking from the current viewpoint (paper Sec. IV-B)."""
+
+    at: float = _bounded(0.0, 0.0, 3600.0)
+
+
+@dataclass(kw_only=True)
+class Hold:
+    """Stop: hold the current position."""
+
+    at: float = _bounded(0.0, 0.0, 3600.0)
+
+
+@dataclass(kw_only=True)
+class ThroughTheLens:
+    """The paper's loop: initialize the scale with a sideways move, then fly the user's commands."""
+
+    # Distance amplification for safety (Eq. 7).
+    beta: float = _bounded(1.0, 0.5, 5.0)
+    # Sideways initialization manoeuvre (paper: no elevation change) [m] and when it starts [s].
+    init_displacement: float = _bounded(1.2, 0.2, 5.0)
+    init_start: float = _bounded(0.5, 0.0, 60.0)
+    # Speed and acceleration limits of the trajectory [m/s, m/s^2] (paper: 1.5, 2.5).
+    max_speed: float = _bounded(1.5, 0.1, 10.0)
+    max_acceleration: float = _bounded(2.5, 0.1, 20.0)
+    # Never below this altitude [m] (paper: 1 m) nor closer to the subject than min_distance [m].
+    min_altitude: float = _bounded(1.0, 0.5, 100.0)
+    min_distance: float = _bounded(2.0, 1.0, 50.0)
+    # Subject-oriented tracking replans when the desired viewpoint moves more than this [m].
+    tracking_replan_distance: float = _bounded(0.15, 0.01, 5.0)
+    # The user's commands, by time.
+    commands: list[View | Track | Hold] = field(default_factory=list)
+
+
+@dataclass(kw_only=True)
+class BlazePoseDetector:
+    """MediaPipe BlazePose on the rendered pixels."""
+
+    # "downscale": the whole frame at the processing resolution (paper); "crop": around the last
+    # detection, upscaled (sees the subject farther away).
+    mode: str = "crop"
+
+
+@dataclass(kw_only=True)
+class ProjectedDetector:
+    """Ground-truth joints projected with the camera, with noise (for controlled experiments)."""
+
+    noise_px: float = _bounded(1.5, 0.0, 100.0)
+    dropout: float = _bounded(0.02, 0.0, 1.0)
+    outlier_probability: float = _bounded(0.0, 0.0, 1.0)
+    outlier_px: float = _bounded(40.0, 0.0, 1000.0)
+
+
+@dataclass(kw_only=True)
+class PerceptionSpec:
+    detector: BlazePoseDetector | ProjectedDetector = field(default_factory=BlazePoseDetector)
+    # Lifter weights; empty: models/lifter/lifter.pt.
+    lifter_weights: str = ""
+
+
+@dataclass(kw_only=True)
+class LocalizationSpec:
+    # Frames per scale window and the window's time span (paper: 15 frames in 2 s).
+    window_size: int = _bounded(15, 3, 200)
+    window_duration: float = _bounded(2.0, 0.2, 30.0)
+    # "anchored" (Eq. 4 over the whole window), "least_squares" (Eq. 4) or "eq5".
+    method: str = "anchored"
+    # Standard deviation of the navigation position noise [m] (paper Fig. 3: 0-0.12).
+    nav_noise_std: float = _bounded(0.0, 0.0, 5.0)
+    # Rate of the navigation estimate [s].
+    nav_period: float = _bounded(0.02, 0.001, 1.0)
+    # No usable detection for this long: status LOST [s].
+    lost_timeout: float = _bounded(1.0, 0.05, 60.0)
+
+
+@dataclass(kw_only=True)
+class StageBudget:
+    # How often the stage runs [s] and how long its result takes to appear [s].
+    period: float = _bounded(0.1, 0.001, 10.0)
+    latency: float = _bounded(0.0, 0.0, 10.0)
+
+
+@dataclass(kw_only=True)
+class ComputeBudget:
+    """Periods and latencies of the onboard stages (paper Table I); see ttl_drake/budgets.py."""
+
+    # "paper" (Table I), "measured" (this machine) or "custom" (the stage fields below).
+    preset: str = "paper"
+    detector: StageBudget = field(default_factory=StageBudget)
+    lifter: StageBudget = field(default_factory=StageBudget)
+    scale: StageBudget = field(default_factory=StageBudget)
+    localization: StageBudget = field(default_factory=StageBudget)
+    viewpoint: StageBudget = field(default_factory=StageBudget)
+    planning: StageBudget = field(default_factory=StageBudget)
+
+
+@dataclass(kw_only=True)
 class SceneSpec:
     ground_rgb: list[float] = _vector([0.42, 0.55, 0.33], 3, 0.0, 1.0)
     sky_rgb: list[float] = _vector([0.62, 0.76, 0.92], 3, 0.0, 1.0)
@@ -178,7 +289,11 @@ class Scenario:
     gimbal: GimbalSpec = field(default_factory=GimbalSpec)
     vehicle: SimVehicle = field(default_factory=SimVehicle)
     subject: SubjectSpec = field(default_factory=SubjectSpec)
-    flight: ScriptedOrbit = field(default_factory=ScriptedOrbit)
+    # The flight: the paper's through-the-lens loop, or a ground-truth orbit (perception tests).
+    flight: ScriptedOrbit | ThroughTheLens = field(default_factory=ScriptedOrbit)
+    perception: PerceptionSpec = field(default_factory=PerceptionSpec)
+    localization: LocalizationSpec = field(default_factory=LocalizationSpec)
+    budget: ComputeBudget = field(default_factory=ComputeBudget)
     scene: SceneSpec = field(default_factory=SceneSpec)
     output: OutputSpec = field(default_factory=OutputSpec)
 
@@ -250,13 +365,32 @@ def _check_rules(s: Scenario):
         for i, w in enumerate(path.waypoints):
             if len(w) != 2 or not all(math.isfinite(x) for x in w):
                 yield f"subject.path.waypoints[{i}] = {w} must be 2 finite numbers (x, y)"
-    # The orbit's top speed is radius times angular rate: refuse rather than fly too fast.
-    orbit_speed = s.flight.radius * math.radians(abs(s.flight.angular_rate_deg))
-    if orbit_speed > s.flight.max_speed:
-        yield (
-            f"flight: radius {s.flight.radius} m x angular_rate {s.flight.angular_rate_deg} deg/s gives "
-            f"{orbit_speed:.2f} m/s, above flight.max_speed {s.flight.max_speed} m/s"
-        )
+    if isinstance(s.flight, ScriptedOrbit):
+        # The orbit's top speed is radius times angular rate: refuse rather than fly too fast.
+        orbit_speed = s.flight.radius * math.radians(abs(s.flight.angular_rate_deg))
+        if orbit_speed > s.flight.max_speed:
+            yield (
+                f"flight: radius {s.flight.radius} m x angular_rate {s.flight.angular_rate_deg} deg/s gives "
+                f"{orbit_speed:.2f} m/s, above flight.max_speed {s.flight.max_speed} m/s"
+            )
+    else:
+        for i, c in enumerate(s.flight.commands):
+            if isinstance(c, View):
+                if c.zoom is not None and not 0.1 <= c.zoom <= 10:
+                    yield f"flight.commands[{i}].zoom = {c.zoom} is outside [0.1, 10]"
+                if c.distance is not None and not 0.5 <= c.distance <= 100:
+                    yield f"flight.commands[{i}].distance = {c.distance} is outside [0.5, 100]"
+                if c.elevation_deg is not None and not -89 <= c.elevation_deg <= 89:
+                    yield f"flight.commands[{i}].elevation_deg = {c.elevation_deg} is outside [-89, 89]"
+            if c.at > s.duration:
+                yield f"flight.commands[{i}].at = {c.at} s is after the end of the run ({s.duration} s)"
+    detector = s.perception.detector
+    if isinstance(detector, BlazePoseDetector) and detector.mode not in ("crop", "downscale"):
+        yield f"perception.detector.mode = {detector.mode!r} must be 'crop' or 'downscale'"
+    if s.localization.method not in ("anchored", "least_squares", "eq5"):
+        yield f"localization.method = {s.localization.method!r} must be 'anchored', 'least_squares' or 'eq5'"
+    if s.budget.preset not in ("paper", "measured", "custom"):
+        yield f"budget.preset = {s.budget.preset!r} must be 'paper', 'measured' or 'custom'"
     if s.simulator.integration_scheme not in _INTEGRATION_SCHEMES:
         scheme = s.simulator.integration_scheme
         yield f"simulator.integration_scheme = {scheme!r} is not one of {_INTEGRATION_SCHEMES}"

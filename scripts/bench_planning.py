@@ -1,0 +1,233 @@
+"""Benchmark the min-snap planner on a 10-waypoint trajectory (paper Table I: planning 33.87 ms).
+
+The problem: a camera 4 m from a subject swings 150 deg around it and climbs 1 m; Eq. 10 with
+N = 10 interpolated points gives 10 waypoints after the start (10 segments), timed by the
+trapezoidal profile, rest at both ends; x, y, z and yaw. Measured:
+
+* our documented path ``solve_min_snap`` (one MathematicalProgram for all four dimensions, solved
+  by ``pydrake.solvers.Solve``), split into building the numpy Q / A, building the program, and
+  ``Solve``;
+* the numpy KKT fast path ``solve_min_snap_kkt`` (same QP);
+* the same program given to ``ClarabelSolver`` instead of ``Solve``'s pick;
+* the full ``plan_min_snap`` (the feasibility loop) on the three paths;
+* the PyPI ``minsnap-trajectories`` package on the same problem (degree 7, derivatives 0..3
+  continuous, the same end conditions; its closed-form Bry-Roy solver), with the snap cost of its
+  result compared to ours.
+
+Usage: ``python scripts/bench_planning.py [--repeats N]``. BLAS is limited to one thread (set
+before numpy loads): on this 2-core machine shared with other jobs, OpenBLAS's threads make
+these small solves up to 100x slower and noisy.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import importlib.metadata  # noqa: E402
+import math  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+from pydrake.solvers import ClarabelSolver, MathematicalProgram, Solve  # noqa: E402
+
+from ttl_drake.planning.min_snap import (  # noqa: E402
+    _SOLVER_OPTIONS,
+    KinematicLimits,
+    min_snap_qp,
+    plan_min_snap,
+    snap_hessian,
+    solve_min_snap,
+    solve_min_snap_kkt,
+    trajectory_from_coefficients,
+    trapezoidal_segment_times,
+)
+from ttl_drake.planning.waypoints import slerp_waypoints  # noqa: E402
+
+TARGET_MS = 3.0
+PAPER_MS = 33.87
+
+
+def _problem():
+    subject = np.array([0.0, 0.0, 1.0])
+    start = np.array([4.0, 0.0, 2.0])
+    angle = math.radians(150)
+    goal = subject + np.array([4.0 * math.cos(angle), 4.0 * math.sin(angle), 2.0])
+    positions = slerp_waypoints(start, goal, subject, 10, min_distance=2.0, min_altitude=1.0)
+    yaw = np.pi + np.linspace(0.0, angle, 11)  # nose toward the subject
+    waypoints = np.column_stack([np.vstack([start, positions]), yaw])
+    durations = trapezoidal_segment_times(waypoints, KinematicLimits())
+    return waypoints, durations, np.zeros((3, 4))
+
+
+def _median_ms(fn, repeats: int) -> tuple[float, object]:
+    fn()  # warm up (imports, first-call allocation)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times)), out
+
+
+def _snap_cost(local_coefficients: np.ndarray, durations: np.ndarray) -> float:
+    """J of coefficients in local seconds (M, dims, n + 1), via the normalized-time Hessian."""
+    q_hat = snap_hessian(local_coefficients.shape[2] - 1)
+    total = 0.0
+    for segment, duration in zip(local_coefficients, durations, strict=True):
+        normalized = segment * duration ** np.arange(segment.shape[1])
+        total += float(np.einsum("dj,jk,dk->", normalized, q_hat, normalized)) / duration**7
+    return total
+
+
+def _program_parts(waypoints, durations, start, solver=None):
+    """Times (ms) of the three stages inside ``solve_min_snap`` (``solver``: instead of Solve)."""
+    t0 = time.perf_counter()
+    q, a, d, _ = min_snap_qp(durations, waypoints, start)
+    eye = np.eye(d.shape[1])
+    hessian, constraint = 2.0 * np.kron(eye, q), np.kron(eye, a)
+    t1 = time.perf_counter()
+    prog = MathematicalProgram()
+    p = prog.NewContinuousVariables(hessian.shape[0], "p")
+    prog.AddQuadraticCost(hessian, np.zeros(hessian.shape[0]), p, is_convex=True)
+    prog.AddLinearEqualityConstraint(constraint, d.T.ravel(), p)
+    t2 = time.perf_counter()
+    result = Solve(prog, None, _SOLVER_OPTIONS) if solver is None else solver.Solve(prog)
+    t3 = time.perf_counter()
+    assert result.is_success()
+    solution = result.GetSolution(p).reshape(d.shape[1], len(durations), -1).transpose(1, 0, 2)
+    return np.array([t1 - t0, t2 - t1, t3 - t2]) * 1e3, hessian.shape[0], constraint.shape[0], solution
+
+
+def _minsnap_trajectories(waypoints, durations, start):
+    """The same problem with minsnap-trajectories; None when the package is not installed."""
+    try:
+        import minsnap_trajectories as ms
+    except ImportError:
+        return None
+    times = np.concatenate([[0.0], np.cumsum(durations)])
+    refs = [
+        ms.Waypoint(
+            time=float(times[0]),
+            position=waypoints[0],
+            velocity=start[0],
+            acceleration=start[1],
+            jerk=start[2],
+        )
+    ]
+    refs += [
+        ms.Waypoint(time=float(t), position=w) for t, w in zip(times[1:-1], waypoints[1:-1], strict=True)
+    ]
+    zero = np.zeros(waypoints.shape[1])
+    refs.append(
+        ms.Waypoint(
+            time=float(times[-1]), position=waypoints[-1], velocity=zero, acceleration=zero, jerk=zero
+        )
+    )
+
+    def run():
+        return ms.generate_trajectory(refs, degree=7, idx_minimized_orders=4, num_continuous_orders=4)
+
+    return ms, run
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=30, help="timed repeats per measurement")
+    args = parser.parse_args()
+    repeats = args.repeats
+
+    waypoints, durations, start = _problem()
+    print(f"problem: {len(durations)} segments (10 waypoints after the start), x y z yaw, degree 7, C4")
+    print(f"segment times {np.round(durations, 2)} s, total {durations.sum():.2f} s")
+
+    program_ms, (coefficients, cost, solver_name) = _median_ms(
+        lambda: solve_min_snap(durations, waypoints, start), repeats
+    )
+    fast_ms, (fast_coefficients, fast_cost) = _median_ms(
+        lambda: solve_min_snap_kkt(durations, waypoints, start), repeats
+    )
+    parts = np.median([_program_parts(waypoints, durations, start)[0] for _ in range(repeats)], axis=0)
+    _, num_vars, num_rows, _ = _program_parts(waypoints, durations, start)
+    clarabel = ClarabelSolver()
+    clarabel_ms = np.median(
+        [_program_parts(waypoints, durations, start, clarabel)[0][2] for _ in range(repeats)]
+    )
+    clarabel_solution = _program_parts(waypoints, durations, start, clarabel)[3]
+    plan_ms, plan = _median_ms(lambda: plan_min_snap(waypoints, start, 0.0), max(3, repeats // 3))
+    plan_fast_ms, plan_fast = _median_ms(lambda: plan_min_snap(waypoints, start, 0.0, solver="kkt"), repeats)
+    plan_clarabel_ms, plan_clarabel = _median_ms(
+        lambda: plan_min_snap(waypoints, start, 0.0, solver="clarabel"), repeats
+    )
+
+    rows = [
+        ("solve_min_snap: MathematicalProgram + Solve (documented path)", program_ms),
+        ("  of which: numpy Q, A (min_snap_qp + kron)", parts[0]),
+        ("  of which: building the MathematicalProgram", parts[1]),
+        (f"  of which: Solve -> {solver_name} ({num_vars} vars, {num_rows} equalities)", parts[2]),
+        ("  (for comparison: the same program given to ClarabelSolver().Solve, sparse IPM)", clarabel_ms),
+        ("solve_min_snap_kkt: numpy KKT fast path (same QP)", fast_ms),
+        (f"plan_min_snap, program path ({plan.iterations} solves + checks + PiecewisePolynomial)", plan_ms),
+        (f"plan_min_snap, program + Clarabel ({plan_clarabel.iterations} solves + ...)", plan_clarabel_ms),
+        (
+            f"plan_min_snap, KKT path ({plan_fast.iterations} solves + checks + PiecewisePolynomial)",
+            plan_fast_ms,
+        ),
+    ]
+    peer = _minsnap_trajectories(waypoints, durations, start)
+    if peer is not None:
+        ms, run = peer
+        peer_ms, peer_traj = _median_ms(run, repeats)
+        version = importlib.metadata.version("minsnap-trajectories")
+        rows.append((f"minsnap-trajectories {version} generate_trajectory (closed-form)", peer_ms))
+
+    print(f"\n{'measurement':<88} {'ours ms':>9} {'target':>7} {'paper':>7}")
+    for label, value in rows:
+        print(f"{label:<88} {value:9.3f} {TARGET_MS:7.1f} {PAPER_MS:7.2f}")
+
+    ours = trajectory_from_coefficients(coefficients, durations)
+    times = np.linspace(0.0, durations.sum(), 400)
+    print(f"\nsolver picked by Solve: {solver_name}")
+    print(
+        f"KKT fast path vs program: max coefficient diff {np.abs(fast_coefficients - coefficients).max():.2e}"
+    )
+    print(f"snap cost J: program {cost:.9g}, KKT {fast_cost:.9g}")
+    print(
+        "Clarabel vs EqConstrainedQP: max coefficient diff "
+        f"{np.abs(clarabel_solution - coefficients).max():.2e}"
+    )
+    print(
+        f"plan: feasible={plan.feasible} iterations={plan.iterations} max speed {plan.max_speed:.3f} m/s, "
+        f"max accel {plan.max_accel:.3f} m/s^2, duration {plan.segment_times.sum():.2f} s"
+    )
+    if peer is None:
+        print(
+            "\nminsnap-trajectories is NOT installed (pip install minsnap-trajectories):"
+            " peer comparison skipped"
+        )
+        return
+    peer_values = ms.compute_trajectory_derivatives(peer_traj, times, 1)[0]
+    difference = np.abs(peer_values - ours.vector_values(times).T).max()
+    peer_cost = _snap_cost(peer_traj.coefficients.transpose(0, 2, 1), peer_traj.durations)
+    print(
+        "\nminsnap-trajectories API: generate_trajectory("
+        "[Waypoint(time, position, velocity=, acceleration=, jerk=)],"
+        " degree=7, idx_minimized_orders=4, num_continuous_orders=4) -> PiecewisePolynomialTrajectory"
+        "(time_reference, durations, coefficients[piece, power, dim] in local seconds);"
+        " sampled with compute_trajectory_derivatives"
+    )
+    print(
+        f"its J {peer_cost:.9g} vs ours {cost:.9g} (relative {peer_cost / cost - 1:+.2e}); "
+        f"max position difference {difference:.2e} m"
+    )
+    print(
+        "(it imposes continuity of derivatives 0..3 and leaves 4..6 to the optimum; ours imposes 0..4:"
+        " the snap optimum is C6 either way, so the trajectories coincide)"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,493 @@
+"""Tests for ttl_drake.planning.min_snap and ttl_drake.planning.planner.
+
+References are independent of the code under test: the min-snap QP rebuilt here in absolute
+(seconds) time with numpy.polynomial integrals and solved as a KKT system, the closed-form
+rest-to-rest septic, left/right limits of Drake's own Polynomial derivatives, and the analytic
+peak speed / acceleration of that septic for the feasibility loop.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+from numpy.polynomial import polynomial as npoly
+from pydrake.systems.analysis import Simulator
+from pydrake.trajectories import PiecewisePolynomial
+
+from ttl_drake.control.tracking_controller import setpoint_from_trajectory
+from ttl_drake.planning.messages import NO_REQUEST, PlanStatus, ViewpointRequest
+from ttl_drake.planning.min_snap import (
+    KKT_SOLVER_NAME,
+    KinematicLimits,
+    plan_min_snap,
+    sample_kinematics,
+    snap_hessian,
+    solve_min_snap,
+    solve_min_snap_kkt,
+    trajectory_from_coefficients,
+)
+from ttl_drake.planning.planner import (
+    PlannerConfig,
+    TrajectoryPlanner,
+    commanded_state,
+    hover_trajectory,
+    nearest_yaw,
+    replan,
+)
+
+# The rest-to-rest min-snap septic on [0, 1] and its peak speed / acceleration (per unit length
+# and unit time): s' peaks at tau = 1/2, s'' at the root (5 - sqrt 5) / 10 of s''' = 0.
+SEPTIC = np.array([0, 0, 0, 0, 35, -84, 70, -20], dtype=float)
+SEPTIC_PEAK_SPEED = npoly.polyval(0.5, npoly.polyder(SEPTIC))
+SEPTIC_PEAK_ACCEL = npoly.polyval((5 - math.sqrt(5)) / 10, npoly.polyder(SEPTIC, 2))
+
+
+def _reference_min_snap(durations, waypoints, start_derivatives, degree=7, continuity=4):
+    """Independent min-snap: per dimension, monomials in seconds, Q by polynomial integration.
+
+    Returns (coefficients list per segment of (dims, n + 1) in local seconds, cost J).
+    """
+    width = degree + 1
+    num_segments = len(durations)
+    waypoints = np.asarray(waypoints, dtype=float)
+    dims = waypoints.shape[1]
+    unit = np.eye(width)
+
+    def row(k, t):
+        return np.array(
+            [npoly.polyval(t, npoly.polyder(unit[j], k)) if j >= k else 0.0 for j in range(width)]
+        )
+
+    q = np.zeros((num_segments * width,) * 2)
+    for i, duration in enumerate(durations):
+        for j in range(width):
+            for m in range(width):
+                integrand = npoly.polymul(npoly.polyder(unit[j], 4), npoly.polyder(unit[m], 4))
+                q[i * width + j, i * width + m] = npoly.polyval(duration, npoly.polyint(integrand))
+    rows, rhs = [], []
+
+    def add(entries, value):
+        full = np.zeros(num_segments * width)
+        for segment, r in entries:
+            full[segment * width : (segment + 1) * width] += r
+        rows.append(full)
+        rhs.append(value)
+
+    free = ~np.isfinite(waypoints).all(axis=1)
+    for i, duration in enumerate(durations):
+        if not free[i]:
+            add([(i, row(0, 0.0))], waypoints[i])
+        if not free[i + 1]:
+            add([(i, row(0, duration))], waypoints[i + 1])
+    for i in range(num_segments - 1):
+        for k in range(0 if free[i + 1] else 1, continuity + 1):
+            add([(i, row(k, durations[i])), (i + 1, -row(k, 0.0))], np.zeros(dims))
+    for k, value in enumerate(start_derivatives, start=1):
+        add([(0, row(k, 0.0))], value)
+    for k in range(1, 4):
+        add([(num_segments - 1, row(k, durations[-1]))], np.zeros(dims))
+    a, d = np.array(rows), np.array(rhs)
+    n, m = q.shape[0], a.shape[0]
+    kkt = np.block([[2 * q, a.T], [a, np.zeros((m, m))]])
+    solution = np.linalg.solve(kkt, np.vstack([np.zeros((n, dims)), d]))[:n]
+    cost = float(sum(solution[:, k] @ q @ solution[:, k] for k in range(dims)))
+    return [solution[i * width : (i + 1) * width].T for i in range(num_segments)], cost
+
+
+def _evaluate_reference(coefficients, durations, times):
+    breaks = np.concatenate([[0.0], np.cumsum(durations)])
+    out = []
+    for t in times:
+        i = min(np.searchsorted(breaks, t, side="right") - 1, len(durations) - 1)
+        out.append([npoly.polyval(t - breaks[i], c) for c in coefficients[i]])
+    return np.array(out)
+
+
+def _random_problem(seed, num_segments):
+    rng = np.random.default_rng(seed)
+    durations = rng.uniform(0.6, 2.0, num_segments)
+    waypoints = np.cumsum(rng.normal(scale=1.5, size=(num_segments + 1, 4)), axis=0)
+    start = rng.normal(scale=[[1.0], [0.8], [0.5]], size=(3, 4))
+    return durations, waypoints, start
+
+
+@pytest.mark.parametrize("seed,num_segments", [(0, 1), (1, 2), (2, 5), (3, 10)])
+def test_min_snap_matches_independent_kkt_solution(seed, num_segments):
+    durations, waypoints, start = _random_problem(seed, num_segments)
+    coefficients, cost, solver_name = solve_min_snap(durations, waypoints, start)
+    reference, reference_cost = _reference_min_snap(durations, waypoints, start)
+    assert solver_name == "EqConstrainedQP"
+    trajectory = trajectory_from_coefficients(coefficients, durations, start_time=0.0)
+    times = np.linspace(0.0, durations.sum(), 101)
+    np.testing.assert_allclose(
+        trajectory.vector_values(times).T, _evaluate_reference(reference, durations, times), atol=1e-7
+    )
+    assert cost == pytest.approx(reference_cost, rel=1e-7)
+
+
+def test_kkt_fast_path_agrees_with_mathematical_program():
+    durations, waypoints, start = _random_problem(4, 8)
+    program, program_cost, _ = solve_min_snap(durations, waypoints, start)
+    fast, fast_cost = solve_min_snap_kkt(durations, waypoints, start)
+    np.testing.assert_allclose(fast, program, atol=1e-8)
+    assert fast_cost == pytest.approx(program_cost, rel=1e-9)
+
+
+def test_knot_without_waypoint_matches_reference():
+    durations, waypoints, start = _random_problem(5, 4)
+    waypoints[2] = np.nan
+    coefficients, cost, _ = solve_min_snap(durations, waypoints, start)
+    reference, reference_cost = _reference_min_snap(durations, waypoints, start)
+    times = np.linspace(0.0, durations.sum(), 61)
+    trajectory = trajectory_from_coefficients(coefficients, durations)
+    np.testing.assert_allclose(
+        trajectory.vector_values(times).T, _evaluate_reference(reference, durations, times), atol=1e-7
+    )
+    assert cost == pytest.approx(reference_cost, rel=1e-7)
+
+
+def test_snap_hessian_is_the_integral_of_squared_snap():
+    rng = np.random.default_rng(6)
+    c = rng.normal(size=8)
+    snap = npoly.polyder(c, 4)
+    integral = npoly.polyval(1.0, npoly.polyint(npoly.polymul(snap, snap)))
+    assert c @ snap_hessian(7) @ c == pytest.approx(integral, rel=1e-12)
+
+
+@pytest.mark.parametrize("length,duration", [(1.0, 1.0), (3.0, 2.5)])
+def test_single_segment_rest_to_rest_is_the_septic(length, duration):
+    start = np.array([1.0, -2.0, 1.5, 0.3])
+    end = start + length * np.array([0.6, 0.8, 0.0, 0.0])
+    coefficients, cost, _ = solve_min_snap([duration], np.vstack([start, end]), np.zeros((3, 4)))
+    trajectory = trajectory_from_coefficients(coefficients, [duration])
+    tau = np.linspace(0.0, 1.0, 41)
+    expected = start + np.outer(npoly.polyval(tau, SEPTIC), end - start)
+    np.testing.assert_allclose(trajectory.vector_values(tau * duration).T, expected, atol=1e-10)
+    # The normalized coefficients of the x row are those of the septic times the x travel.
+    np.testing.assert_allclose(coefficients[0, 0, 1:], SEPTIC[1:] * (end - start)[0], atol=1e-9)
+    snap = npoly.polyder(SEPTIC, 4)
+    septic_cost = npoly.polyval(1.0, npoly.polyint(npoly.polymul(snap, snap)))
+    assert cost == pytest.approx(length**2 * septic_cost / duration**7, rel=1e-9)
+
+
+def _segment_derivative(trajectory, segment, order, local_time):
+    """Drake's own Polynomial derivative of one segment, evaluated at a local time."""
+    matrix = trajectory.getPolynomialMatrix(segment)
+    return np.array([matrix[r, 0].Derivative(order).EvaluateUnivariate(local_time) for r in range(4)])
+
+
+def test_continuity_at_interior_waypoints_and_waypoint_constraints():
+    durations, waypoints, start = _random_problem(7, 6)
+    coefficients, _, _ = solve_min_snap(durations, waypoints, start)
+    trajectory = trajectory_from_coefficients(coefficients, durations, start_time=10.0)
+    breaks = trajectory.get_segment_times()
+    for i in range(len(durations) - 1):
+        left = [_segment_derivative(trajectory, i, k, breaks[i + 1] - breaks[i]) for k in range(7)]
+        right = [_segment_derivative(trajectory, i + 1, k, 0.0) for k in range(7)]
+        scale = [max(1.0, np.abs(x).max()) for x in left]
+        for k in range(5):  # imposed: C4
+            np.testing.assert_allclose(left[k], right[k], atol=1e-8 * scale[k])
+        for k in (5, 6):  # not imposed: the optimum of the snap functional is C6 (degree 7)
+            np.testing.assert_allclose(left[k], right[k], atol=1e-6 * scale[k])
+        np.testing.assert_allclose(left[0], waypoints[i + 1], atol=1e-9)
+    np.testing.assert_allclose(_segment_derivative(trajectory, 0, 0, 0.0), waypoints[0], atol=1e-9)
+    for k in (1, 2, 3):
+        np.testing.assert_allclose(_segment_derivative(trajectory, 0, k, 0.0), start[k - 1], atol=1e-8)
+        np.testing.assert_allclose(
+            _segment_derivative(trajectory, len(durations) - 1, k, durations[-1]), 0, atol=1e-8
+        )
+    np.testing.assert_allclose(trajectory.value(trajectory.end_time()).ravel(), waypoints[-1], atol=1e-9)
+
+
+def test_imposing_c6_gives_the_same_trajectory():
+    durations, waypoints, start = _random_problem(8, 5)
+    c4, cost4, _ = solve_min_snap(durations, waypoints, start, continuity=4)
+    c6, cost6, _ = solve_min_snap(durations, waypoints, start, continuity=6)
+    np.testing.assert_allclose(c6, c4, atol=1e-7)
+    assert cost6 == pytest.approx(cost4, rel=1e-8)
+
+
+def _expected_iterations(length, duration, limits, scale=1.2, max_iterations=5):
+    """First solve whose analytic septic peaks are within the limits (None: not within 5)."""
+    for k in range(1, max_iterations + 1):
+        t = duration * scale ** (k - 1)
+        if (
+            SEPTIC_PEAK_SPEED * length / t <= limits.max_speed
+            and SEPTIC_PEAK_ACCEL * length / t**2 <= limits.max_acceleration
+        ):
+            return k
+    return None
+
+
+@pytest.mark.parametrize("duration", [1.5, 2.2, 4.0])
+def test_feasibility_loop_stretches_time_by_1_2(duration):
+    limits = KinematicLimits()
+    length = 2.0
+    waypoints = np.array([[0.0, 0.0, 2.0, 0.0], [length, 0.0, 2.0, 0.0]])
+    expected = _expected_iterations(length, duration, limits)
+    result = plan_min_snap(waypoints, np.zeros((3, 4)), 0.0, limits, segment_times=[duration])
+    assert result.feasible and result.reason == "ok"
+    assert result.iterations == expected
+    assert result.segment_times[0] == pytest.approx(duration * 1.2 ** (expected - 1))
+    assert result.max_speed == pytest.approx(SEPTIC_PEAK_SPEED * length / result.segment_times[0], rel=1e-3)
+    assert result.trajectory.end_time() == pytest.approx(result.segment_times[0])
+
+
+def test_feasibility_loop_gives_up_after_five_iterations():
+    waypoints = np.array([[0.0, 0.0, 2.0, 0.0], [2.0, 0.0, 2.0, 0.0]])
+    assert _expected_iterations(2.0, 1.0, KinematicLimits()) is None
+    result = plan_min_snap(waypoints, np.zeros((3, 4)), 0.0, segment_times=[1.0])
+    assert not result.feasible
+    assert result.iterations == 5
+    assert "speed" in result.reason
+    assert result.segment_times[0] == pytest.approx(1.2**4)
+
+
+def test_altitude_dip_and_subject_keep_out_are_infeasible():
+    # Starting 0.3 m above the floor while descending at 1.5 m/s cannot avoid a dip.
+    waypoints = np.array([[0.0, 0.0, 1.3, 0.0], [3.0, 0.0, 1.3, 0.0]])
+    start = np.array([[0.0, 0.0, -1.5, 0.0]])
+    result = plan_min_snap(waypoints, start, 0.0)
+    assert not result.feasible and "altitude" in result.reason and result.min_altitude < 1.0
+    # A straight pass through a subject standing on the line.
+    through = plan_min_snap(
+        np.array([[-3.0, 0.0, 2.0, 0.0], [3.0, 0.0, 2.0, 0.0]]),
+        keep_out_center=[0.0, 0.0, 2.0],
+        keep_out_radius=2.0,
+    )
+    assert not through.feasible and "subject distance" in through.reason
+
+
+def test_waypoints_below_min_altitude_are_raised():
+    result = plan_min_snap(np.array([[0.0, 0.0, 2.0, 0.0], [1.0, 0.0, 0.2, 0.0]]))
+    assert result.trajectory.value(result.trajectory.end_time())[2, 0] == pytest.approx(1.0)
+
+
+def test_sample_kinematics_matches_analytic_derivatives():
+    duration, length = 2.0, 1.0
+    coefficients, _, _ = solve_min_snap(
+        [duration], np.array([[0.0, 0, 0, 0], [length, 0, 0, 0]]), np.zeros((3, 4))
+    )
+    samples = sample_kinematics(trajectory_from_coefficients(coefficients, [duration], 1.0), 0.1)
+    tau = (samples.times - 1.0) / duration
+    assert samples.times[0] == 1.0 and samples.times[-1] == pytest.approx(3.0)
+    np.testing.assert_allclose(
+        samples.velocity[:, 0], npoly.polyval(tau, npoly.polyder(SEPTIC)) / duration, atol=1e-9
+    )
+    np.testing.assert_allclose(
+        samples.acceleration[:, 0], npoly.polyval(tau, npoly.polyder(SEPTIC, 2)) / duration**2, atol=1e-9
+    )
+    np.testing.assert_allclose(
+        samples.jerk[:, 0], npoly.polyval(tau, npoly.polyder(SEPTIC, 3)) / duration**3, atol=1e-8
+    )
+
+
+# ---------------------------------------------------------------- planner: pure replan function
+
+MIN_DISTANCE = 2.0
+# The same MathematicalProgram given to Clarabel: ~100x faster than Solve's pick (EqConstrainedQP)
+# and single-threaded (the numpy KKT path contends for BLAS threads on this shared machine).
+FAST = PlannerConfig(min_distance=MIN_DISTANCE, solver="clarabel")
+
+
+def _moving(position, velocity, yaw, t):
+    """A straight-line trajectory through ``position`` at time ``t`` with ``velocity``."""
+    p, v = np.asarray(position, dtype=float), np.asarray(velocity, dtype=float)
+    knots = np.column_stack([np.append(p - 0.5 * v, yaw), np.append(p + 0.5 * v, yaw)])
+    return PiecewisePolynomial.FirstOrderHold([t - 0.5, t + 0.5], knots)
+
+
+def _spherical(center, radius, azimuth, elevation):
+    return center + radius * np.array(
+        [
+            math.cos(elevation) * math.cos(azimuth),
+            math.cos(elevation) * math.sin(azimuth),
+            math.sin(elevation),
+        ]
+    )
+
+
+@st.composite
+def _scenarios(draw):
+    f = st.floats
+    subject = np.array([draw(f(-5, 5)), draw(f(-5, 5)), draw(f(0.8, 1.8))])
+    current = _spherical(subject, draw(f(2.1, 8.0)), draw(f(-math.pi, math.pi)), draw(f(-0.1, 1.2)))
+    current[2] = max(current[2], 1.05)
+    # Desired: anywhere around the subject, including too close or below the floor (pushed out).
+    desired = _spherical(subject, draw(f(1.0, 8.0)), draw(f(-math.pi, math.pi)), draw(f(-0.3, 1.4)))
+    direction = np.array([draw(f(-1, 1)), draw(f(-1, 1)), draw(f(-1, 1))])
+    norm = np.linalg.norm(direction)
+    velocity = direction / norm * draw(f(0.0, 1.5)) if norm > 1e-3 else np.zeros(3)
+    yaw_now, yaw_des = draw(f(-4.0, 4.0)), draw(f(-4.0, 4.0))
+    return subject, current, desired, velocity, yaw_now, yaw_des
+
+
+@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_scenarios())
+def test_property_feasible_plans_respect_limits_and_infeasible_ones_hold(scenario):
+    """Plans with Clarabel so 500 examples stay cheap; all solver paths agree (tests around)."""
+    subject, current, desired, velocity, yaw_now, yaw_des = scenario
+    t0 = 3.0
+    old = _moving(current, velocity, yaw_now, t0)
+    request = ViewpointRequest(desired, yaw_des, subject, 7, 2.9)
+    new, status = replan(old, t0, request, FAST, active_request_id=6)
+    assert status.last_request_id == 7
+    if not status.feasible:
+        event("infeasible")
+        assert new is old and status.active_request_id == 6
+        return
+    event("feasible")
+    assert status.active_request_id == 7
+    # Starts from the commanded state: no jump in position, velocity, acceleration, jerk.
+    np.testing.assert_allclose(commanded_state(new, t0), commanded_state(old, t0), atol=1e-6)
+    samples = sample_kinematics(new, 0.01)
+    limits = FAST.limits
+    # Samples at other instants than the planner's check grid (1e-6 is the checker's own slack).
+    assert samples.speed.max() <= limits.max_speed * (1 + 2e-6)
+    assert samples.acceleration_norm.max() <= limits.max_acceleration * (1 + 2e-6)
+    assert samples.position[:, 2].min() >= limits.min_altitude - 1e-6
+    assert np.linalg.norm(samples.position[:, :3] - subject, axis=1).min() >= MIN_DISTANCE - 1e-6
+    # Ends at rest at the (floored) viewpoint, yaw turned the short way.
+    end = commanded_state(new, new.end_time())
+    np.testing.assert_allclose(end[1:], 0.0, atol=1e-6)
+    assert end[0, 3] == pytest.approx(nearest_yaw(yaw_des, yaw_now), abs=1e-6)
+    assert abs(end[0, 3] - yaw_now) <= math.pi + 1e-9
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_all_solver_paths_plan_the_same(seed):
+    rng = np.random.default_rng(seed)
+    subject = np.array([0.0, 0.0, 1.2])
+    current = _spherical(subject, 4.0, rng.uniform(-3, 3), 0.3)
+    desired = _spherical(subject, 5.0, rng.uniform(-3, 3), 0.5)
+    old = _moving(current, rng.normal(scale=0.5, size=3), 0.0, 1.0)
+    request = ViewpointRequest(desired, 1.0, subject, 0, 1.0)
+    plans = {
+        solver: replan(old, 1.0, request, PlannerConfig(solver=solver))
+        for solver in ("program", "clarabel", "kkt")
+    }
+    names = {solver: status.solver_name for solver, (_, status) in plans.items()}
+    assert names == {"program": "EqConstrainedQP", "clarabel": "Clarabel", "kkt": KKT_SOLVER_NAME}
+    program, program_status = plans["program"]
+    times = np.linspace(program.start_time(), program.end_time(), 50)
+    for solver in ("clarabel", "kkt"):
+        trajectory, status = plans[solver]
+        assert (status.feasible, status.iterations) == (program_status.feasible, program_status.iterations)
+        np.testing.assert_allclose(trajectory.vector_values(times), program.vector_values(times), atol=1e-6)
+
+
+def test_nearest_yaw_turns_the_short_way():
+    assert nearest_yaw(-3.0, 3.0) == pytest.approx(2 * math.pi - 3.0)
+    assert nearest_yaw(0.1 + 4 * math.pi, 0.0) == pytest.approx(0.1)
+    assert nearest_yaw(math.radians(350), 0.0) == pytest.approx(math.radians(-10))
+
+
+@pytest.mark.parametrize("latency", [0.2, 0.5, 1.5])
+def test_replan_with_latency_keeps_the_old_trajectory_until_it_takes_effect(latency):
+    # Two old segments with a break at 2.5 (latency 0.5 lands on it), ending at 3.0 (1.5: past it).
+    old = PiecewisePolynomial.CubicHermite(
+        [1.5, 2.5, 3.0],
+        np.array([[4.0, 4.0, 4.0], [-0.5, 0.0, 0.2], [2.0, 2.0, 2.0], [0.0, 0.0, 0.0]]),
+        np.array([[0.0, 0.0, 0.0], [0.5, 0.4, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+    )
+    request = ViewpointRequest(np.array([0.0, 4.0, 2.5]), 1.0, np.array([0.0, 0.0, 1.0]), 0, 2.0)
+    new, status = replan(old, 2.0, request, FAST, latency=latency)
+    assert status.feasible
+    switch = 2.0 + latency
+    # Until the switch (exclusive) the old segments themselves; avoids the old end's own jump to rest.
+    for t in np.linspace(2.0, switch, 8)[:-1]:
+        np.testing.assert_allclose(
+            setpoint_from_trajectory(new, t), setpoint_from_trajectory(old, t), atol=1e-12
+        )
+    np.testing.assert_allclose(commanded_state(new, switch + 1e-9), commanded_state(old, switch), atol=1e-6)
+
+
+# ---------------------------------------------------------------- planner: LeafSystem in isolation
+
+SUBJECT = np.array([0.0, 0.0, 1.0])
+PERIOD = 0.05
+
+
+def _planner(config=None, start=(4.0, 0.0, 2.0), yaw=math.pi):
+    dut = TrajectoryPlanner(period=PERIOD, config=config)
+    context = dut.CreateDefaultContext()
+    state = np.zeros(12)
+    state[0:3], state[5] = start, yaw
+    dut.GetInputPort("vehicle_state").FixValue(context, state)
+    dut.GetInputPort("viewpoint_request").FixValue(context, ViewpointRequest())
+    simulator = Simulator(dut, context)
+    simulator.Initialize()
+    return dut, context, simulator
+
+
+def _request(position, yaw, request_id):
+    return ViewpointRequest(np.asarray(position, dtype=float), yaw, SUBJECT, request_id, 0.0)
+
+
+def test_planner_starts_hovering_at_the_vehicle():
+    dut, context, simulator = _planner(start=(1.0, 2.0, 3.0), yaw=0.5)
+    simulator.AdvanceTo(0.3)
+    trajectory = dut.GetOutputPort("trajectory").Eval(context)
+    np.testing.assert_allclose(setpoint_from_trajectory(trajectory, 0.3)[:3], [1.0, 2.0, 3.0])
+    assert setpoint_from_trajectory(trajectory, 0.3)[12] == 0.5
+    assert dut.GetOutputPort("plan_status").Eval(context) == PlanStatus()
+
+
+def test_planner_flies_to_the_viewpoint_and_replans_mid_flight_without_a_jump():
+    dut, context, simulator = _planner()
+    first = np.array([-1.0, 4.0, 2.5])
+    dut.GetInputPort("viewpoint_request").FixValue(context, _request(first, -2.0, 0))
+    simulator.AdvanceTo(0.02)
+    trajectory = dut.GetOutputPort("trajectory").Eval(context)
+    status = dut.GetOutputPort("plan_status").Eval(context)
+    assert status.feasible and status.active_request_id == 0 and status.solver_name == "Clarabel"
+    assert trajectory.start_time() == 0.0
+    np.testing.assert_allclose(trajectory.value(0.0).ravel()[:3], [4.0, 0.0, 2.0], atol=1e-9)
+    # Yaw pi -> -2 turns the short way (to 2 pi - 2 = 4.28), not -5.14 rad.
+    np.testing.assert_allclose(
+        trajectory.value(trajectory.end_time()).ravel(), [*first, 2 * math.pi - 2.0], atol=1e-9
+    )
+
+    # Mid-flight, at a period boundary, a second request.
+    switch = 40 * PERIOD
+    assert switch < trajectory.end_time()
+    simulator.AdvanceTo(switch)  # leaves the update at `switch` pending
+    old = trajectory.Clone()
+    second = np.array([0.0, -4.5, 3.0])
+    dut.GetInputPort("viewpoint_request").FixValue(context, _request(second, 0.0, 1))
+    simulator.AdvanceTo(switch + 0.01)
+    new = dut.GetOutputPort("trajectory").Eval(context)
+    assert dut.GetOutputPort("plan_status").Eval(context).active_request_id == 1
+    assert new.start_time() == pytest.approx(switch)
+    np.testing.assert_allclose(
+        setpoint_from_trajectory(new, switch), setpoint_from_trajectory(old, switch), atol=1e-8
+    )
+    assert np.linalg.norm(setpoint_from_trajectory(old, switch)[3:6]) > 0.3  # it was really moving
+    np.testing.assert_allclose(new.value(new.end_time()).ravel()[:3], second, atol=1e-9)
+    # Same request id again (even with other content): no replanning.
+    dut.GetInputPort("viewpoint_request").FixValue(context, _request(first, 0.0, 1))
+    simulator.AdvanceTo(switch + 0.2)
+    assert dut.GetOutputPort("trajectory").Eval(context).end_time() == new.end_time()
+
+
+def test_planner_holds_when_the_request_is_infeasible():
+    # Segment times planned at 4x the limits: 1.2^4 = 2.07 of stretch cannot bring them back.
+    rushed = PlannerConfig(
+        limits=KinematicLimits(timing_speed_fraction=4.0, timing_acceleration_fraction=4.0)
+    )
+    dut, context, simulator = _planner(config=rushed)
+    dut.GetInputPort("viewpoint_request").FixValue(context, _request([-4.0, 0.5, 2.5], 0.0, 0))
+    simulator.AdvanceTo(1.0)
+    status = dut.GetOutputPort("plan_status").Eval(context)
+    assert not status.feasible and status.iterations == 5 and "speed" in status.reason
+    assert status.active_request_id == NO_REQUEST and status.last_request_id == 0
+    trajectory = dut.GetOutputPort("trajectory").Eval(context)
+    for t in (0.0, 0.5, 1.0, 10.0):
+        np.testing.assert_allclose(setpoint_from_trajectory(trajectory, t)[:3], [4.0, 0.0, 2.0])
+    np.testing.assert_allclose(
+        trajectory.value(0.0).ravel(), hover_trajectory([4.0, 0.0, 2.0], math.pi, 0.0).value(0.0).ravel()
+    )

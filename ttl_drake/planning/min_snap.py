@@ -1,0 +1,653 @@
+"""Minimum-snap trajectories through waypoints (paper Sec. IV-C, Eq. 11-15).
+
+Formulation (the choices the paper leaves open):
+
+* Each of the four dimensions ``x, y, z, yaw`` is a piecewise polynomial of ``degree`` 7 (Eq. 11),
+  one segment between consecutive waypoints. A segment is written in its own **normalized time**
+  ``tau = (t - t_i) / T_i`` in [0, 1], ``f(t) = sum_j c_j tau^j``, so every coefficient is O(size
+  of the motion) whatever the segment's duration; ``d^k f/dt^k = T_i^-k d^k f/dtau^k``. The
+  returned PiecewisePolynomial is in Drake's local seconds (``c_j / T_i^j``).
+* Cost (Eq. 12, k = 4): ``J = sum_mu sum_i int (d^4 f/dt^4)^2 dt = sum T_i^-7 c^T Qhat c`` with the
+  exact closed-form Hessian ``Qhat_jl = j!/(j-4)! l!/(l-4)! / (j + l - 7)`` (``snap_hessian``). The
+  program's cost is ``J`` times the constant ``T_mean^7`` (same minimizer, O(1) entries).
+* Constraints ``A p = d`` (Eq. 13-15): the position at both ends of every segment (Eq. 13);
+  continuity of derivatives 1..``continuity`` (default 4, i.e. C4) at interior waypoints (Eq. 14);
+  the current velocity, acceleration and jerk at the start; rest (v = a = j = 0) at the end.
+  Derivative rows are in units of ``T_mean^k`` and every row is scaled to unit norm (cond(A) ~ 1e2
+  instead of 1e5). Only C4 is imposed so that the QP keeps 2 free derivatives per interior
+  waypoint to optimize; for degree 7 the optimum is C6 anyway (the natural conditions of the snap
+  functional make the jumps of derivatives 4..6 vanish), which the tests check; imposing C6 gives
+  the same trajectory from a square system. An interior waypoint row of NaN is a knot without a
+  waypoint (Eq. 13's "if there exists a waypoint"): only continuity holds there.
+* All four dimensions are ONE ``MathematicalProgram`` (the paper's single equation) with a
+  block-diagonal ``Q`` and ``A``, solved by ``pydrake.solvers.Solve``, which picks Drake's
+  ``EqConstrainedQP``. Because ``Q`` is only semidefinite (``c_0..c_3`` carry no snap) it takes
+  its null-space branch, a dense JacobiSVD of ``A``: ~60 ms for 10 segments (320 variables) on
+  this machine, against ~3 ms to build the program. ``ClarabelSolver`` on the same program takes
+  ~0.5 ms, and ``solve_min_snap_kkt`` (numpy, one KKT factorization for the four dimensions)
+  ~0.6 ms; ``plan_min_snap(solver=...)`` selects them, ``"program"`` (``Solve``) is the default.
+* Times (paper ref. [18]): a trapezoidal speed profile over the whole path gives the time at
+  which each waypoint is reached, from the current speed along the path to rest; the same for yaw
+  with yaw limits; each segment takes the larger. The profile uses 90 % of ``max_speed`` and 50 %
+  of ``max_acceleration`` (a polynomial cannot follow a trapezoid's corners; see
+  ``KinematicLimits``). A start velocity off the path (sideways or backward) first gets a braking
+  segment ending at a knot without a waypoint (``_initial_timing``).
+* Feasibility (paper): sample speed and acceleration norms densely (64 per segment, peaks refined
+  by a parabola); if above ``max_speed`` / ``max_acceleration``, scale all segment times by 1.2 and
+  re-solve, at most 5 solves in all; still infeasible is reported (``feasible`` False) and the
+  planner does not move. Waypoints below ``min_altitude`` are raised to it; a sampled dip below it
+  (or closer than ``keep_out_radius`` to ``keep_out_center``, the subject) makes the trajectory
+  infeasible like a speed violation; they are not added as inequality constraints, which keeps
+  the QP equality-constrained. A trajectory that *starts* lower (or closer) than the floor is only
+  required not to go lower than its start.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.polynomial import Polynomial
+from pydrake.solvers import ClarabelSolver, MathematicalProgram, Solve, SolverId, SolverOptions
+from pydrake.trajectories import PiecewisePolynomial
+
+# Rows of every trajectory here: x, y, z, yaw.
+NUM_DIMS = 4
+SNAP_ORDER = 4
+# Derivatives fixed at the ends: velocity, acceleration, jerk.
+BOUNDARY_ORDER = 3
+# Relative slack on the limit checks, so that a trajectory exactly at a limit passes.
+_LIMIT_TOL = 1e-6
+_LENGTH_TOL = 1e-9
+KKT_SOLVER_NAME = "numpy KKT"
+# The choices of plan_min_snap's ``solver``.
+SOLVERS = ("program", "clarabel", "kkt")
+# EqConstrainedQP accepts a solution when ||A x - b|| <= tol ||b||; its default (Eigen's dummy
+# precision, 1e-12) rejects exact solutions of the square (unique-solution) cases at cond(A) ~ 1e3.
+_SOLVER_OPTIONS = SolverOptions()
+_SOLVER_OPTIONS.SetOption(SolverId("EqConstrainedQP"), "FeasibilityTol", 1e-9)
+
+
+@dataclass(frozen=True)
+class KinematicLimits:
+    """Physical limits of the camera drone (paper Sec. IV-C defaults).
+
+    Attributes:
+        max_speed: translational speed limit, m/s (checked on the trajectory).
+        max_acceleration: translational acceleration limit, m/s^2 (checked on the trajectory).
+        max_yaw_rate: yaw rate used only to time the segments, rad/s (not checked).
+        max_yaw_acceleration: yaw acceleration used only to time the segments, rad/s^2.
+        min_altitude: lowest allowed z, m (waypoints raised to it; trajectory checked).
+        min_segment_time: shortest segment duration, s.
+        timing_speed_fraction, timing_acceleration_fraction: the segment-time profile uses these
+            fractions of ``max_speed`` / ``max_acceleration``. A min-snap polynomial does not
+            follow a trapezoid's corners: its speed overshoots the cruise by a few percent and it
+            needs about twice the ramp time, so with the full limits the first solve is almost
+            always infeasible and needs 3-4 stretches. With 0.9 / 0.5 the first or second solve is
+            feasible in most cases, as the paper reports.
+        brake_knot_speed: a start velocity component off the path direction (sideways or
+            backward) above this adds a braking segment whose end has no waypoint, m/s.
+    """
+
+    max_speed: float = 1.5
+    max_acceleration: float = 2.5
+    max_yaw_rate: float = 1.0
+    max_yaw_acceleration: float = 2.0
+    min_altitude: float = 1.0
+    min_segment_time: float = 0.2
+    timing_speed_fraction: float = 0.9
+    timing_acceleration_fraction: float = 0.5
+    brake_knot_speed: float = 0.05
+
+
+@dataclass(frozen=True, eq=False)
+class MinSnapResult:
+    """The outcome of ``plan_min_snap``.
+
+    Attributes:
+        trajectory: rows x, y, z, yaw over absolute time (the last solve's, even if infeasible).
+        feasible: within the speed, acceleration, altitude and keep-out limits.
+        iterations: number of QP solves (1 = the first timing was feasible).
+        reason: "ok", or why the last iteration is infeasible.
+        solver_name: the solver ``Solve`` picked.
+        max_speed: sampled maximum speed of ``trajectory``, m/s.
+        max_accel: sampled maximum acceleration norm, m/s^2.
+        cost: the snap cost J (Eq. 12, physical units) of ``trajectory``.
+        segment_times: (M,) durations of the segments of ``trajectory``, s.
+        min_altitude: sampled minimum z, m.
+        min_keep_out_distance: sampled minimum distance to the keep-out centre (inf without one).
+    """
+
+    trajectory: PiecewisePolynomial
+    feasible: bool
+    iterations: int
+    reason: str
+    solver_name: str
+    max_speed: float
+    max_accel: float
+    cost: float = float("nan")
+    segment_times: np.ndarray | None = None
+    min_altitude: float = float("nan")
+    min_keep_out_distance: float = float("inf")
+
+
+@dataclass(frozen=True, eq=False)
+class KinematicSamples:
+    """A trajectory sampled on a time grid; every array is (N, 4) with columns x, y, z, yaw."""
+
+    times: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+
+    @property
+    def speed(self) -> np.ndarray:
+        """Translational speed, (N,)."""
+        return np.linalg.norm(self.velocity[:, :3], axis=1)
+
+    @property
+    def acceleration_norm(self) -> np.ndarray:
+        """Translational acceleration norm, (N,)."""
+        return np.linalg.norm(self.acceleration[:, :3], axis=1)
+
+
+def sample_kinematics(trajectory: PiecewisePolynomial, dt: float) -> KinematicSamples:
+    """Samples a 4-row trajectory and its first three derivatives every ``dt`` (end time included)."""
+    start, end = trajectory.start_time(), trajectory.end_time()
+    times = np.arange(start, end, dt)
+    times = np.append(times, end) if times.size == 0 or times[-1] < end else times
+    columns = [trajectory.vector_values(times)]
+    derivative = trajectory
+    for _ in range(3):
+        derivative = derivative.derivative(1)
+        columns.append(derivative.vector_values(times))
+    return KinematicSamples(times, *(c.T for c in columns))
+
+
+def _falling_factorial(j: np.ndarray, k: int) -> np.ndarray:
+    """``j! / (j - k)!`` elementwise (0 where j < k)."""
+    out = np.ones_like(j, dtype=float)
+    for m in range(k):
+        out *= j - m
+    return np.where(j >= k, out, 0.0)
+
+
+def snap_hessian(degree: int = 7, order: int = SNAP_ORDER) -> np.ndarray:
+    """``Qhat`` with ``int_0^1 (d^order f / dtau^order)^2 dtau = c^T Qhat c`` for ``f = sum c_j tau^j``."""
+    j = np.arange(degree + 1)
+    factor = _falling_factorial(j, order)
+    power = j[:, None] + j[None, :] - 2 * order + 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hessian = np.outer(factor, factor) / power
+    return np.where((j[:, None] >= order) & (j[None, :] >= order), hessian, 0.0)
+
+
+def _derivative_row(degree: int, order: int, tau: float) -> np.ndarray:
+    """Row ``r`` with ``d^order/dtau^order sum c_j tau^j = r . c`` at ``tau`` (0 or 1)."""
+    j = np.arange(degree + 1)
+    factor = _falling_factorial(j, order)
+    exponent = np.maximum(j - order, 0)
+    return factor * float(tau) ** exponent
+
+
+def _check_layout(durations, waypoints, start_derivatives, degree, continuity):
+    durations = np.asarray(durations, dtype=float)
+    waypoints = np.asarray(waypoints, dtype=float)
+    if waypoints.ndim != 2 or waypoints.shape[0] != durations.size + 1:
+        raise ValueError(
+            f"need M + 1 waypoint rows for M = {durations.size} durations, got {waypoints.shape}"
+        )
+    if not np.all(durations > 0.0):
+        raise ValueError(f"segment durations must be positive, got {durations}")
+    if degree < 2 * BOUNDARY_ORDER + 1:
+        raise ValueError(
+            f"degree must be >= {2 * BOUNDARY_ORDER + 1} to meet the end conditions, got {degree}"
+        )
+    if not SNAP_ORDER <= continuity <= degree - 1:
+        raise ValueError(f"continuity must be in [{SNAP_ORDER}, {degree - 1}], got {continuity}")
+    finite = np.isfinite(waypoints)
+    if not (finite[0].all() and finite[-1].all()) or not np.all(finite.all(axis=1) | ~finite.any(axis=1)):
+        raise ValueError("waypoints must be finite at both ends; an interior row is either finite or all NaN")
+    dims = waypoints.shape[1]
+    if start_derivatives is None:
+        start_derivatives = np.zeros((0, dims))
+    start_derivatives = np.asarray(start_derivatives, dtype=float).reshape(-1, dims)
+    if start_derivatives.shape[0] > BOUNDARY_ORDER:
+        raise ValueError(
+            f"at most {BOUNDARY_ORDER} start derivatives (v, a, j), got {start_derivatives.shape[0]}"
+        )
+    return durations, waypoints, start_derivatives
+
+
+def min_snap_qp(
+    durations,
+    waypoints,
+    start_derivatives=None,
+    *,
+    degree: int = 7,
+    continuity: int = SNAP_ORDER,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The QP of Eq. 15 for ONE dimension in normalized time: ``(Q, A, D, scale)``.
+
+    ``Q`` (M(n+1) square) and ``A`` are shared by the dimensions; ``D`` has one column per
+    dimension. The coefficient vector of a dimension is segment-major (segment i's ``c_0..c_n``).
+    The physical cost is ``J = p^T Q p / scale``.
+
+    Args:
+        durations: (M,) segment durations, s.
+        waypoints: (M + 1, dims) positions at the segment ends (the start included); an
+            all-NaN interior row is a knot without a waypoint (Eq. 13 "if there exists a
+            waypoint"): only continuity (derivatives 0..``continuity``) holds there.
+        start_derivatives: (r, dims), r <= 3: velocity, acceleration, jerk at the start (higher
+            ones left free when omitted). The end is at rest.
+        degree: polynomial degree n (>= 7).
+        continuity: highest derivative continuous at interior waypoints (4..n-1).
+    """
+    durations, waypoints, start_derivatives = _check_layout(
+        durations, waypoints, start_derivatives, degree, continuity
+    )
+    num_segments = durations.size
+    width = degree + 1
+    t_ref = float(np.mean(durations))
+    scale = t_ref ** (2 * SNAP_ORDER - 1)
+    ratio = t_ref / durations  # converts d/dtau on a segment into t_ref * d/dt
+    q_hat = snap_hessian(degree)
+    q = np.zeros((num_segments * width, num_segments * width))
+    for i in range(num_segments):
+        block = slice(i * width, (i + 1) * width)
+        q[block, block] = q_hat * (scale / durations[i] ** (2 * SNAP_ORDER - 1))
+
+    at = {(k, tau): _derivative_row(degree, k, tau) for k in range(continuity + 1) for tau in (0, 1)}
+    free = ~np.isfinite(waypoints).all(axis=1)
+    num_rows = (
+        2 * num_segments
+        - int(free.sum())
+        + (num_segments - 1) * continuity
+        + start_derivatives.shape[0]
+        + BOUNDARY_ORDER
+    )
+    a = np.zeros((num_rows, num_segments * width))
+    d = np.zeros((num_rows, waypoints.shape[1]))
+    r = 0
+    for i in range(num_segments):  # Eq. 13: both ends of every segment that has a waypoint there
+        for tau in (0, 1):
+            if not free[i + tau]:
+                a[r, i * width : (i + 1) * width] = at[(0, tau)]
+                d[r] = waypoints[i + tau]
+                r += 1
+    for i in range(num_segments - 1):  # Eq. 14: derivatives 1..continuity (and 0 at a free knot)
+        for k in range(0 if free[i + 1] else 1, continuity + 1):
+            a[r, i * width : (i + 1) * width] = at[(k, 1)] * ratio[i] ** k
+            a[r, (i + 1) * width : (i + 2) * width] = -at[(k, 0)] * ratio[i + 1] ** k
+            r += 1
+    for k in range(1, start_derivatives.shape[0] + 1):  # start = current state
+        a[r, :width] = at[(k, 0)] * ratio[0] ** k
+        d[r] = start_derivatives[k - 1] * t_ref**k
+        r += 1
+    last = (num_segments - 1) * width
+    for k in range(1, BOUNDARY_ORDER + 1):  # end at rest
+        a[r, last:] = at[(k, 1)] * ratio[-1] ** k
+        r += 1
+    # Unit rows (same feasible set): the derivative rows carry factors up to 7!/1! otherwise.
+    norms = np.linalg.norm(a, axis=1)
+    return q, a / norms[:, None], d / norms[:, None], scale
+
+
+def solve_min_snap(
+    durations,
+    waypoints,
+    start_derivatives=None,
+    *,
+    degree: int = 7,
+    continuity: int = SNAP_ORDER,
+    solver=None,
+) -> tuple[np.ndarray, float, str]:
+    """Solves Eq. 15 for all dimensions in one MathematicalProgram.
+
+    ``solver`` None lets ``pydrake.solvers.Solve`` choose: it picks ``EqConstrainedQP``, whose
+    null-space branch (taken because Q is only semidefinite: c_0..c_3 have no snap) runs a dense
+    JacobiSVD of A, about 50-65 ms for 10 segments here. Any pydrake solver can be passed instead;
+    ``ClarabelSolver()`` solves the same program in about 0.5 ms (sparse interior point; 1e-8
+    relative agreement).
+
+    Returns:
+        ``(coefficients, cost, solver_name)``: coefficients (M, dims, n + 1) in normalized time,
+        the physical snap cost J summed over dimensions, and the name of the solver used.
+    Raises:
+        RuntimeError: if the solver fails.
+    """
+    q, a, d, scale = min_snap_qp(
+        durations, waypoints, start_derivatives, degree=degree, continuity=continuity
+    )
+    dims = d.shape[1]
+    n = q.shape[0]
+    prog = MathematicalProgram()
+    p = prog.NewContinuousVariables(dims * n, "p")
+    eye = np.eye(dims)
+    # Drake's quadratic cost is 0.5 x^T H x: H = 2 Q for the paper's p^T Q p.
+    prog.AddQuadraticCost(2.0 * np.kron(eye, q), np.zeros(dims * n), p, is_convex=True)
+    prog.AddLinearEqualityConstraint(np.kron(eye, a), d.T.ravel(), p)
+    result = Solve(prog, None, _SOLVER_OPTIONS) if solver is None else solver.Solve(prog)
+    solver_name = result.get_solver_id().name()
+    if not result.is_success():
+        raise RuntimeError(f"min-snap QP failed with {solver_name}: {result.get_solution_result()}")
+    solution = result.GetSolution(p)
+    coefficients = solution.reshape(dims, len(durations), -1).transpose(1, 0, 2)
+    return coefficients, result.get_optimal_cost() / scale, solver_name
+
+
+def solve_min_snap_kkt(
+    durations,
+    waypoints,
+    start_derivatives=None,
+    *,
+    degree: int = 7,
+    continuity: int = SNAP_ORDER,
+) -> tuple[np.ndarray, float]:
+    """Fast path: the same QP as ``solve_min_snap`` solved per dimension by one numpy KKT solve.
+
+    The four dimensions share ``Q`` and ``A``, so one factorization of ``[[2Q, A^T], [A, 0]]``
+    serves all right-hand sides. For the benchmark (where MathematicalProgram's time goes) and
+    ``plan_min_snap(solver="kkt")``; the default is ``solve_min_snap``. Returns
+    ``(coefficients, cost)`` as it does. (numpy's OpenBLAS threads can slow this 10x on a busy
+    2-core machine; ``OPENBLAS_NUM_THREADS=1`` avoids that.)
+    """
+    q, a, d, scale = min_snap_qp(
+        durations, waypoints, start_derivatives, degree=degree, continuity=continuity
+    )
+    n, m = q.shape[0], a.shape[0]
+    kkt = np.zeros((n + m, n + m))
+    kkt[:n, :n] = 2.0 * q
+    kkt[:n, n:] = a.T
+    kkt[n:, :n] = a
+    rhs = np.zeros((n + m, d.shape[1]))
+    rhs[n:] = d
+    solution = np.linalg.solve(kkt, rhs)[:n]
+    cost = float(np.einsum("id,ij,jd->", solution, q, solution)) / scale
+    coefficients = solution.T.reshape(d.shape[1], len(durations), -1).transpose(1, 0, 2)
+    return coefficients, cost
+
+
+def trajectory_from_coefficients(coefficients, durations, start_time: float = 0.0) -> PiecewisePolynomial:
+    """A PiecewisePolynomial from normalized-time coefficients (M, dims, n + 1).
+
+    PiecewisePolynomial segments are polynomials in local time ``t - t_i`` (seconds), so
+    ``c_j tau^j = (c_j / T_i^j) (t - t_i)^j``.
+    """
+    coefficients = np.asarray(coefficients, dtype=float)
+    durations = np.asarray(durations, dtype=float)
+    powers = np.arange(coefficients.shape[2])
+    matrices = []
+    for segment, duration in zip(coefficients, durations, strict=True):
+        local = segment / duration**powers
+        matrices.append(np.array([[Polynomial(row)] for row in local], dtype=object))
+    breaks = start_time + np.concatenate([[0.0], np.cumsum(durations)])
+    return PiecewisePolynomial(matrices, breaks.tolist())
+
+
+def _profile_times(lengths: np.ndarray, v_max: float, a_max: float, v_start: float) -> np.ndarray:
+    """Times at which a trapezoidal speed profile from ``v_start`` to rest covers cumulative lengths.
+
+    Accelerate (or decelerate) at ``a_max`` from ``v_start`` toward ``v_max``, cruise, decelerate to
+    rest at the end of the total length. When the path is too short to stop from ``v_start`` the
+    profile stops, overshoots and comes back; segment times then split that time by length.
+    """
+    total = float(np.sum(lengths))
+    if total <= _LENGTH_TOL:
+        return np.zeros(lengths.size)
+    v0 = min(max(v_start, 0.0), v_max)
+    if v0 * v0 / (2 * a_max) >= total:
+        overshoot = v0 * v0 / (2 * a_max) - total
+        duration = v0 / a_max + 2.0 * math.sqrt(overshoot / a_max)
+        return duration * lengths / total
+    d_acc = (v_max * v_max - v0 * v0) / (2 * a_max)
+    d_dec = v_max * v_max / (2 * a_max)
+    v_peak = v_max if d_acc + d_dec <= total else math.sqrt(a_max * total + 0.5 * v0 * v0)
+    d_acc = (v_peak * v_peak - v0 * v0) / (2 * a_max)
+    d_dec = v_peak * v_peak / (2 * a_max)
+    t_acc = (v_peak - v0) / a_max
+    t_cruise = (total - d_acc - d_dec) / v_peak
+
+    def time_at(s: float) -> float:
+        if s <= d_acc:
+            return (math.sqrt(v0 * v0 + 2 * a_max * s) - v0) / a_max
+        if s <= total - d_dec:
+            return t_acc + (s - d_acc) / v_peak
+        remaining = max(total - s, 0.0)
+        return t_acc + t_cruise + (v_peak - math.sqrt(2 * a_max * remaining)) / a_max
+
+    reached = np.array([time_at(s) for s in np.cumsum(lengths)])
+    return np.diff(np.concatenate([[0.0], reached]))
+
+
+def _first_direction(waypoints: np.ndarray) -> np.ndarray | None:
+    """Unit direction of the first segment with a length, or None for a path that stays put."""
+    for step in np.diff(waypoints[:, :3], axis=0):
+        norm = np.linalg.norm(step)
+        if norm > _LENGTH_TOL:
+            return step / norm
+    return None
+
+
+def trapezoidal_segment_times(
+    waypoints, limits: KinematicLimits, start_speed: float = 0.0, start_yaw_rate: float = 0.0
+) -> np.ndarray:
+    """Segment durations from trapezoidal profiles along the path (paper ref. [18]).
+
+    Position: one profile over the whole path length, from ``start_speed`` along the path to rest,
+    with the timing fractions of ``max_speed`` / ``max_acceleration`` (see ``KinematicLimits``);
+    each segment lasts the time the profile takes over its length. Yaw: the same over the
+    accumulated yaw angle with the yaw limits. Each segment takes the larger of the two, and at
+    least ``min_segment_time``.
+
+    Args:
+        waypoints: (M + 1, 4) rows x, y, z, yaw, the start first (all finite).
+        start_speed: current speed along the path, m/s (negative values count as 0).
+        start_yaw_rate: current yaw rate, rad/s.
+    """
+    steps = np.diff(np.asarray(waypoints, dtype=float), axis=0)
+    position_times = _profile_times(
+        np.linalg.norm(steps[:, :3], axis=1),
+        limits.timing_speed_fraction * limits.max_speed,
+        limits.timing_acceleration_fraction * limits.max_acceleration,
+        start_speed,
+    )
+    yaw_times = _profile_times(
+        np.abs(steps[:, 3]),
+        limits.max_yaw_rate,
+        limits.max_yaw_acceleration,
+        start_yaw_rate * float(np.sign(steps[0, 3])),
+    )
+    return np.maximum(np.maximum(position_times, yaw_times), limits.min_segment_time)
+
+
+def _basis(degree: int, samples: int) -> list[np.ndarray]:
+    """(samples, n + 1) matrices of tau^j and its first two tau-derivatives on [0, 1]."""
+    tau = np.linspace(0.0, 1.0, samples)
+    j = np.arange(degree + 1)
+    out = []
+    for order in range(3):
+        factor = _falling_factorial(j, order)
+        out.append(factor * tau[:, None] ** np.maximum(j - order, 0))
+    return out
+
+
+def _peak(values: np.ndarray) -> float:
+    """Maximum of smooth per-segment samples (M, K), refined by a parabola through the samples
+    around each segment's largest interior one, so a peak between grid points is not missed."""
+    best = np.argmax(values, axis=1)
+    interior = (best > 0) & (best < values.shape[1] - 1)
+    k = np.clip(best, 1, values.shape[1] - 2)
+    rows = np.arange(values.shape[0])
+    y0, y1, y2 = values[rows, k - 1], values[rows, k], values[rows, k + 1]
+    curvature = 0.5 * (y0 + y2) - y1
+    slope = 0.5 * (y2 - y0)
+    # y1 is the largest of the three at an interior maximum, so the vertex lies within +-1 sample.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vertex = np.where(interior & (curvature < 0.0), y1 - slope * slope / (4.0 * curvature), -np.inf)
+    return float(max(values.max(), vertex.max()))
+
+
+@dataclass(frozen=True)
+class _Check:
+    reason: str
+    max_speed: float
+    max_accel: float
+    min_altitude: float
+    min_distance: float
+
+
+def _check_limits(
+    coefficients: np.ndarray,
+    durations: np.ndarray,
+    limits: KinematicLimits,
+    keep_out_center,
+    keep_out_radius: float,
+    samples_per_segment: int,
+) -> _Check:
+    """Samples x, y, z of every segment on a tau grid (both ends included) and checks the limits."""
+    b0, b1, b2 = _basis(coefficients.shape[2] - 1, samples_per_segment)
+    xyz = coefficients[:, :3, :]
+    position = np.einsum("kj,mdj->mkd", b0, xyz)
+    velocity = np.einsum("kj,mdj->mkd", b1, xyz) / durations[:, None, None]
+    acceleration = np.einsum("kj,mdj->mkd", b2, xyz) / durations[:, None, None] ** 2
+    max_speed = _peak(np.linalg.norm(velocity, axis=2))
+    max_accel = _peak(np.linalg.norm(acceleration, axis=2))
+    start = xyz[0, :, 0]
+    min_z = -_peak(-position[..., 2])
+    altitude_floor = min(limits.min_altitude, float(start[2]))
+    min_distance = float("inf")
+    distance_floor = 0.0
+    if keep_out_center is not None and keep_out_radius > 0.0:
+        center = np.asarray(keep_out_center, dtype=float)
+        min_distance = -_peak(-np.linalg.norm(position - center, axis=2))
+        distance_floor = min(keep_out_radius, float(np.linalg.norm(start - center)))
+    reasons = []
+    if max_speed > limits.max_speed * (1 + _LIMIT_TOL):
+        reasons.append(f"speed {max_speed:.3f} > {limits.max_speed} m/s")
+    if max_accel > limits.max_acceleration * (1 + _LIMIT_TOL):
+        reasons.append(f"acceleration {max_accel:.3f} > {limits.max_acceleration} m/s^2")
+    if min_z < altitude_floor - _LIMIT_TOL:
+        reasons.append(f"altitude {min_z:.3f} < {altitude_floor:.3f} m")
+    if min_distance < distance_floor - _LIMIT_TOL:
+        reasons.append(f"subject distance {min_distance:.3f} < {distance_floor:.3f} m")
+    return _Check("; ".join(reasons) or "ok", max_speed, max_accel, min_z, min_distance)
+
+
+def _initial_timing(waypoints: np.ndarray, start_derivatives, limits: KinematicLimits):
+    """Waypoints (maybe with a braking knot) and their segment times from the trapezoids.
+
+    A start velocity with a component ``v_off`` off the first segment's direction (sideways, or
+    backward) is first braked: a segment of ``|v_off| / a`` (``a`` the timing acceleration) ends at
+    a knot without a waypoint, where the optimizer chooses the position; the following segments are
+    timed from the estimated stopping point ``p0 + v_off t / 2``. Without it a min-snap trajectory
+    must reverse inside a long first segment and overshoots the speed limit whatever its time.
+    """
+    velocity = np.zeros(NUM_DIMS)
+    if start_derivatives is not None and len(start_derivatives):
+        velocity = start_derivatives[0]
+    v = velocity[:3]
+    direction = _first_direction(waypoints)
+    v_along = float(v @ direction) if direction is not None else 0.0
+    v_off = v - max(v_along, 0.0) * direction if direction is not None else v
+    off = float(np.linalg.norm(v_off))
+    yaw_rate = float(velocity[3])
+    if off <= limits.brake_knot_speed:
+        return waypoints, trapezoidal_segment_times(waypoints, limits, max(v_along, 0.0), yaw_rate)
+    brake_time = max(
+        off / (limits.timing_acceleration_fraction * limits.max_acceleration), limits.min_segment_time
+    )
+    stop = waypoints[0].copy()
+    stop[:3] += 0.5 * brake_time * v_off
+    rest = trapezoidal_segment_times(np.vstack([stop, waypoints[1:]]), limits, max(v_along, 0.0), yaw_rate)
+    knot = np.full((1, NUM_DIMS), np.nan)
+    return np.vstack([waypoints[:1], knot, waypoints[1:]]), np.concatenate([[brake_time], rest])
+
+
+def plan_min_snap(
+    waypoints,
+    start_derivatives=None,
+    start_time: float = 0.0,
+    limits: KinematicLimits | None = None,
+    *,
+    segment_times=None,
+    degree: int = 7,
+    continuity: int = SNAP_ORDER,
+    keep_out_center=None,
+    keep_out_radius: float = 0.0,
+    max_iterations: int = 5,
+    time_scale: float = 1.2,
+    samples_per_segment: int = 64,
+    solver: str = "program",
+) -> MinSnapResult:
+    """Min-snap trajectory through ``waypoints`` with the paper's feasibility loop.
+
+    Args:
+        waypoints: (M + 1, 4) rows x, y, z, yaw; the first is the current state. Later rows below
+            ``limits.min_altitude`` are raised to it.
+        start_derivatives: (r, 4), r <= 3: current velocity, acceleration, jerk (x, y, z, yaw
+            rates). Omitted ones are free; the end is always at rest.
+        start_time: absolute time of the first waypoint, s.
+        limits: ``KinematicLimits()`` when None.
+        segment_times: (M,) initial durations. When None they come from
+            ``trapezoidal_segment_times``, after a braking knot without a waypoint is inserted for
+            a start velocity off the path (see ``_initial_timing``).
+        degree, continuity: see ``min_snap_qp``.
+        keep_out_center, keep_out_radius: a ball (e.g. around the subject) the samples must stay
+            out of; ignored when the radius is 0.
+        max_iterations: QP solves at most (the paper: 5), each after scaling times by ``time_scale``.
+        samples_per_segment: samples per segment for the limit check.
+        solver: "program" (the documented path: ``solve_min_snap``, one MathematicalProgram
+            solved by ``Solve``), "clarabel" (the same program given to ClarabelSolver) or "kkt"
+            (the numpy fast path ``solve_min_snap_kkt``); same QP, same answer.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    limits = limits if limits is not None else KinematicLimits()
+    waypoints = np.array(waypoints, dtype=float)
+    if waypoints.ndim != 2 or waypoints.shape[1] != NUM_DIMS or waypoints.shape[0] < 2:
+        raise ValueError(f"waypoints must be (M + 1, 4) with M >= 1, got {waypoints.shape}")
+    waypoints[1:, 2] = np.maximum(waypoints[1:, 2], limits.min_altitude)
+    if start_derivatives is not None:
+        start_derivatives = np.asarray(start_derivatives, dtype=float).reshape(-1, NUM_DIMS)
+    if segment_times is None:
+        if not np.all(np.isfinite(waypoints)):
+            raise ValueError("knots without a waypoint (NaN rows) need explicit segment_times")
+        waypoints, segment_times = _initial_timing(waypoints, start_derivatives, limits)
+    durations = np.asarray(segment_times, dtype=float).copy()
+    for iteration in range(1, max_iterations + 1):
+        if solver != "kkt":
+            coefficients, cost, solver_name = solve_min_snap(
+                durations,
+                waypoints,
+                start_derivatives,
+                degree=degree,
+                continuity=continuity,
+                solver=ClarabelSolver() if solver == "clarabel" else None,
+            )
+        else:
+            coefficients, cost = solve_min_snap_kkt(
+                durations, waypoints, start_derivatives, degree=degree, continuity=continuity
+            )
+            solver_name = KKT_SOLVER_NAME
+        check = _check_limits(
+            coefficients, durations, limits, keep_out_center, keep_out_radius, samples_per_segment
+        )
+        if check.reason == "ok" or iteration == max_iterations:
+            break
+        durations = durations * time_scale
+    return MinSnapResult(
+        trajectory=trajectory_from_coefficients(coefficients, durations, start_time),
+        feasible=check.reason == "ok",
+        iterations=iteration,
+        reason=check.reason,
+        solver_name=solver_name,
+        max_speed=check.max_speed,
+        max_accel=check.max_accel,
+        cost=cost,
+        segment_times=durations,
+        min_altitude=check.min_altitude,
+        min_keep_out_distance=check.min_distance,
+    )

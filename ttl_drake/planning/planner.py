@@ -1,0 +1,300 @@
+"""TrajectoryPlanner: viewpoint requests to a min-snap camera trajectory (paper Sec. IV-C).
+
+A new request is planned from the **commanded** state (the planner's own trajectory and its first
+three derivatives at the current time, exactly what the controller is being fed), through slerp
+waypoints around the subject (Eq. 10, ``waypoints.py``) with a min-snap trajectory (Eq. 11-15,
+``min_snap.py``). If the plan is infeasible after the paper's 5 iterations the old trajectory is
+kept ("we do not move the camera") and ``plan_status`` says why.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+from pydrake.trajectories import PiecewisePolynomial
+
+from ttl_drake.control.tracking_controller import STATE_SIZE, TRAJECTORY_ROWS
+from ttl_drake.planning.messages import NO_REQUEST, PlanStatus, ViewpointRequest
+from ttl_drake.planning.min_snap import BOUNDARY_ORDER, KinematicLimits, MinSnapResult, plan_min_snap
+from ttl_drake.planning.waypoints import slerp_waypoints, waypoint_count
+
+# Initial hover trajectory length; after its end the setpoint holds the end point anyway.
+_HOVER_DURATION = 1.0
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Parameters of the through-the-lens trajectory planner.
+
+    Attributes:
+        limits: speed / acceleration / altitude limits (paper: 1.5 m/s, 2.5 m/s^2, 1 m).
+        min_distance: closest the camera may come to the subject, m (waypoints and trajectory).
+        distance_margin: waypoints are pushed out to ``min_distance * (1 + margin)`` so the
+            polynomial between two of them (slightly inside their arc) still clears
+            ``min_distance``.
+        max_step_deg: largest angle around the subject between consecutive waypoints, deg.
+        max_segment_length: longest path between consecutive waypoints, m. Short segments keep
+            a min-snap trajectory that starts with a velocity from swinging wide (its excursion
+            grows with the segment duration).
+        degree: polynomial degree.
+        continuity: highest derivative continuous at interior waypoints.
+        max_iterations: QP solves at most (paper: 5).
+        time_scale: factor on all segment times per infeasible iteration (paper: 1.2).
+        solver: "clarabel" (the default: the MathematicalProgram given to ClarabelSolver), "program"
+            (the same program through Solve, which picks EqConstrainedQP: exact but ~20x slower), or
+            "kkt" (numpy fast path; the tests check all three agree).
+    """
+
+    limits: KinematicLimits = field(default_factory=KinematicLimits)
+    min_distance: float = 2.0
+    distance_margin: float = 0.03
+    max_step_deg: float = 30.0
+    max_segment_length: float = 2.0
+    degree: int = 7
+    continuity: int = 4
+    max_iterations: int = 5
+    time_scale: float = 1.2
+    solver: str = "clarabel"
+
+
+def hover_trajectory(position, yaw: float, start_time: float) -> PiecewisePolynomial:
+    """A constant ``[x, y, z, yaw]`` trajectory starting at ``start_time``."""
+    value = np.append(np.asarray(position, dtype=float).reshape(3), yaw).reshape(TRAJECTORY_ROWS, 1)
+    return PiecewisePolynomial.ZeroOrderHold(
+        [start_time, start_time + _HOVER_DURATION], np.hstack([value, value])
+    )
+
+
+def commanded_state(trajectory: PiecewisePolynomial, t: float) -> np.ndarray:
+    """(4, 4): rows value, 1st, 2nd, 3rd derivative; columns x, y, z, yaw.
+
+    Matches ``setpoint_from_trajectory``: outside the time range the nearest end is held at rest.
+    """
+    start, end = trajectory.start_time(), trajectory.end_time()
+    out = np.zeros((BOUNDARY_ORDER + 1, TRAJECTORY_ROWS))
+    if start <= t <= end:
+        out[0] = trajectory.value(t).ravel()
+        for order in range(1, BOUNDARY_ORDER + 1):
+            out[order] = trajectory.EvalDerivative(t, order).ravel()
+    else:
+        out[0] = trajectory.value(min(max(t, start), end)).ravel()
+    return out
+
+
+def nearest_yaw(yaw: float, reference: float) -> float:
+    """``yaw + 2 pi k`` closest to ``reference`` (turn the short way, never a 350 deg spin)."""
+    return reference + math.remainder(yaw - reference, 2.0 * math.pi)
+
+
+def plan_viewpoint(
+    commanded: np.ndarray, t: float, request: ViewpointRequest, config: PlannerConfig
+) -> MinSnapResult:
+    """Slerp waypoints (Eq. 10) and a min-snap trajectory (Eq. 11-15) from ``commanded`` at ``t``.
+
+    Yaw goes linearly in the waypoints' arc fraction from the commanded yaw to the request's yaw
+    unwrapped to be nearest it.
+    """
+    p_now, yaw_now = commanded[0, :3], float(commanded[0, 3])
+    p_des = np.asarray(request.camera_position_W, dtype=float)
+    p_subject = np.asarray(request.subject_position_W, dtype=float)
+    yaw_des = nearest_yaw(float(request.camera_yaw), yaw_now)
+    n = waypoint_count(p_now, p_des, p_subject, math.radians(config.max_step_deg), config.max_segment_length)
+    positions = slerp_waypoints(
+        p_now,
+        p_des,
+        p_subject,
+        n,
+        min_distance=config.min_distance * (1.0 + config.distance_margin),
+        min_altitude=config.limits.min_altitude,
+    )
+    fraction = np.arange(1, len(positions) + 1) / len(positions)
+    waypoints = np.vstack(
+        [np.append(p_now, yaw_now), np.column_stack([positions, yaw_now + (yaw_des - yaw_now) * fraction])]
+    )
+    return plan_min_snap(
+        waypoints,
+        commanded[1:],
+        t,
+        config.limits,
+        degree=config.degree,
+        continuity=config.continuity,
+        keep_out_center=p_subject,
+        keep_out_radius=config.min_distance,
+        max_iterations=config.max_iterations,
+        time_scale=config.time_scale,
+        solver=config.solver,
+    )
+
+
+def _prefix(trajectory: PiecewisePolynomial, t: float, t_switch: float) -> PiecewisePolynomial:
+    """The segments of ``trajectory`` from the one containing ``t`` up to ``t_switch`` (the end
+    point held past the trajectory's end)."""
+    end = trajectory.end_time()
+    if t >= end:
+        value = trajectory.value(end)
+        return PiecewisePolynomial.ZeroOrderHold([t, t_switch], np.hstack([value, value]))
+    first = trajectory.get_segment_index(t)
+    # Segment polynomials are in t - start_time(i): keep the first segment's own start.
+    matrices, breaks = [], [trajectory.start_time(first)]
+    i = first
+    while i < trajectory.get_number_of_segments() and trajectory.start_time(i) < t_switch:
+        matrices.append(trajectory.getPolynomialMatrix(i))
+        breaks.append(min(trajectory.end_time(i), t_switch))
+        i += 1
+    prefix = PiecewisePolynomial(matrices, breaks)
+    if t_switch > end:
+        value = trajectory.value(end)
+        prefix.ConcatenateInTime(
+            PiecewisePolynomial.ZeroOrderHold([end, t_switch], np.hstack([value, value]))
+        )
+    return prefix
+
+
+def replan(
+    trajectory: PiecewisePolynomial,
+    t: float,
+    request: ViewpointRequest,
+    config: PlannerConfig,
+    latency: float = 0.0,
+    active_request_id: int = NO_REQUEST,
+) -> tuple[PiecewisePolynomial, PlanStatus]:
+    """The planner's update for a new request: the trajectory to command next, and the status.
+
+    With ``latency`` > 0 the plan starts at ``t + latency`` from the state the old trajectory
+    commands then, and the old trajectory is kept until then (the result computed from inputs at
+    t is in effect from t + latency). An infeasible or invalid request returns ``trajectory``
+    unchanged and a status that keeps ``active_request_id`` (the request it flies to).
+    """
+    values = np.concatenate([request.camera_position_W, [request.camera_yaw], request.subject_position_W])
+    if not np.all(np.isfinite(values)):
+        reason = "invalid request (non-finite camera position, yaw or subject position)"
+        return trajectory, _rejected(active_request_id, request, reason)
+    t_start = t + latency
+    commanded = commanded_state(trajectory, t_start)
+    result = plan_viewpoint(commanded, t_start, request, config)
+    if not result.feasible:
+        return trajectory, _rejected(active_request_id, request, result.reason, result)
+    new = result.trajectory
+    if latency > 0.0:
+        spliced = _prefix(trajectory, t, t_start)
+        spliced.ConcatenateInTime(new)
+        new = spliced
+    status = PlanStatus(
+        active_request_id=request.request_id,
+        last_request_id=request.request_id,
+        feasible=True,
+        iterations=result.iterations,
+        reason="ok",
+        solver_name=result.solver_name,
+    )
+    return new, status
+
+
+def _rejected(
+    active_request_id: int, request, reason: str, result: MinSnapResult | None = None
+) -> PlanStatus:
+    return PlanStatus(
+        active_request_id=active_request_id,
+        last_request_id=request.request_id,
+        feasible=False,
+        iterations=0 if result is None else result.iterations,
+        reason=reason,
+        solver_name="" if result is None else result.solver_name,
+    )
+
+
+class TrajectoryPlanner(LeafSystem):
+    """Plans the camera trajectory to each new viewpoint request (paper Sec. IV-C).
+
+    Every ``period`` s the request is read; a ``request_id`` not seen before is planned from the
+    currently commanded setpoint (no jump in position, velocity, acceleration or jerk) via
+    ``replan``; an infeasible plan keeps the old trajectory. The trajectory starts as a hover at
+    the vehicle's initial position and yaw (initialization event). ``vehicle_state`` is read only
+    then. Both outputs are state outputs (no direct feedthrough).
+
+    .. pydrake_system::
+
+        name: TrajectoryPlanner
+        input_ports:
+        - viewpoint_request
+        - vehicle_state
+        output_ports:
+        - trajectory
+        - plan_status
+
+    ``trajectory`` is a PiecewisePolynomial with rows x, y, z, yaw over absolute time (held at its
+    end point afterwards, see ``setpoint_from_trajectory``); ``plan_status`` a ``PlanStatus``.
+    """
+
+    def __init__(self, period: float = 0.05, config: PlannerConfig | None = None, latency: float = 0.0):
+        """
+        Args:
+            period: how often requests are checked, s.
+            config: planner parameters; ``PlannerConfig()`` when None.
+            latency: modelled planning time, s: a plan computed at t takes effect at t + latency.
+        Raises:
+            ValueError: if ``period`` is not positive or ``latency`` is negative.
+        """
+        super().__init__()
+        if not period > 0.0:
+            raise ValueError(f"period must be positive, got {period}")
+        if not latency >= 0.0:
+            raise ValueError(f"latency must be non-negative, got {latency}")
+        self._config = config if config is not None else PlannerConfig()
+        self._period = float(period)
+        self._latency = float(latency)
+
+        self._request_port = self.DeclareAbstractInputPort(
+            "viewpoint_request", AbstractValue.Make(ViewpointRequest())
+        )
+        self._vehicle_state_port = self.DeclareVectorInputPort("vehicle_state", STATE_SIZE)
+        self._trajectory_index = self.DeclareAbstractState(
+            AbstractValue.Make(hover_trajectory(np.zeros(3), 0.0, 0.0))
+        )
+        self._status_index = self.DeclareAbstractState(AbstractValue.Make(PlanStatus()))
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, 0.0, self._update)
+        self._trajectory_port = self.DeclareStateOutputPort("trajectory", self._trajectory_index)
+        self._status_port = self.DeclareStateOutputPort("plan_status", self._status_index)
+
+    @property
+    def config(self) -> PlannerConfig:
+        return self._config
+
+    @property
+    def period(self) -> float:
+        return self._period
+
+    def get_viewpoint_request_input_port(self):
+        return self._request_port
+
+    def get_vehicle_state_input_port(self):
+        return self._vehicle_state_port
+
+    def get_trajectory_output_port(self):
+        return self._trajectory_port
+
+    def get_plan_status_output_port(self):
+        return self._status_port
+
+    def _initialize(self, context, state):
+        x = self._vehicle_state_port.Eval(context)
+        hover = hover_trajectory(x[0:3], float(x[5]), context.get_time())
+        state.get_mutable_abstract_state(self._trajectory_index).set_value(hover)
+        state.get_mutable_abstract_state(self._status_index).set_value(PlanStatus())
+
+    def _update(self, context, state):
+        request = self._request_port.Eval(context)
+        status = context.get_abstract_state(self._status_index).get_value()
+        if request.request_id == NO_REQUEST or request.request_id == status.last_request_id:
+            return
+        trajectory = context.get_abstract_state(self._trajectory_index).get_value()
+        new, new_status = replan(
+            trajectory, context.get_time(), request, self._config, self._latency, status.active_request_id
+        )
+        state.get_mutable_abstract_state(self._trajectory_index).set_value(new)
+        state.get_mutable_abstract_state(self._status_index).set_value(new_status)

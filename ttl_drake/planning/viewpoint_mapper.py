@@ -1,0 +1,203 @@
+"""ViewpointMapper: user commands to world viewpoint requests (paper Sec. IV-A, IV-B; Eq. 7-9).
+
+Modes, in order:
+
+1. INITIALIZING: at ``init_start`` it asks for the sideways manoeuvre (an arc about a guessed
+   subject position 5 m along the optical axis, at constant altitude), so the scale estimator sees
+   the camera move; it waits until the subject is localized.
+2. VIEW: the virtual camera starts where the real one is (frame o, azimuth 0); each user command
+   changes it and the mapped world viewpoint (Eq. 7) is requested once.
+3. TRACKING: the current viewpoint is recorded in the subject frame (Eq. 8) and re-mapped every
+   update as the subject moves and turns (Eq. 9); a new request goes out when the desired
+   viewpoint has moved by more than ``replan_distance``.
+4. HOLD: one request to stay where the camera is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+
+from ttl_drake import skeleton as sk
+from ttl_drake.localization.camera_pose_history import PoseHistory
+from ttl_drake.localization.localizer import LOC_POSITION, LOC_SIZE, LOC_STATUS, LocalizationStatus
+from ttl_drake.perception.messages import Skeleton3d
+from ttl_drake.planning.commands import HOLD, TRACK, UserCommand
+from ttl_drake.planning.messages import ViewpointRequest
+from ttl_drake.planning.viewpoint import ViewpointLimits, VirtualCamera, record_in_frame, rotation_z, to_world
+
+INITIALIZING, VIEWING, TRACKING, HOLDING = "initializing", "view", "tracking", "hold"
+
+
+@dataclass(frozen=True)
+class MapperState:
+    mode: str = INITIALIZING
+    request: ViewpointRequest = ViewpointRequest()
+    frame_heading: float = float("nan")  # heading of frame o
+    virtual: VirtualCamera | None = None  # in frame o
+    tracking_view: VirtualCamera | None = None  # in the subject frame s
+    subject_heading: float = float("nan")  # filtered facing heading
+    last_command_id: int = -1
+    init_requested: bool = False
+    note: str = "waiting to start the initialization manoeuvre"
+    adjusted: tuple[str, ...] = ()
+
+
+def subject_heading_W(pose: Skeleton3d, R_WC: np.ndarray) -> float:
+    """The subject's facing heading in world from the lifted pose (rotation only: scale-free)."""
+    return sk.facing_heading(np.asarray(pose.joints) @ np.asarray(R_WC).T)
+
+
+class ViewpointMapper(LeafSystem):
+    """Maps user commands to world viewpoint requests for the TrajectoryPlanner.
+
+    .. pydrake_system::
+
+        name: ViewpointMapper
+        input_ports:
+        - user_command
+        - localization
+        - pose_3d_normalized
+        - camera_pose_history
+        output_ports:
+        - viewpoint_request
+        - mapper_state
+    """
+
+    def __init__(
+        self,
+        period: float,
+        fov_y: float,
+        beta: float = 1.0,
+        limits: ViewpointLimits | None = None,
+        init_displacement: float = 1.2,
+        init_start: float = 0.5,
+        replan_distance: float = 0.15,
+        heading_time_constant: float = 0.6,
+    ):
+        super().__init__()
+        self._period, self._fov, self._beta = period, fov_y, beta
+        self._limits = limits or ViewpointLimits()
+        self._init_displacement, self._init_start = init_displacement, init_start
+        self._replan_distance = replan_distance
+        # Low-pass on the subject's heading: the lifted shoulders jitter by a few degrees a frame.
+        self._heading_gain = 1.0 - np.exp(-period / heading_time_constant)
+        self._command = self.DeclareAbstractInputPort("user_command", AbstractValue.Make(UserCommand()))
+        self._localization = self.DeclareVectorInputPort("localization", LOC_SIZE)
+        self._pose = self.DeclareAbstractInputPort("pose_3d_normalized", AbstractValue.Make(Skeleton3d()))
+        self._history = self.DeclareAbstractInputPort(
+            "camera_pose_history", AbstractValue.Make(PoseHistory())
+        )
+        self._state = self.DeclareAbstractState(AbstractValue.Make(MapperState()))
+        self._request = self.DeclareAbstractState(AbstractValue.Make(ViewpointRequest()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        self.DeclareStateOutputPort("viewpoint_request", self._request)
+        self.DeclareStateOutputPort("mapper_state", self._state)
+
+    def _issue(self, s: MapperState, t, p_WC, yaw, p_WS, note, adjusted=()) -> MapperState:
+        request = ViewpointRequest(
+            camera_position_W=np.asarray(p_WC, float),
+            camera_yaw=float(yaw),
+            subject_position_W=np.asarray(p_WS, float),
+            request_id=s.request.request_id + 1,
+            time=t,
+        )
+        return replace(s, request=request, note=note, adjusted=tuple(adjusted))
+
+    def _update(self, context, state):
+        s: MapperState = context.get_abstract_state(self._state).get_value()
+        t = context.get_time()
+        history = self._history.Eval(context)
+        if len(history.rows) == 0:
+            return
+        X_now = history.at(history.rows[-1, 0])
+        if X_now is None:
+            return  # no finite navigation pose: issue nothing new
+        p_cam, axis = X_now.translation(), X_now.rotation().matrix()[:, 2]
+        loc = self._localization.Eval(context)
+        localized = loc[LOC_STATUS] == LocalizationStatus.LOCALIZED and np.all(np.isfinite(loc[LOC_POSITION]))
+        p_WS = np.array(loc[LOC_POSITION])
+        new = s
+
+        if s.mode == INITIALIZING:
+            if not s.init_requested and t >= self._init_start:
+                new = self._initialization_request(s, t, p_cam, axis)
+            if localized:
+                # The virtual camera starts at the real view: frame o's x points from the subject
+                # to the camera, so this view has azimuth 0.
+                heading_o = float(np.arctan2(*(p_cam - p_WS)[[1, 0]]))
+                virtual = record_in_frame(p_cam, p_WS, heading_o, self._fov)
+                virtual = replace(virtual, distance=virtual.distance / self._beta)
+                new = replace(
+                    new, mode=VIEWING, frame_heading=heading_o, virtual=virtual, note="localized: view mode"
+                )
+
+        if new.mode != INITIALIZING:
+            new = self._heading_filter(new, context, history)
+            command = self._command.Eval(context)
+            if command.command_id != new.last_command_id and command.command_id >= 0:
+                new = self._apply(
+                    replace(new, last_command_id=command.command_id), command, t, p_cam, p_WS, localized
+                )
+            elif new.mode == TRACKING and localized and np.isfinite(new.subject_heading):
+                target = to_world(new.tracking_view, p_WS, new.subject_heading, 1.0, self._fov, self._limits)
+                moved = np.linalg.norm(target.p_WC - new.request.camera_position_W)
+                if not np.isfinite(moved) or moved > self._replan_distance:
+                    new = self._issue(new, t, target.p_WC, target.yaw, p_WS, "tracking", target.adjusted)
+
+        if new is not s:
+            state.get_mutable_abstract_state(self._state).set_value(new)
+            state.get_mutable_abstract_state(self._request).set_value(new.request)
+
+    def _initialization_request(self, s, t, p_cam, axis) -> MapperState:
+        # The subject is somewhere along the optical axis: orbit a guess 5 m out, level, so the
+        # move is sideways to the line of sight with no elevation change (paper Sec. III-B).
+        horizontal = np.array([axis[0], axis[1], 0.0])
+        horizontal /= max(np.linalg.norm(horizontal), 1e-9)
+        guess = p_cam + 5.0 * horizontal
+        radius = np.linalg.norm((p_cam - guess)[:2])
+        angle = self._init_displacement / radius
+        p_des = guess + rotation_z(angle) @ (p_cam - guess)
+        yaw = float(np.arctan2(*(guess - p_des)[[1, 0]]))
+        guess = np.array([guess[0], guess[1], max(guess[2] - 1.0, 0.5)])
+        s = self._issue(s, t, p_des, yaw, guess, "initialization manoeuvre")
+        return replace(s, init_requested=True)
+
+    def _heading_filter(self, s: MapperState, context, history) -> MapperState:
+        pose = self._pose.Eval(context)
+        X = history.at(pose.time) if pose.valid else None
+        if X is None or not np.all(np.isfinite(pose.joints)):
+            return s
+        h = subject_heading_W(pose, X.rotation().matrix())
+        if not np.isfinite(s.subject_heading):
+            return replace(s, subject_heading=h)
+        # Filter on the circle: step a fraction of the wrapped difference.
+        step = np.angle(np.exp(1j * (h - s.subject_heading)))
+        return replace(s, subject_heading=float(s.subject_heading + self._heading_gain * step))
+
+    def _apply(self, s: MapperState, command: UserCommand, t, p_cam, p_WS, localized) -> MapperState:
+        if command.mode == HOLD:
+            yaw = s.request.camera_yaw if np.isfinite(s.request.camera_yaw) else 0.0
+            return replace(self._issue(s, t, p_cam, yaw, p_WS, "hold"), mode=HOLDING)
+        if not localized:
+            return replace(s, note="command ignored: the subject is not localized")
+        if command.mode == TRACK:
+            if not np.isfinite(s.subject_heading):
+                return replace(s, note="tracking needs the subject's orientation: no 3D pose yet")
+            # Record the current desired viewpoint (or the camera) in the subject frame (Eq. 8).
+            p_ref = s.request.camera_position_W if s.mode == VIEWING and s.request.request_id >= 0 else p_cam
+            view = record_in_frame(p_ref, p_WS, s.subject_heading, self._fov)
+            return replace(s, mode=TRACKING, tracking_view=view, note="tracking")
+        v = s.virtual
+        v = VirtualCamera(
+            np.radians(command.azimuth_deg) if command.azimuth_deg is not None else v.azimuth,
+            np.radians(command.elevation_deg) if command.elevation_deg is not None else v.elevation,
+            command.distance if command.distance is not None else v.distance,
+            2 * np.arctan(np.tan(0.5 * self._fov) / command.zoom) if command.zoom is not None else v.fov_y,
+        )
+        target = to_world(v, p_WS, s.frame_heading, self._beta, self._fov, self._limits)
+        s = replace(s, mode=VIEWING, virtual=v)
+        return self._issue(s, t, target.p_WC, target.yaw, p_WS, "view", target.adjusted)
