@@ -50,7 +50,7 @@ class GimbalAim(LeafSystem):
     ``initial_command``; with no person in view it holds the last command.
     """
 
-    def __init__(self, K, period: float, initial_command, default_distance: float = 5.0):
+    def __init__(self, K, period: float, initial_command, default_distance: float = 5.0, offset: float = 0.0):
         super().__init__()
         self._K = np.asarray(K, float)
         self._default_distance = default_distance
@@ -60,7 +60,7 @@ class GimbalAim(LeafSystem):
         )
         self._localization = self.DeclareVectorInputPort("localization", LOC_SIZE)
         self._command = self.DeclareDiscreteState(np.asarray(initial_command, float))
-        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
         self.DeclareStateOutputPort("attitude_command", self._command)
 
     def _update(self, context, discrete_state):

@@ -110,7 +110,13 @@ class ScaleEstimator(LeafSystem):
     """
 
     def __init__(
-        self, K, period: float, window_size: int = 15, window_duration: float = 2.0, method: str = "anchored"
+        self,
+        K,
+        period: float,
+        window_size: int = 15,
+        window_duration: float = 2.0,
+        method: str = "anchored",
+        offset: float = 0.0,
     ):
         super().__init__()
         self._K = np.asarray(K, float)
@@ -122,7 +128,7 @@ class ScaleEstimator(LeafSystem):
             "camera_pose_history", AbstractValue.Make(PoseHistory())
         )
         self._state = self.DeclareAbstractState(AbstractValue.Make(ScaleState()))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._update)
         self.DeclareVectorOutputPort(
             "scale",
             BasicVector(SCALE_SIZE),
@@ -202,7 +208,7 @@ class SubjectLocalizer(LeafSystem):
     ``lost_timeout`` seconds the status becomes LOST and the last position is held.
     """
 
-    def __init__(self, K, period: float, lost_timeout: float = 1.0):
+    def __init__(self, K, period: float, lost_timeout: float = 1.0, offset: float = 0.0):
         super().__init__()
         self._K = np.asarray(K, float)
         self._lost_timeout = lost_timeout
@@ -214,7 +220,7 @@ class SubjectLocalizer(LeafSystem):
         initial = np.full(LOC_SIZE, np.nan)
         initial[LOC_STATUS] = LocalizationStatus.INITIALIZING
         self._loc = self.DeclareDiscreteState(initial)
-        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        self.DeclarePeriodicDiscreteUpdateEvent(period, offset, self._update)
         self.DeclareStateOutputPort("localization", self._loc)
 
     def _update(self, context, discrete_state):

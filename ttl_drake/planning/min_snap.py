@@ -67,6 +67,10 @@ SOLVERS = ("program", "clarabel", "kkt")
 # precision, 1e-12) rejects exact solutions of the square (unique-solution) cases at cond(A) ~ 1e3.
 _SOLVER_OPTIONS = SolverOptions()
 _SOLVER_OPTIONS.SetOption(SolverId("EqConstrainedQP"), "FeasibilityTol", 1e-9)
+# Clarabel's default tolerances (1e-8) leave ~1e-6 errors in the start constraints' higher
+# derivatives: tighten them so a replan starts exactly on the commanded state.
+for _name in ("tol_feas", "tol_gap_abs", "tol_gap_rel"):
+    _SOLVER_OPTIONS.SetOption(ClarabelSolver.id(), _name, 1e-12)
 
 
 @dataclass(frozen=True)
@@ -329,7 +333,8 @@ def solve_min_snap(
     # Drake's quadratic cost is 0.5 x^T H x: H = 2 Q for the paper's p^T Q p.
     prog.AddQuadraticCost(2.0 * np.kron(eye, q), np.zeros(dims * n), p, is_convex=True)
     prog.AddLinearEqualityConstraint(np.kron(eye, a), d.T.ravel(), p)
-    result = Solve(prog, None, _SOLVER_OPTIONS) if solver is None else solver.Solve(prog)
+    solve = Solve if solver is None else solver.Solve
+    result = solve(prog, None, _SOLVER_OPTIONS)
     solver_name = result.get_solver_id().name()
     if not result.is_success():
         raise RuntimeError(f"min-snap QP failed with {solver_name}: {result.get_solution_result()}")

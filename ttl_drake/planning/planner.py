@@ -230,12 +230,19 @@ class TrajectoryPlanner(LeafSystem):
     end point afterwards, see ``setpoint_from_trajectory``); ``plan_status`` a ``PlanStatus``.
     """
 
-    def __init__(self, period: float = 0.05, config: PlannerConfig | None = None, latency: float = 0.0):
+    def __init__(
+        self,
+        period: float = 0.05,
+        config: PlannerConfig | None = None,
+        latency: float = 0.0,
+        offset: float = 0.0,
+    ):
         """
         Args:
             period: how often requests are checked, s.
             config: planner parameters; ``PlannerConfig()`` when None.
             latency: modelled planning time, s: a plan computed at t takes effect at t + latency.
+            offset: time of the first update, s (stages of a pipeline sample after their input arrives).
         Raises:
             ValueError: if ``period`` is not positive or ``latency`` is negative.
         """
@@ -257,7 +264,7 @@ class TrajectoryPlanner(LeafSystem):
         )
         self._status_index = self.DeclareAbstractState(AbstractValue.Make(PlanStatus()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, 0.0, self._update)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, offset, self._update)
         self._trajectory_port = self.DeclareStateOutputPort("trajectory", self._trajectory_index)
         self._status_port = self.DeclareStateOutputPort("plan_status", self._status_index)
 

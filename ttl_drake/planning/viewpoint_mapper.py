@@ -77,6 +77,7 @@ class ViewpointMapper(LeafSystem):
         init_start: float = 0.5,
         replan_distance: float = 0.15,
         heading_time_constant: float = 0.6,
+        offset: float = 0.0,
     ):
         super().__init__()
         self._period, self._fov, self._beta = period, fov_y, beta
@@ -93,7 +94,7 @@ class ViewpointMapper(LeafSystem):
         )
         self._state = self.DeclareAbstractState(AbstractValue.Make(MapperState()))
         self._request = self.DeclareAbstractState(AbstractValue.Make(ViewpointRequest()))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._update)
         self.DeclareStateOutputPort("viewpoint_request", self._request)
         self.DeclareStateOutputPort("mapper_state", self._state)
 
