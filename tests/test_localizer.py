@@ -17,6 +17,7 @@ from ttl_drake.localization.localizer import (
     ScaleEstimator,
     SubjectLocalizer,
 )
+from ttl_drake.localization.scale_math import normalized_stature
 from ttl_drake.motion.clips import load_clip, retarget_height
 from ttl_drake.perception.messages import Skeleton2d, Skeleton3d
 from ttl_drake.world.gimbal import camera_rotation, look_angles
@@ -30,7 +31,7 @@ def _views(height=1.75, distance=5.0, displacement=1.2, frames=15, nav_scale=1.0
     """A static subject seen from a camera sliding sideways; returns poses and the nav history."""
     c = retarget_height(load_clip("walk"), height)
     body = c.positions[0] - np.array([*sk.mid_hip(c.positions[0])[:2], 0.0])
-    centre = body.mean(axis=0)
+    centre = body.mean(axis=0)  # the camera aims here
     history = PoseHistory()
     poses = []
     for i, s in enumerate(np.linspace(-displacement / 2, displacement / 2, frames)):
@@ -45,7 +46,7 @@ def _views(height=1.75, distance=5.0, displacement=1.2, frames=15, nav_scale=1.0
             uv=uv, confidence=np.ones(14), observed=np.ones(14, bool), person_found=True, time=t
         )
         poses.append(Skeleton3d(joints=sk.normalize_pose(P_C), valid=True, time=t, source=source))
-    return poses, history, centre
+    return poses, history, sk.mid_hip(body)
 
 
 def _run(dut, poses, history, extra=None):
@@ -66,10 +67,10 @@ def test_scale_from_the_sideways_manoeuvre():
     context = _run(dut, poses, history)
     scale = dut.GetOutputPort("scale").Eval(context)
     assert scale[SCALE_VALID] == 1.0
-    assert scale[SCALE_HEIGHT] == pytest.approx(1.75, abs=0.04)
-    # alpha: the normalization divisor of the true camera-frame pose (weak perspective: within 1 %).
-    c = retarget_height(load_clip("walk"), 1.75).positions[0]
-    assert scale[SCALE_ALPHA] == pytest.approx(np.std(c - c.mean(axis=0)), rel=0.01)
+    # alpha is the stature (the pose is rescaled to unit stature): within the anthropometric
+    # ankle-height prior (1.5 %) and weak perspective (1 %).
+    assert scale[SCALE_HEIGHT] == pytest.approx(1.75, rel=0.025)
+    assert scale[SCALE_ALPHA] == scale[SCALE_HEIGHT]
 
 
 def test_scale_is_invalid_until_the_window_is_full():
@@ -103,9 +104,9 @@ def test_nan_navigation_pose_is_rejected_not_propagated():
 
 
 def test_localizer_places_the_subject_and_reports_lost():
-    poses, history, centre = _views()
-    c = retarget_height(load_clip("walk"), 1.75).positions[0]
-    alpha = np.std(c - c.mean(axis=0))
+    poses, history, pelvis = _views()
+    # The scale that maps the unit-stature pose to metres: the true pose's own (chain) stature.
+    alpha = normalized_stature(retarget_height(load_clip("walk"), 1.75).positions[0])
     dut = SubjectLocalizer(K, PERIOD, lost_timeout=0.5)
 
     def fix_scale(context):
@@ -114,7 +115,7 @@ def test_localizer_places_the_subject_and_reports_lost():
     context = _run(dut, poses, history, fix_scale)
     loc = dut.GetOutputPort("localization").Eval(context)
     assert loc[LOC_STATUS] == LocalizationStatus.LOCALIZED
-    assert np.linalg.norm(loc[LOC_POSITION] - centre) < 0.05  # 1 % of the 5 m distance
+    assert np.linalg.norm(loc[LOC_POSITION] - pelvis) < 0.05  # 1 % of the 5 m distance
     assert loc[LOC_HEIGHT] == 1.75
     # No more detections: after the timeout the status says LOST and the position is held.
     Simulator(dut, context).AdvanceTo(context.get_time() + 1.0)

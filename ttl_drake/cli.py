@@ -34,6 +34,22 @@ def _simulate(args) -> int:
     return 0
 
 
+def _localize(args) -> int:
+    from ttl_drake.localization.offline import LocalizeRecording, RecordingError
+
+    out = Path(args.out) if args.out else Path(args.recording) / "localized"
+    try:
+        summary = LocalizeRecording(
+            args.recording, out, mode=args.mode, lifter_weights=args.lifter, progress=not args.quiet
+        )
+    except RecordingError as e:
+        print(f"ttl-drake: invalid recording: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=2))
+    print(f"Wrote {out}/: localization.csv, localization.png, summary.json")
+    return 0
+
+
 def _clips(args) -> int:
     from ttl_drake.motion.clips import available_clips, load_clip
 
@@ -57,6 +73,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_simulate)
+    p = sub.add_parser("localize", help="localize the subject in a recording (frames + camera poses)")
+    p.add_argument("recording", help="recording folder (format: ttl_drake/localization/offline.py)")
+    p.add_argument("--out", default=None, help="output folder (default: RECORDING/localized)")
+    p.add_argument("--mode", choices=("crop", "downscale"), default="crop", help="detector input mode")
+    p.add_argument("--lifter", default=None, help="lifter weights (default: models/lifter/lifter.pt)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_localize)
     p = sub.add_parser("clips", help="list the motion clips in models/motions")
     p.set_defaults(func=_clips)
     args = parser.parse_args(argv)

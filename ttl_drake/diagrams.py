@@ -26,29 +26,37 @@ from pydrake.common.value import AbstractValue
 from pydrake.examples import QuadrotorPlant
 from pydrake.geometry import SceneGraph
 from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import ConstantValueSource, LogVectorOutput, VectorLogSink
+from pydrake.systems.primitives import ConstantValueSource, LogVectorOutput, VectorLogSink, ZeroOrderHold
 from pydrake.trajectories import PiecewisePolynomial
 
 from ttl_drake import skeleton as sk
+from ttl_drake.budgets import STAGES, Budgets, ResolveBudgets
 from ttl_drake.camera import intrinsic_matrix
+from ttl_drake.control.gimbal_aim import GimbalAim
 from ttl_drake.control.tracking_controller import TrackingController, TrajectorySetpoint
+from ttl_drake.localization.camera_pose_history import CameraPoseHistory
+from ttl_drake.localization.localizer import LOC_SIZE, SCALE_SIZE, ScaleEstimator, SubjectLocalizer
 from ttl_drake.motion.human_motion import HumanMotion
+from ttl_drake.perception.detector import ProjectedKeypointDetector, SkeletonDetector2D
+from ttl_drake.perception.lifter import PoseLifter
+from ttl_drake.perception.messages import Skeleton2d, Skeleton3d
+from ttl_drake.planning.commands import ScriptedUserCommands
+from ttl_drake.planning.messages import PlanStatus, ViewpointRequest
+from ttl_drake.planning.min_snap import KinematicLimits
 from ttl_drake.planning.orbit import orbit_trajectory
-from ttl_drake.recording import CameraVideoWriter
-from ttl_drake.scenario import Scenario
+from ttl_drake.planning.planner import PlannerConfig, TrajectoryPlanner
+from ttl_drake.planning.viewpoint import ViewpointLimits, rotation_z
+from ttl_drake.planning.viewpoint_mapper import MapperState, ViewpointMapper
+from ttl_drake.recording import AbstractLogger, CameraVideoWriter
+from ttl_drake.scenario import BlazePoseDetector, Scenario, ScriptedOrbit
 from ttl_drake.world.gimbal import Gimbal, GimbalAimAtPoint, look_angles
 from ttl_drake.world.mannequin import MannequinGeometry
 from ttl_drake.world.scene import AddCameraSensor, AddGroundAndProps, AddRenderer, camera_info
 from ttl_drake.world.vehicle_geometry import VehicleGeometry
 
-# Signals of the simulation that still come from ground truth rather than the pipeline; each later
-# stage (perception, localization, planning) removes its entry.
-GROUND_TRUTH_SHORTCUTS = {
-    "flight": "scripted orbit about the subject's true start position (planning not yet in the loop)",
-    "gimbal_aim": "gimbal pointed at the subject's true skeleton centre (not yet from the image)",
-    "subject_position": "the true pelvis position (localization not yet in the loop)",
-    "navigation": "vehicle_state is the plant's exact state (no navigation noise)",
-}
+# Spacing of same-period events along the pipeline: a stage samples just after its input's
+# release, and its own result is released just after it is computed (or after its latency).
+_EPSILON = 1e-4
 
 
 def initial_vehicle_state(trajectory: PiecewisePolynomial) -> np.ndarray:
@@ -89,17 +97,34 @@ def MakeSimVehicle(scenario: Scenario, scene_graph: SceneGraph, initial_gimbal=(
     return diagram
 
 
+def StageTimes(budgets: Budgets) -> dict[str, tuple[float, float]]:
+    """(compute offset, release offset) of each stage in the pipeline's order.
+
+    A stage samples its inputs just after the previous stage's result is released and its own
+    result is released ``latency`` later (the Manifold runs one stage after another on each frame).
+    """
+    times, t = {}, 0.0
+    for name in STAGES:
+        latency = budgets.stage(name).latency
+        times[name] = (t, t + max(latency, _EPSILON))
+        t = times[name][1] + _EPSILON
+    return times
+
+
 @dataclass
 class SimDiagram:
     """The built diagram and the pieces a caller needs to run it and write the results."""
 
     diagram: Diagram
     scenario: Scenario
-    trajectory: PiecewisePolynomial
     initial_state: np.ndarray
     video_writer: CameraVideoWriter
     loggers: dict[str, VectorLogSink]
+    abstract_loggers: dict[str, AbstractLogger]
     ground_truth_shortcuts: dict[str, str]
+    budgets: Budgets
+    stage_times: dict[str, tuple[float, float]]
+    trajectory: PiecewisePolynomial | None = None  # the scripted orbit, if that is the flight
 
     def SetInitialConditions(self, context) -> None:
         vehicle = self.diagram.GetSubsystemByName("vehicle")
@@ -107,17 +132,62 @@ class SimDiagram:
         plant.GetMyMutableContextFromRoot(context).SetContinuousState(self.initial_state)
 
 
-def MakeSimDiagram(scenario: Scenario, *, video_filename=None, meshcat=None) -> SimDiagram:
+def _launch_state(scenario: Scenario, joints0: np.ndarray) -> np.ndarray:
+    """Hover at the scenario's launch point, nose toward the subject."""
+    f = scenario.flight
+    centre = sk.mid_hip(joints0)
+    heading = sk.facing_heading(joints0) + np.radians(f.start_azimuth_deg)
+    p = centre + rotation_z(heading) @ np.array([f.start_distance, 0.0, 0.0])
+    p[2] = f.start_altitude
+    x0 = np.zeros(12)
+    x0[0:3] = p
+    x0[5] = np.arctan2(*(centre - p)[[1, 0]])
+    return x0
+
+
+def _release(builder, name, port, period, offset, model=None, size=None):
+    """A zero-order hold that makes a stage's result visible at its release time."""
+    hold = ZeroOrderHold(period, model, offset) if model is not None else ZeroOrderHold(period, size, offset)
+    hold = builder.AddNamedSystem(f"{name}_release", hold)
+    builder.Connect(port, hold.get_input_port())
+    return hold.get_output_port()
+
+
+# Inputs a user-command source (e.g. the browser UI) may declare; MakeSimDiagram connects each
+# one it has to the diagram's signal of that name.
+USER_SOURCE_INPUTS = (
+    "color_image",
+    "joints_2d",
+    "pose_3d_normalized",
+    "scale",
+    "localization",
+    "mapper_state",
+    "plan_status",
+)
+
+
+def MakeSimDiagram(
+    scenario: Scenario, *, video_filename=None, meshcat=None, recording_folder=None, user_commands=None
+) -> SimDiagram:
     """The full simulated filming diagram for ``scenario``.
 
     Args:
         video_filename: where to write the camera video (None: render and time frames only).
         meshcat: a pydrake Meshcat to visualize the scene in, or None.
+        recording_folder: also write a recording for `ttl-drake localize` there.
+        user_commands: a LeafSystem with an output port ``user_command`` (UserCommand) to use
+            instead of the scenario's scripted commands (the browser UI); any of its input ports
+            named in USER_SOURCE_INPUTS is connected to that signal.
     """
     builder = DiagramBuilder()
     scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
     AddRenderer(scene_graph, scenario.camera, scenario.scene)
     AddGroundAndProps(scene_graph, scenario.scene, scenario.random_seed)
+    budgets = ResolveBudgets(scenario.budget, scenario.camera.fps)
+    times = StageTimes(budgets)
+    info = camera_info(scenario.camera)
+    K = intrinsic_matrix(info)
+    fov = np.radians(scenario.camera.fov_y_deg)
 
     human = builder.AddNamedSystem("human_motion", HumanMotion(scenario.subject))
     joints0 = human.joints_at(0.0)
@@ -129,10 +199,16 @@ def MakeSimDiagram(scenario: Scenario, *, video_filename=None, meshcat=None) -> 
         mannequin.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(mannequin.source_id)
     )
 
-    # Ground-truth flight: orbit the subject's start position, facing the way the subject faces.
-    centre = sk.mid_hip(joints0)
-    trajectory = orbit_trajectory(centre, sk.facing_heading(joints0), scenario.flight, scenario.duration)
-    x0 = initial_vehicle_state(trajectory)
+    scripted = isinstance(scenario.flight, ScriptedOrbit)
+    orbit = None
+    if scripted:
+        # Ground-truth flight: orbit the subject's start position, facing the way the subject faces.
+        orbit = orbit_trajectory(
+            sk.mid_hip(joints0), sk.facing_heading(joints0), scenario.flight, scenario.duration
+        )
+        x0 = initial_vehicle_state(orbit)
+    else:
+        x0 = _launch_state(scenario, joints0)
     gimbal0 = look_angles(x0[0:3], joints0.mean(axis=0))
 
     vehicle = builder.AddNamedSystem("vehicle", MakeSimVehicle(scenario, scene_graph, gimbal0))
@@ -142,33 +218,237 @@ def MakeSimDiagram(scenario: Scenario, *, video_filename=None, meshcat=None) -> 
     )
     builder.Connect(scene_graph.get_query_output_port(), vehicle.GetInputPort("query_object"))
 
-    trajectory_source = builder.AddNamedSystem(
-        "flight_plan", ConstantValueSource(AbstractValue.Make(trajectory))
+    # --- Perception (paper Sec. III-A) -------------------------------------------------------
+    detector_spec = scenario.perception.detector
+    b = budgets.detector
+    if isinstance(detector_spec, BlazePoseDetector):
+        processing = (scenario.camera.processing_width, scenario.camera.processing_height)
+        detector = builder.AddNamedSystem(
+            "detector",
+            SkeletonDetector2D(b.period, detector_spec.mode, processing, offset=times["detector"][0]),
+        )
+        builder.Connect(vehicle.GetOutputPort("color_image"), detector.GetInputPort("color_image"))
+    else:
+        detector = builder.AddNamedSystem(
+            "detector",
+            ProjectedKeypointDetector(
+                K,
+                (info.width(), info.height()),
+                b.period,
+                pixel_noise_std=detector_spec.noise_px,
+                dropout_probability=detector_spec.dropout,
+                outlier_probability=detector_spec.outlier_probability,
+                outlier_magnitude=detector_spec.outlier_px,
+                seed=scenario.random_seed,
+                offset=times["detector"][0],
+            ),
+        )
+        builder.Connect(human.GetOutputPort("joints_W"), detector.GetInputPort("joints_W"))
+        builder.Connect(vehicle.GetOutputPort("X_WC"), detector.GetInputPort("X_WC"))
+    joints_2d = _release(
+        builder,
+        "detector",
+        detector.GetOutputPort("joints_2d"),
+        b.period,
+        times["detector"][1],
+        AbstractValue.Make(Skeleton2d()),
     )
+    lifter = builder.AddNamedSystem(
+        "lifter",
+        PoseLifter(
+            scenario.perception.lifter_weights or None,
+            period=budgets.lifter.period,
+            offset=times["lifter"][0],
+        ),
+    )
+    builder.Connect(joints_2d, lifter.GetInputPort("joints_2d"))
+    pose_3d = _release(
+        builder,
+        "lifter",
+        lifter.GetOutputPort("pose_3d_normalized"),
+        budgets.lifter.period,
+        times["lifter"][1],
+        AbstractValue.Make(Skeleton3d()),
+    )
+
+    # --- Localization (Sec. III-B, III-C) ----------------------------------------------------
+    loc_spec = scenario.localization
+    history = builder.AddNamedSystem(
+        "camera_pose_history",
+        CameraPoseHistory(
+            scenario.gimbal.mount_offset,
+            loc_spec.nav_period,
+            noise_std=loc_spec.nav_noise_std,
+            seed=scenario.random_seed,
+        ),
+    )
+    builder.Connect(vehicle.GetOutputPort("vehicle_state"), history.GetInputPort("vehicle_state"))
+    builder.Connect(vehicle.GetOutputPort("gimbal_angles"), history.GetInputPort("gimbal_angles"))
+    scale = builder.AddNamedSystem(
+        "scale_estimator",
+        ScaleEstimator(
+            K,
+            budgets.scale.period,
+            loc_spec.window_size,
+            loc_spec.window_duration,
+            loc_spec.method,
+            times["scale"][0],
+        ),
+    )
+    builder.Connect(pose_3d, scale.GetInputPort("pose_3d_normalized"))
+    builder.Connect(history.get_output_port(), scale.GetInputPort("camera_pose_history"))
+    scale_out = _release(
+        builder,
+        "scale",
+        scale.GetOutputPort("scale"),
+        budgets.scale.period,
+        times["scale"][1],
+        size=SCALE_SIZE,
+    )
+    localizer = builder.AddNamedSystem(
+        "subject_localizer",
+        SubjectLocalizer(K, budgets.localization.period, loc_spec.lost_timeout, times["localization"][0]),
+    )
+    builder.Connect(pose_3d, localizer.GetInputPort("pose_3d_normalized"))
+    builder.Connect(history.get_output_port(), localizer.GetInputPort("camera_pose_history"))
+    builder.Connect(scale_out, localizer.GetInputPort("scale"))
+    localization = _release(
+        builder,
+        "localization",
+        localizer.GetOutputPort("localization"),
+        budgets.localization.period,
+        times["localization"][1],
+        size=LOC_SIZE,
+    )
+
+    # --- Flight: scripted ground-truth orbit, or the through-the-lens loop (Sec. IV) ---------
     setpoint = builder.AddNamedSystem("trajectory_setpoint", TrajectorySetpoint())
-    builder.Connect(trajectory_source.get_output_port(), setpoint.GetInputPort("trajectory"))
+    abstract_loggers = {}
+    if scripted:
+        source = builder.AddNamedSystem("flight_plan", ConstantValueSource(AbstractValue.Make(orbit)))
+        builder.Connect(source.get_output_port(), setpoint.GetInputPort("trajectory"))
+        aim = builder.AddNamedSystem("gimbal_aim", GimbalAimAtPoint(scenario.gimbal.mount_offset))
+        builder.Connect(human.GetOutputPort("skeleton_centre_W"), aim.GetInputPort("target_W"))
+        builder.Connect(vehicle.GetOutputPort("vehicle_state"), aim.GetInputPort("vehicle_state"))
+        shortcuts = {
+            "flight": "scripted orbit about the subject's true start position (flight: !ScriptedOrbit)",
+            "gimbal_aim": "gimbal pointed at the subject's true skeleton centre (flight: !ScriptedOrbit)",
+        }
+    else:
+        f = scenario.flight
+        source = user_commands if user_commands is not None else ScriptedUserCommands(f.commands)
+        commands = builder.AddNamedSystem("user_commands", source)
+        limits = ViewpointLimits(min_altitude=f.min_altitude, min_distance=f.min_distance)
+        mapper = builder.AddNamedSystem(
+            "viewpoint_mapper",
+            ViewpointMapper(
+                budgets.viewpoint.period,
+                fov,
+                f.beta,
+                limits,
+                f.init_displacement,
+                f.init_start,
+                f.tracking_replan_distance,
+                offset=times["viewpoint"][0],
+                mount_offset=scenario.gimbal.mount_offset,
+            ),
+        )
+        builder.Connect(commands.get_output_port(), mapper.GetInputPort("user_command"))
+        builder.Connect(localization, mapper.GetInputPort("localization"))
+        builder.Connect(pose_3d, mapper.GetInputPort("pose_3d_normalized"))
+        builder.Connect(history.get_output_port(), mapper.GetInputPort("camera_pose_history"))
+        request = _release(
+            builder,
+            "viewpoint",
+            mapper.GetOutputPort("viewpoint_request"),
+            budgets.viewpoint.period,
+            times["viewpoint"][1],
+            AbstractValue.Make(ViewpointRequest()),
+        )
+        config = PlannerConfig(
+            limits=KinematicLimits(
+                max_speed=f.max_speed, max_acceleration=f.max_acceleration, min_altitude=f.min_altitude
+            ),
+            min_distance=f.min_distance,
+        )
+        planner = builder.AddNamedSystem(
+            "trajectory_planner",
+            TrajectoryPlanner(
+                budgets.planning.period, config, budgets.planning.latency, offset=times["planning"][0]
+            ),
+        )
+        builder.Connect(request, planner.GetInputPort("viewpoint_request"))
+        builder.Connect(vehicle.GetOutputPort("vehicle_state"), planner.GetInputPort("vehicle_state"))
+        builder.Connect(planner.GetOutputPort("trajectory"), setpoint.GetInputPort("trajectory"))
+        aim = builder.AddNamedSystem(
+            "gimbal_aim", GimbalAim(K, budgets.detector.period, gimbal0, offset=times["lifter"][0])
+        )
+        builder.Connect(joints_2d, aim.GetInputPort("joints_2d"))
+        builder.Connect(history.get_output_port(), aim.GetInputPort("camera_pose_history"))
+        builder.Connect(localization, aim.GetInputPort("localization"))
+        abstract_loggers["plan_status"] = builder.AddNamedSystem(
+            "log_plan_status",
+            AbstractLogger(
+                AbstractValue.Make(PlanStatus()),
+                budgets.planning.period,
+                times["planning"][0] + 0.5 * _EPSILON,
+            ),
+        )
+        builder.Connect(
+            planner.GetOutputPort("plan_status"), abstract_loggers["plan_status"].get_input_port()
+        )
+        abstract_loggers["mapper_state"] = builder.AddNamedSystem(
+            "log_mapper_state",
+            AbstractLogger(
+                AbstractValue.Make(MapperState()),
+                budgets.viewpoint.period,
+                times["viewpoint"][0] + 0.5 * _EPSILON,
+            ),
+        )
+        builder.Connect(
+            mapper.GetOutputPort("mapper_state"), abstract_loggers["mapper_state"].get_input_port()
+        )
+        shortcuts = {}
+        signals = {
+            "color_image": vehicle.GetOutputPort("color_image"),
+            "joints_2d": joints_2d,
+            "pose_3d_normalized": pose_3d,
+            "scale": scale_out,
+            "localization": localization,
+            "mapper_state": mapper.GetOutputPort("mapper_state"),
+            "plan_status": planner.GetOutputPort("plan_status"),
+        }
+        for name in USER_SOURCE_INPUTS:
+            if commands.HasInputPort(name):
+                builder.Connect(signals[name], commands.GetInputPort(name))
     builder.Connect(setpoint.GetOutputPort("setpoint"), vehicle.GetInputPort("setpoint"))
-
-    aim = builder.AddNamedSystem("gimbal_aim", GimbalAimAtPoint(scenario.gimbal.mount_offset))
-    builder.Connect(human.GetOutputPort("skeleton_centre_W"), aim.GetInputPort("target_W"))
-    builder.Connect(vehicle.GetOutputPort("vehicle_state"), aim.GetInputPort("vehicle_state"))
     builder.Connect(aim.GetOutputPort("attitude_command"), vehicle.GetInputPort("gimbal_command"))
+    if loc_spec.nav_noise_std == 0:
+        shortcuts["navigation"] = (
+            "the navigation pose is the plant's exact state (localization.nav_noise_std: 0)"
+        )
+    if not isinstance(detector_spec, BlazePoseDetector):
+        shortcuts["detector"] = (
+            "2D joints projected from the true joints (perception.detector: !ProjectedDetector)"
+        )
 
-    info = camera_info(scenario.camera)
     writer = builder.AddNamedSystem(
         "video_writer",
         CameraVideoWriter(
             video_filename,
             scenario.camera.fps,
-            intrinsic_matrix(info),
+            K,
             (info.width(), info.height()),
             scenario.output.overlay_ground_truth,
             scenario.output.video_codec,
+            recording_folder,
         ),
     )
     builder.Connect(vehicle.GetOutputPort("color_image"), writer.GetInputPort("color_image"))
     builder.Connect(vehicle.GetOutputPort("X_WC"), writer.GetInputPort("X_WC"))
     builder.Connect(human.GetOutputPort("joints_W"), writer.GetInputPort("joints_W"))
+    builder.Connect(joints_2d, writer.GetInputPort("joints_2d"))
+    builder.Connect(localization, writer.GetInputPort("localization"))
 
     period = 1.0 / scenario.output.log_rate
     loggers = {
@@ -177,10 +457,26 @@ def MakeSimDiagram(scenario: Scenario, *, video_filename=None, meshcat=None) -> 
         "gimbal_command": LogVectorOutput(aim.GetOutputPort("attitude_command"), builder, period),
         "gimbal_angles": LogVectorOutput(vehicle.GetOutputPort("gimbal_angles"), builder, period),
         "subject_position_W": LogVectorOutput(human.GetOutputPort("subject_position_W"), builder, period),
+        "skeleton_centre_W": LogVectorOutput(human.GetOutputPort("skeleton_centre_W"), builder, period),
         "joints_W": LogVectorOutput(human.GetOutputPort("joints_W"), builder, period),
+        "scale": LogVectorOutput(scale_out, builder, period),
+        "localization": LogVectorOutput(localization, builder, period),
     }
     for name, logger in loggers.items():
         logger.set_name(f"log_{name}")
+    # The perception results, once per frame, just after their release.
+    for name, port, model, stage in [
+        ("joints_2d", joints_2d, Skeleton2d(), "detector"),
+        ("pose_3d_normalized", pose_3d, Skeleton3d(), "lifter"),
+    ]:
+        logger = builder.AddNamedSystem(
+            f"log_{name}",
+            AbstractLogger(
+                AbstractValue.Make(model), budgets.stage(stage).period, times[stage][1] + 0.5 * _EPSILON
+            ),
+        )
+        builder.Connect(port, logger.get_input_port())
+        abstract_loggers[name] = logger
 
     if meshcat is not None:
         from pydrake.geometry import MeshcatVisualizer
@@ -189,4 +485,6 @@ def MakeSimDiagram(scenario: Scenario, *, video_filename=None, meshcat=None) -> 
 
     diagram = builder.Build()
     diagram.set_name("ttl_drake_sim")
-    return SimDiagram(diagram, scenario, trajectory, x0, writer, loggers, dict(GROUND_TRUTH_SHORTCUTS))
+    return SimDiagram(
+        diagram, scenario, x0, writer, loggers, abstract_loggers, shortcuts, budgets, times, orbit
+    )

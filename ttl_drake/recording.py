@@ -14,12 +14,14 @@ from pydrake.systems.sensors import ImageRgba8U
 
 from ttl_drake import skeleton as sk
 from ttl_drake.camera import project_points
+from ttl_drake.perception.messages import Skeleton2d
 
 # OpenCV's wheels have no H.264 encoder: MPEG-4 part 2 ("mp4v") plays in desktop players, VP9
 # ("vp09") in browsers too.
 VIDEO_CODECS = ("mp4v", "vp09")
 
 _GROUND_TRUTH_BGR = (60, 220, 60)
+_DETECTION_BGR = (0, 140, 255)
 
 
 def draw_skeleton(bgr: np.ndarray, uv: np.ndarray, colour, thickness: int = 2) -> None:
@@ -73,9 +75,13 @@ class CameraVideoWriter(LeafSystem):
         - color_image
         - X_WC
         - joints_W
+        - joints_2d (optional)
+        - localization (optional)
 
-    Draws the ground-truth skeleton (projected with the camera intrinsics ``K``) when
-    ``overlay_ground_truth``; later stages add their own overlays through ``overlays``.
+    Draws the ground-truth skeleton (projected with the camera intrinsics ``K``, thin green) when
+    ``overlay_ground_truth``, the detected skeleton (orange; joints filled from a previous frame
+    hollow) when ``joints_2d`` is connected, and the localization status when ``localization``
+    is connected.
     """
 
     def __init__(
@@ -86,11 +92,14 @@ class CameraVideoWriter(LeafSystem):
         size,
         overlay_ground_truth: bool = True,
         codec="mp4v",
+        recording_folder: Path | None = None,
     ):
         super().__init__()
         self._color = self.DeclareAbstractInputPort("color_image", AbstractValue.Make(ImageRgba8U()))
         self._X_WC = self.DeclareAbstractInputPort("X_WC", AbstractValue.Make(RigidTransform()))
         self._joints = self.DeclareVectorInputPort("joints_W", 3 * sk.NUM_JOINTS)
+        self._joints_2d = self.DeclareAbstractInputPort("joints_2d", AbstractValue.Make(Skeleton2d()))
+        self._localization = self.DeclareVectorInputPort("localization", 6)
         self._K = np.asarray(K, float)
         self._overlay_gt = overlay_ground_truth
         self._file = VideoFile(filename, fps, size, codec) if filename is not None else None
@@ -98,6 +107,15 @@ class CameraVideoWriter(LeafSystem):
         self.frame_times: list[float] = []
         # Pixel position of each ground-truth joint per frame (for the in-frame statistics).
         self.ground_truth_pixels: list[np.ndarray] = []
+        # A recording for `ttl-drake localize`: clean frames, camera poses, ground truth.
+        self._recording = recording_folder
+        self._clean = None
+        if recording_folder is not None:
+            Path(recording_folder).mkdir(parents=True, exist_ok=True)
+            self._clean = VideoFile(Path(recording_folder) / "video.mp4", fps, size, "mp4v")
+        self._size = size
+        self.camera_poses: list[RigidTransform] = []
+        self.ground_truth: list[np.ndarray] = []
         self.DeclarePeriodicPublishEvent(1.0 / fps, 0.0, self._on_frame)
 
     @property
@@ -109,26 +127,69 @@ class CameraVideoWriter(LeafSystem):
         image = self._color.Eval(context)  # rendering happens here, on demand
         self.render_seconds.append(time.perf_counter() - start)
         self.frame_times.append(context.get_time())
-        uv, _ = project_points(
-            self._K, self._X_WC.Eval(context), np.reshape(self._joints.Eval(context), (-1, 3))
-        )
+        joints_W = np.reshape(self._joints.Eval(context), (-1, 3))
+        X_WC = self._X_WC.Eval(context)
+        uv, _ = project_points(self._K, X_WC, joints_W)
         self.ground_truth_pixels.append(uv)
+        bgr = cv2.cvtColor(image.data, cv2.COLOR_RGBA2BGR)
+        if self._clean is not None:
+            self._clean.write(bgr)
+            self.camera_poses.append(RigidTransform(X_WC))
+            self.ground_truth.append(np.concatenate([[context.get_time()], joints_W.mean(axis=0)]))
         if self._file is None:
             return
-        bgr = cv2.cvtColor(image.data, cv2.COLOR_RGBA2BGR)
         if self._overlay_gt:
-            draw_skeleton(bgr, uv, _GROUND_TRUTH_BGR)
-        cv2.putText(
-            bgr,
-            f"t = {context.get_time():5.2f} s",
-            (10, 24),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.6,
-            (255, 255, 255),
-            2,
-        )
+            draw_skeleton(bgr, uv, _GROUND_TRUTH_BGR, thickness=1)
+        lines = [f"t = {context.get_time():5.2f} s"]
+        if self._joints_2d.HasValue(context):
+            detection = self._joints_2d.Eval(context)
+            if detection.person_found:
+                draw_detection(bgr, detection)
+                lines.append(f"detection from t = {detection.time:.2f} s")
+            else:
+                lines.append("no person detected")
+        if self._localization.HasValue(context):
+            loc = self._localization.Eval(context)
+            status = ("initializing", "localized", "lost")[int(loc[4])] if np.isfinite(loc[4]) else "?"
+            text = f"subject: {status}"
+            if status != "initializing" and np.isfinite(loc[3]):
+                error = np.linalg.norm(loc[0:3] - joints_W.mean(axis=0))
+                text += f", height {loc[3]:.2f} m, position error {error:.2f} m"
+            lines.append(text)
+        for i, line in enumerate(lines):
+            cv2.putText(bgr, line, (10, 24 + 22 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 2)
         self._file.write(bgr)
 
-    def close(self) -> None:
+    def close(self, subject_height: float = float("nan")) -> None:
         if self._file is not None:
             self._file.close()
+        if self._clean is not None:
+            from ttl_drake.localization.offline import SaveRecording
+
+            self._clean.close()
+            gt = np.column_stack(
+                [np.array(self.ground_truth), np.full(len(self.ground_truth), subject_height)]
+            )
+            SaveRecording(self._recording, self._K, self._size, self.frame_times, self.camera_poses, None, gt)
+            self._clean = None
+
+
+def draw_detection(bgr: np.ndarray, detection: Skeleton2d) -> None:
+    """The detected skeleton in orange; joints filled from an earlier frame drawn hollow."""
+    draw_skeleton(bgr, detection.uv, _DETECTION_BGR, thickness=2)
+    for p, seen in zip(detection.uv, detection.observed, strict=True):
+        if np.all(np.isfinite(p)) and not seen:
+            cv2.circle(bgr, tuple(np.round(p).astype(int)), 6, (255, 255, 255), 1)
+
+
+class AbstractLogger(LeafSystem):
+    """Records an abstract input (e.g. Skeleton2d) at a fixed rate: ``samples`` is [(t, value)]."""
+
+    def __init__(self, model_value: AbstractValue, period: float, offset: float = 0.0):
+        super().__init__()
+        self._input = self.DeclareAbstractInputPort("value", model_value)
+        self.samples: list[tuple[float, object]] = []
+        self.DeclarePeriodicPublishEvent(period, offset, self._record)
+
+    def _record(self, context):
+        self.samples.append((context.get_time(), self._input.Eval(context)))

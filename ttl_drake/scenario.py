@@ -177,6 +177,11 @@ class Hold:
 class ThroughTheLens:
     """The paper's loop: initialize the scale with a sideways move, then fly the user's commands."""
 
+    # Where the drone is launched, relative to the subject's start: distance [m], direction from
+    # the subject's facing [deg], altitude [m] (the only use of the subject's true position).
+    start_distance: float = _bounded(5.0, 2.0, 30.0)
+    start_azimuth_deg: float = _bounded(0.0, -360.0, 360.0)
+    start_altitude: float = _bounded(2.0, 1.0, 50.0)
     # Distance amplification for safety (Eq. 7).
     beta: float = _bounded(1.0, 0.5, 5.0)
     # Sideways initialization manoeuvre (paper: no elevation change) [m] and when it starts [s].
@@ -273,6 +278,8 @@ class OutputSpec:
     video_codec: str = "mp4v"
     # Draw the ground-truth skeleton (projected) on the video.
     overlay_ground_truth: bool = True
+    # Also write recording/ (clean video, camera poses, ground truth) for `ttl-drake localize`.
+    recording: bool = False
     # Rate of the signal logs [Hz].
     log_rate: float = _bounded(30.0, 1.0, 1000.0)
 

@@ -29,7 +29,8 @@ def run_simulation(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     video = out / "camera.mp4" if scenario.output.video else None
-    sim = MakeSimDiagram(scenario, video_filename=video, meshcat=meshcat)
+    recording = out / "recording" if scenario.output.recording else None
+    sim = MakeSimDiagram(scenario, video_filename=video, meshcat=meshcat, recording_folder=recording)
     write_diagram_picture(sim, out)
 
     simulator = Simulator(sim.diagram)
@@ -56,12 +57,16 @@ def run_simulation(
             simulator.AdvanceTo(t)
             bar.update(t - bar.n)
     wall = time.perf_counter() - wall_start
-    sim.video_writer.close()
+    sim.video_writer.close(subject_height=scenario.subject.height)
     if meshcat is not None:
         meshcat.StopRecording()
         meshcat.PublishRecording()
 
     signals = collect_signals(sim, context)
+    signals["true_height"] = np.array(scenario.subject.height)
+    signals["planning_latency"] = np.array(sim.budgets.planning.latency)
+    commands = getattr(scenario.flight, "commands", [])
+    signals["command_times"] = np.array([c.at for c in commands])
     np.savez_compressed(out / "signals.npz", **signals)
     summary = summarize(sim, signals, wall)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -76,6 +81,8 @@ def collect_signals(sim: SimDiagram, context) -> dict[str, np.ndarray]:
         log = logger.FindLog(context)
         signals[name] = log.data().T.copy()
         signals[f"{name}_t"] = log.sample_times().copy()
+    for name, logger in sim.abstract_loggers.items():
+        signals.update(_abstract_signals(name, logger.samples))
     w = sim.video_writer
     signals["frame_t"] = np.array(w.frame_times)
     signals["ground_truth_pixels"] = (
@@ -83,6 +90,122 @@ def collect_signals(sim: SimDiagram, context) -> dict[str, np.ndarray]:
     )
     signals["render_seconds"] = np.array(w.render_seconds)
     return signals
+
+
+def _abstract_signals(name: str, samples) -> dict[str, np.ndarray]:
+    """Structured messages as arrays: Skeleton2d, Skeleton3d, PlanStatus, MapperState."""
+    t = np.array([time for time, _ in samples])
+    values = [v for _, v in samples]
+    out = {f"{name}_t": t}
+    if name == "joints_2d":
+        out[f"{name}_uv"] = np.array([v.uv for v in values]).reshape(len(values), 14, 2)
+        out[f"{name}_observed"] = np.array([v.observed for v in values]).reshape(len(values), 14)
+        out[f"{name}_person_found"] = np.array([v.person_found for v in values], bool)
+        out[f"{name}_capture_t"] = np.array([v.time for v in values])
+    elif name == "pose_3d_normalized":
+        out[name] = np.array([v.joints for v in values]).reshape(len(values), 14, 3)
+        out[f"{name}_valid"] = np.array([v.valid for v in values], bool)
+        out[f"{name}_capture_t"] = np.array([v.time for v in values])
+    elif name == "plan_status":
+        out[f"{name}_active_request"] = np.array([v.active_request_id for v in values])
+        out[f"{name}_last_request"] = np.array([v.last_request_id for v in values])
+        out[f"{name}_feasible"] = np.array([v.feasible for v in values], bool)
+        out[f"{name}_reason"] = np.array([v.reason for v in values])
+    elif name == "mapper_state":
+        out[f"{name}_mode"] = np.array([v.mode for v in values])
+        out[f"{name}_request_id"] = np.array([v.request.request_id for v in values])
+        out[f"{name}_desired_W"] = np.array([v.request.camera_position_W for v in values]).reshape(
+            len(values), 3
+        )
+        out[f"{name}_note"] = np.array([v.note for v in values])
+    return out
+
+
+def _localization_summary(s: dict[str, np.ndarray], true_height: float) -> dict:
+    loc, centre = s["localization"], s["skeleton_centre_W"]
+    t = s["localization_t"]
+    localized = loc[:, 4] == 1
+    scale = s["scale"]
+    valid_scale = scale[:, 2] > 0.5
+    out = {
+        "first_localized_s": _r(t[localized][0]) if localized.any() else None,
+        "localized_fraction": _r(localized.mean()),
+        "height_estimate_m": _r(scale[valid_scale][-1, 1]) if valid_scale.any() else None,
+        "height_true_m": _r(true_height),
+        "scale_windows_accepted": int(scale[-1, 4]) if len(scale) else 0,
+    }
+    if out["height_estimate_m"] is not None:
+        out["height_error_m"] = _r(out["height_estimate_m"] - true_height)
+    if localized.any():
+        error = np.linalg.norm(loc[localized, 0:3] - centre[localized], axis=1)
+        out["position_error_m"] = {
+            "median": _r(np.median(error)),
+            "mean": _r(error.mean()),
+            "max": _r(error.max()),
+        }
+    return out
+
+
+def _perception_summary(s: dict[str, np.ndarray]) -> dict:
+    found = s.get("joints_2d_person_found", np.zeros(0, bool))
+    valid = s.get("pose_3d_normalized_valid", np.zeros(0, bool))
+    return {
+        "detector_frames": int(len(found)),
+        "person_found_fraction": _r(found.mean()) if len(found) else None,
+        "pose_3d_valid_fraction": _r(valid.mean()) if len(valid) else None,
+    }
+
+
+def _planning_summary(s: dict[str, np.ndarray]) -> dict | None:
+    if "plan_status_t" not in s or not len(s["plan_status_t"]):
+        return None
+    last = s["plan_status_last_request"]
+    feasible = s["plan_status_feasible"]
+    handled = {}
+    for rid, ok, reason in zip(last, feasible, s["plan_status_reason"], strict=True):
+        if rid >= 0:
+            handled[int(rid)] = (bool(ok), str(reason))
+    modes = s["mapper_state_mode"]
+    changes = [
+        (float(t), str(m))
+        for i, (t, m) in enumerate(zip(s["mapper_state_t"], modes, strict=True))
+        if i == 0 or m != modes[i - 1]
+    ]
+    return {
+        "requests": len(handled),
+        "responses": _responses(s),
+        "infeasible": [{"request": k, "reason": r} for k, (ok, r) in handled.items() if not ok],
+        "modes": [{"t": _r(t), "mode": m} for t, m in changes],
+    }
+
+
+def _responses(s: dict[str, np.ndarray]) -> list[dict]:
+    """For each user command: when it was given, and when the trajectory it caused took effect.
+
+    A command changes the mapper's note at its update; the request it issues becomes the planner's
+    active request at a planner update, and the plan takes effect ``planning latency`` later.
+    """
+    out = []
+    t_map, ids = s["mapper_state_t"], s["mapper_state_request_id"]
+    t_plan, active = s["plan_status_t"], s["plan_status_active_request"]
+    latency = float(s.get("planning_latency", 0.0))
+    for command_time in s.get("command_times", []):
+        before = ids[t_map < command_time - 1e-9]
+        previous = before[-1] if len(before) else -1
+        # The first request the mapper issued at or after the command...
+        later = np.nonzero((t_map >= command_time - 1e-9) & (ids > previous))[0]
+        if not len(later):
+            continue
+        rid = ids[later[0]]
+        # ...and the planner update that made it the active plan.
+        effective = np.nonzero(active >= rid)[0]
+        if not len(effective):
+            continue
+        start = float(t_plan[effective[0]]) + latency
+        out.append(
+            {"command_time": _r(command_time), "request": int(rid), "response_s": _r(start - command_time)}
+        )
+    return out
 
 
 def summarize(sim: SimDiagram, s: dict[str, np.ndarray], wall_seconds: float) -> dict:
@@ -128,6 +251,19 @@ def summarize(sim: SimDiagram, s: dict[str, np.ndarray], wall_seconds: float) ->
         "subject_height_true_m": _r(sim.scenario.subject.height),
         "subject_travel_m": _r(np.linalg.norm(subject[-1, :2] - subject[0, :2])),
         "joint_height_range_m": [_r(joints[..., 2].min()), _r(joints[..., 2].max())],
+        "perception": _perception_summary(s),
+        "localization": _localization_summary(s, sim.scenario.subject.height),
+        "planning": _planning_summary(s),
+        "budget": {
+            "preset": scenario.budget.preset,
+            "stages": {
+                name: {"period_ms": _r(1e3 * b.period), "latency_ms": _r(1e3 * b.latency)}
+                for name, b in (
+                    (n, sim.budgets.stage(n))
+                    for n in ("detector", "lifter", "scale", "localization", "viewpoint", "planning")
+                )
+            },
+        },
         "ground_truth_shortcuts": sim.ground_truth_shortcuts,
     }
 
@@ -152,12 +288,19 @@ def plot_flight(s: dict[str, np.ndarray], filename: Path) -> None:
 
     state, setpoint, subject = s["vehicle_state"], s["setpoint"], s["subject_position_W"]
     t = s["vehicle_state_t"]
-    fig, ax = plt.subplots(2, 2, figsize=(12, 8))
+    fig, ax = plt.subplots(3, 2, figsize=(12, 12))
     a = ax[0, 0]
     a.plot(setpoint[:, 0], setpoint[:, 1], "k--", lw=1, label="commanded")
     a.plot(state[:, 0], state[:, 1], "b", label="drone")
     a.plot(subject[:, 0], subject[:, 1], "r", label="subject (true)")
     a.plot(subject[0, 0], subject[0, 1], "ro")
+    loc = s["localization"]
+    localized = loc[:, 4] == 1
+    if localized.any():
+        a.plot(loc[localized, 0], loc[localized, 1], "m.", ms=3, label="subject (localized)")
+    if "mapper_state_desired_W" in s:
+        d = s["mapper_state_desired_W"]
+        a.plot(d[:, 0], d[:, 1], "kx", ms=5, label="requested viewpoints")
     a.set_aspect("equal")
     a.set(xlabel="x [m]", ylabel="y [m]", title="Top view")
     a.legend()
@@ -180,6 +323,44 @@ def plot_flight(s: dict[str, np.ndarray], filename: Path) -> None:
     a.plot(s["gimbal_angles_t"], np.degrees(g[:, 1]), "m", label="gimbal pitch")
     a.plot(s["gimbal_command_t"], np.degrees(gc[:, 1]), "m--", lw=1, label="pitch command")
     a.set(xlabel="t [s]", ylabel="[deg]", title="Gimbal")
+    a.legend()
+    a = ax[2, 0]
+    t_loc = s["localization_t"]
+    error = np.linalg.norm(loc[:, 0:3] - s["skeleton_centre_W"], axis=1)
+    a.plot(t_loc[localized], error[localized], "m", label="localization error [m]")
+    a.plot(
+        s["scale_t"],
+        np.where(s["scale"][:, 2] > 0.5, s["scale"][:, 1], np.nan),
+        "b",
+        label="height estimate [m]",
+    )
+    a.axhline(s["true_height"], color="b", ls="--", lw=1, label="true height")
+    a.set(xlabel="t [s]", title="Localization")
+    a.legend()
+    a = ax[2, 1]
+    if "joints_2d_t" in s and len(s["joints_2d_t"]):
+        a.plot(
+            s["joints_2d_t"],
+            s["joints_2d_person_found"].astype(float),
+            "g",
+            drawstyle="steps-post",
+            label="person found",
+        )
+        a.plot(
+            s["pose_3d_normalized_t"],
+            s["pose_3d_normalized_valid"].astype(float) * 0.9,
+            "c",
+            drawstyle="steps-post",
+            label="3D pose valid",
+        )
+        a.plot(
+            s["joints_2d_t"],
+            s["joints_2d_observed"].mean(axis=1) * 0.8,
+            "k",
+            lw=1,
+            label="joints observed (x0.8)",
+        )
+    a.set(xlabel="t [s]", title="Perception", ylim=(-0.05, 1.1))
     a.legend()
     fig.tight_layout()
     fig.savefig(filename, dpi=90)

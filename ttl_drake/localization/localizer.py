@@ -20,7 +20,7 @@ from ttl_drake.localization.scale_math import (
     estimate_scale,
     normalized_stature,
     subject_position,
-    weak_perspective_translation,
+    subject_reference,
 )
 from ttl_drake.perception.messages import Skeleton3d
 
@@ -43,13 +43,14 @@ LOC_SIZE = 6
 
 @dataclass(frozen=True)
 class Observation:
-    """One usable frame: the camera pose at capture and the pose's weak-perspective translation."""
+    """One usable frame: the camera pose at capture and the subject's reference point (the pelvis
+    in camera coordinates per metre of stature, ``subject_reference``), so alpha is the height."""
 
     time: float
     R_WC: np.ndarray
     p_WC: np.ndarray
     T_hat: np.ndarray
-    stature: float  # of the normalized pose, in its units
+    unit_std_stature: float  # the lifted (unit-std) pose's stature: converts to the paper's units
 
 
 def observe(pose: Skeleton3d, history: PoseHistory, K: np.ndarray) -> tuple[Observation | None, str]:
@@ -66,12 +67,11 @@ def observe(pose: Skeleton3d, history: PoseHistory, K: np.ndarray) -> tuple[Obse
         return None, f"no finite navigation pose at t = {pose.time:.3f} s"
     p_v = skeleton.uv - K[:2, 2]
     try:
-        T_hat = weak_perspective_translation(p_v, pose.joints, K[0, 0], K[1, 1])
+        T_hat = subject_reference(p_v, pose.joints, K[0, 0], K[1, 1])
     except ValueError as e:
         return None, str(e)
-    return Observation(
-        pose.time, X_WC.rotation().matrix(), X_WC.translation(), T_hat, normalized_stature(pose.joints)
-    ), "ok"
+    stature = normalized_stature(pose.joints)
+    return Observation(pose.time, X_WC.rotation().matrix(), X_WC.translation(), T_hat, stature), "ok"
 
 
 @dataclass(frozen=True)
@@ -163,7 +163,9 @@ class ScaleEstimator(LeafSystem):
         R = np.array([o.R_WC for o in window])
         T_hat = np.array([o.T_hat for o in window])
         T_w = np.array([o.p_WC for o in window])
-        est = estimate_scale(R, T_hat, T_w, [o.stature for o in window], method=self._method)
+        est = estimate_scale(
+            R, T_hat, T_w, np.ones(len(window)), self._method, [o.unit_std_stature for o in window]
+        )
         record = (window[-1].time, est.alpha, est.height, est.valid, est.reason)
         if not est.valid:
             # Paper: slide the window and try again.
@@ -204,7 +206,7 @@ class SubjectLocalizer(LeafSystem):
         - localization
 
     ``localization`` = [p_WS (3), height (m), status (LocalizationStatus), time of the fix (s)],
-    where p_WS is the centroid of the subject's joints. Without a usable detection for
+    where p_WS is the subject's pelvis (mid-hip). Without a usable detection for
     ``lost_timeout`` seconds the status becomes LOST and the last position is held.
     """
 

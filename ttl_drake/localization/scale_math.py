@@ -26,10 +26,10 @@ from ttl_drake import skeleton as sk
 ANKLE_HEIGHT_FRACTION = 0.039
 # The paper's plausible stature range for an adult [m].
 HEIGHT_RANGE = (1.4, 2.2)
-# The paper's threshold on the variance of the per-step scale ratios (Eq. 5). The ratios are in
-# metres per normalized unit (our normalization is the paper's: zero mean, unit std), about 0.32
-# for a 1.75 m person, so 0.4 rejects windows whose steps are dominated by noise. (Dividing by the
-# mean would not work: ratios of pure noise have a relative variance of only ~0.2.)
+# The paper's threshold on the variance of the per-step scale ratios (Eq. 5), in the paper's
+# units: metres per unit of the zero-mean, unit-std normalized pose (about 0.32 for a 1.75 m
+# person), so 0.4 rejects windows whose steps are dominated by noise. (Dividing by the mean would
+# not work: ratios of pure noise have a relative variance of only ~0.2.)
 RATIO_VARIANCE_THRESHOLD = 0.4
 
 
@@ -59,6 +59,20 @@ def weak_perspective_translation(p_v: np.ndarray, P_hat: np.ndarray, fx: float, 
         raise ValueError("2D and 3D poses do not agree: no positive weak-perspective scale")
     gamma = np.sum(HdP**2) / denominator
     return np.array([gamma * p_bar[0] / fx, gamma * p_bar[1] / fy, gamma])
+
+
+def subject_reference(p_v: np.ndarray, P_hat: np.ndarray, fx: float, fy: float) -> np.ndarray:
+    """The pelvis (mid-hip) in camera coordinates per metre of stature, from one frame.
+
+    Two changes to the paper's T_hat make alpha constant over a window of a moving body, as
+    Eq. 1 assumes: (1) the pose is rescaled to unit stature (bone lengths, which posture does not
+    change) instead of unit coordinate std (which grows when the arms go up), so alpha is the
+    subject's height in metres; (2) the pelvis is used instead of the joints' centroid, which
+    swings with the arms. Raises ValueError like weak_perspective_translation.
+    """
+    P = np.asarray(P_hat, float)
+    P = P / normalized_stature(P)
+    return weak_perspective_translation(p_v, P, fx, fy) + sk.mid_hip(P) - P.mean(axis=0)
 
 
 def subject_position(alpha: float, R_w: np.ndarray, T_hat: np.ndarray, T_w: np.ndarray) -> np.ndarray:
@@ -186,18 +200,25 @@ def normalized_stature(P_hat: np.ndarray) -> float:
     return float((np.mean(leg) + spine + neck_head) / (1.0 - ANKLE_HEIGHT_FRACTION))
 
 
-def estimate_scale(R_w, T_hat, T_w, statures, method: str = "anchored") -> ScaleEstimate:
+def estimate_scale(
+    R_w, T_hat, T_w, statures, method: str = "anchored", unit_std_statures=None
+) -> ScaleEstimate:
     """Scale of one window with the paper's acceptance tests (height range, ratio variance).
 
     Args:
         R_w, T_hat, T_w: (tau+1, 3, 3), (tau+1, 3), (tau+1, 3) per frame.
-        statures: normalized statures of the window's poses (normalized_stature).
+        statures: statures of the window's poses in the units of T_hat (normalized_stature; 1 for
+            poses rescaled to unit stature, see subject_reference). The height is alpha times their
+            median.
+        unit_std_statures: the statures of the same poses normalized to unit std, which converts
+            the ratio variance to the paper's units; None if T_hat is already in those units.
         method: "anchored" (Eq. 4 over the whole window), "least_squares" (Eq. 4, consecutive
             frames) or "eq5" (the paper's ratio mean).
     """
     ratios = scale_ratios(R_w, T_hat, T_w)
     alpha = SCALE_METHODS[method](R_w, T_hat, T_w)
-    variance = float(np.var(ratios))
+    in_paper_units = 1.0 if unit_std_statures is None else float(np.median(unit_std_statures))
+    variance = float(np.var(ratios / in_paper_units))
     uncertainty = float(np.std(ratios) / np.sqrt(max(len(ratios), 1)))
     height = float(alpha * np.median(statures)) if np.isfinite(alpha) else float("nan")
     moved = np.linalg.norm(np.asarray(T_w)[-1] - np.asarray(T_w)[0])

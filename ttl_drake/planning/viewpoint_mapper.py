@@ -2,7 +2,8 @@
 
 Modes, in order:
 
-1. INITIALIZING: at ``init_start`` it asks for the sideways manoeuvre (an arc about a guessed
+1. INITIALIZING: from ``init_start``, once the lifter outputs valid poses, it asks for the
+   sideways manoeuvre (an arc about a guessed
    subject position 5 m along the optical axis, at constant altitude), so the scale estimator sees
    the camera move; it waits until the subject is localized.
 2. VIEW: the virtual camera starts where the real one is (frame o, azimuth 0); each user command
@@ -35,13 +36,16 @@ INITIALIZING, VIEWING, TRACKING, HOLDING = "initializing", "view", "tracking", "
 @dataclass(frozen=True)
 class MapperState:
     mode: str = INITIALIZING
-    request: ViewpointRequest = ViewpointRequest()
+    request: ViewpointRequest = ViewpointRequest()  # the airframe's target (camera minus mount)
+    desired_camera_W: np.ndarray | None = None  # the camera position asked for
     frame_heading: float = float("nan")  # heading of frame o
     virtual: VirtualCamera | None = None  # in frame o
     tracking_view: VirtualCamera | None = None  # in the subject frame s
     subject_heading: float = float("nan")  # filtered facing heading
     last_command_id: int = -1
     init_requested: bool = False
+    init_time: float = float("nan")  # when the last manoeuvre was requested
+    init_direction: float = 1.0  # +1 counter-clockwise about the guessed subject, -1 back
     note: str = "waiting to start the initialization manoeuvre"
     adjusted: tuple[str, ...] = ()
 
@@ -78,11 +82,19 @@ class ViewpointMapper(LeafSystem):
         replan_distance: float = 0.15,
         heading_time_constant: float = 0.6,
         offset: float = 0.0,
+        mount_offset=(0.0, 0.0, 0.0),
+        init_retry: float = 5.0,
     ):
         super().__init__()
+        # The planner flies the airframe: a requested camera position becomes the body position
+        # that puts the gimbal's pivot there (mount_offset in the body frame, level flight).
+        self._mount = np.asarray(mount_offset, float)
         self._period, self._fov, self._beta = period, fov_y, beta
         self._limits = limits or ViewpointLimits()
         self._init_displacement, self._init_start = init_displacement, init_start
+        # Seconds after a manoeuvre before another is flown if the subject is still not localized
+        # (the manoeuvre, then a full window of frames: 15 at the paper's 4.6 Hz take 3.3 s).
+        self._init_retry = init_retry
         self._replan_distance = replan_distance
         # Low-pass on the subject's heading: the lifted shoulders jitter by a few degrees a frame.
         self._heading_gain = 1.0 - np.exp(-period / heading_time_constant)
@@ -99,14 +111,17 @@ class ViewpointMapper(LeafSystem):
         self.DeclareStateOutputPort("mapper_state", self._state)
 
     def _issue(self, s: MapperState, t, p_WC, yaw, p_WS, note, adjusted=()) -> MapperState:
+        p_WB = np.asarray(p_WC, float) - rotation_z(yaw) @ self._mount
         request = ViewpointRequest(
-            camera_position_W=np.asarray(p_WC, float),
+            camera_position_W=p_WB,
             camera_yaw=float(yaw),
             subject_position_W=np.asarray(p_WS, float),
             request_id=s.request.request_id + 1,
             time=t,
         )
-        return replace(s, request=request, note=note, adjusted=tuple(adjusted))
+        return replace(
+            s, request=request, desired_camera_W=np.asarray(p_WC, float), note=note, adjusted=tuple(adjusted)
+        )
 
     def _update(self, context, state):
         s: MapperState = context.get_abstract_state(self._state).get_value()
@@ -124,8 +139,16 @@ class ViewpointMapper(LeafSystem):
         new = s
 
         if s.mode == INITIALIZING:
-            if not s.init_requested and t >= self._init_start:
+            # Start the manoeuvre once the lifter gives poses, so the scale window sees it.
+            pose_ready = self._pose.Eval(context).valid
+            if not s.init_requested and t >= self._init_start and pose_ready:
                 new = self._initialization_request(s, t, p_cam, axis)
+            elif s.init_requested and t - s.init_time > self._init_retry and pose_ready and not localized:
+                # The windows so far were rejected (paper: slide the window and restart): fly the
+                # manoeuvre again, back the other way.
+                new = self._initialization_request(
+                    replace(s, init_direction=-s.init_direction), t, p_cam, axis
+                )
             if localized:
                 # The virtual camera starts at the real view: frame o's x points from the subject
                 # to the camera, so this view has azimuth 0.
@@ -145,8 +168,9 @@ class ViewpointMapper(LeafSystem):
                 )
             elif new.mode == TRACKING and localized and np.isfinite(new.subject_heading):
                 target = to_world(new.tracking_view, p_WS, new.subject_heading, 1.0, self._fov, self._limits)
-                moved = np.linalg.norm(target.p_WC - new.request.camera_position_W)
-                if not np.isfinite(moved) or moved > self._replan_distance:
+                previous = new.desired_camera_W
+                moved = np.inf if previous is None else np.linalg.norm(target.p_WC - previous)
+                if moved > self._replan_distance:
                     new = self._issue(new, t, target.p_WC, target.yaw, p_WS, "tracking", target.adjusted)
 
         if new is not s:
@@ -160,12 +184,12 @@ class ViewpointMapper(LeafSystem):
         horizontal /= max(np.linalg.norm(horizontal), 1e-9)
         guess = p_cam + 5.0 * horizontal
         radius = np.linalg.norm((p_cam - guess)[:2])
-        angle = self._init_displacement / radius
+        angle = s.init_direction * self._init_displacement / radius
         p_des = guess + rotation_z(angle) @ (p_cam - guess)
         yaw = float(np.arctan2(*(guess - p_des)[[1, 0]]))
         guess = np.array([guess[0], guess[1], max(guess[2] - 1.0, 0.5)])
         s = self._issue(s, t, p_des, yaw, guess, "initialization manoeuvre")
-        return replace(s, init_requested=True)
+        return replace(s, init_requested=True, init_time=t)
 
     def _heading_filter(self, s: MapperState, context, history) -> MapperState:
         pose = self._pose.Eval(context)
@@ -189,7 +213,7 @@ class ViewpointMapper(LeafSystem):
             if not np.isfinite(s.subject_heading):
                 return replace(s, note="tracking needs the subject's orientation: no 3D pose yet")
             # Record the current desired viewpoint (or the camera) in the subject frame (Eq. 8).
-            p_ref = s.request.camera_position_W if s.mode == VIEWING and s.request.request_id >= 0 else p_cam
+            p_ref = s.desired_camera_W if s.mode == VIEWING and s.desired_camera_W is not None else p_cam
             view = record_in_frame(p_ref, p_WS, s.subject_heading, self._fov)
             return replace(s, mode=TRACKING, tracking_view=view, note="tracking")
         v = s.virtual

@@ -1,0 +1,257 @@
+"""Tests of the 2D-to-3D pose lifter (ttl_drake.perception.lifter) and its training script.
+
+References are independent of the lifter's code: synthetic ground truth made here with the
+project's camera model (``camera.project_points``, ``gimbal.camera_rotation``/``look_angles``,
+``clips.sample``/``retarget_height``), hand-made windows, and a trivial depth-less baseline.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from pydrake.math import RigidTransform
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.sensors import CameraInfo
+
+from ttl_drake.camera import intrinsic_matrix, project_points
+from ttl_drake.motion import load_clip, retarget_height, sample
+from ttl_drake.perception.lifter import (
+    LIFTER_WEIGHTS,
+    PoseLifter,
+    Seq2SeqLifter,
+    lift_window,
+    load_lifter,
+    save_lifter,
+)
+from ttl_drake.perception.messages import Skeleton2d, Skeleton3d
+from ttl_drake.world.gimbal import camera_rotation, look_angles
+
+REPO = Path(__file__).resolve().parents[1]
+TRAIN_SCRIPT = REPO / "scripts" / "train_lifter.py"
+K = intrinsic_matrix(CameraInfo(1280, 720, np.radians(50.0)))
+
+# Loose accuracy bounds for the shipped weights on held-out clips from exact 2D, about 1.2-1.3x
+# what they measure (models/lifter/README.md; the target is 45 mm). kick is the hardest held-out
+# motion (a high kick, far from every training clip) and gets a looser bound.
+HELD_OUT_BOUNDS_M = {"dance_b": 0.080, "spin": 0.080, "kick": 0.110}
+
+
+def _train_lifter_module():
+    spec = importlib.util.spec_from_file_location("train_lifter", TRAIN_SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("train_lifter", module)  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def drone_view(clip_name, height, distance, cam_height, bearing, rate, n_frames, t0=0.0):
+    """Ground truth made here: the clip at ``rate`` Hz seen from a hovering drone whose gimbal
+    aims at the subject's mean joint each frame. Returns uv (F, 14, 2) and p_C (F, 14, 3)."""
+    clip = retarget_height(load_clip(clip_name), height)
+    times = t0 + np.arange(n_frames) / rate
+    p_W = np.array([sample(clip, t) for t in times])
+    centre0 = p_W[0].mean(axis=0)
+    p_cam = centre0 + np.array(
+        [distance * np.cos(bearing), distance * np.sin(bearing), cam_height - centre0[2]]
+    )
+    uvs, pcs = [], []
+    for p in p_W:
+        X_WC = RigidTransform(camera_rotation(*look_angles(p_cam, p.mean(axis=0))), p_cam)
+        uv, _ = project_points(K, X_WC, p)
+        uvs.append(uv)
+        pcs.append(X_WC.inverse().multiply(p.T).T)
+    return np.array(uvs), np.array(pcs)
+
+
+def scaled_mpjpe(pred_normalized, truth):
+    """MPJPE [m] after scaling the normalized prediction to the mean-centred truth (least squares)."""
+    g = truth - truth.mean(axis=0)
+    s = np.sum(pred_normalized * g) / np.sum(pred_normalized * pred_normalized)
+    return float(np.mean(np.linalg.norm(s * pred_normalized - g, axis=1)))
+
+
+def flat_baseline(uv):
+    """The trivial lift: the 2D pose with zero depth, normalized (no 3D knowledge at all)."""
+    p = np.column_stack([uv, np.zeros(len(uv))])
+    p -= p.mean(axis=0)
+    return p / p.std()
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    torch.set_num_threads(1)
+    if not LIFTER_WEIGHTS.is_file():
+        pytest.fail(f"shipped weights {LIFTER_WEIGHTS} missing: run scripts/train_lifter.py")
+    return load_lifter()
+
+
+def test_training_script_runs_end_to_end(tmp_path):
+    """A few steps of a tiny model, twice with the same seed: it runs and it is deterministic."""
+    states = []
+    for run in ("a", "b"):
+        out = tmp_path / run
+        cmd = [sys.executable, str(TRAIN_SCRIPT), "--steps", "3", "--batch", "8", "--hidden", "16"]
+        cmd += ["--eval-every", "2", "--eval-windows", "8", "--seed", "5", "--quiet", "--out", str(out)]
+        subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=REPO, timeout=120)
+        for name in ("lifter.pt", "learning_curve.png", "README.md"):
+            assert (out / name).is_file(), name
+        model = load_lifter(out / "lifter.pt")
+        assert model.hidden_size == 16 and model.window == 10
+        assert "dance_b" in (out / "README.md").read_text()
+        states.append(model.state_dict())
+    for key, value in states[0].items():
+        assert torch.equal(value, states[1][key]), key
+
+
+def test_output_is_normalized():
+    torch.manual_seed(0)
+    model = Seq2SeqLifter(hidden_size=16).eval()
+    uv, _ = drone_view("walk", 1.8, 6.0, 3.0, 0.5, 15.0, model.window)
+    y = lift_window(model, uv)
+    assert y.shape == (14, 3)
+    np.testing.assert_allclose(y.mean(axis=0), 0.0, atol=1e-9)
+    assert np.sqrt(np.mean(y**2)) == pytest.approx(1.0, abs=1e-9)  # std over all 42 coordinates
+    # The 2D input is normalized first: the same pose shifted and magnified lifts the same.
+    np.testing.assert_allclose(lift_window(model, 3.0 * uv + 100.0), y, atol=1e-5)
+
+
+def test_missing_weights_name_the_file(tmp_path):
+    path = tmp_path / "nowhere" / "lifter.pt"
+    with pytest.raises(FileNotFoundError, match=str(path)):
+        load_lifter(path)
+
+
+def test_mismatched_weights_name_the_file(tmp_path):
+    path = tmp_path / "lifter.pt"
+    save_lifter(Seq2SeqLifter(hidden_size=32), path)
+    data = torch.load(path, weights_only=True)
+    data["config"]["hidden_size"] = 16  # config no longer matches the tensors
+    torch.save(data, path)
+    with pytest.raises(ValueError, match=str(path)):
+        load_lifter(path)
+    save_lifter(Seq2SeqLifter(hidden_size=16), path)
+    data = torch.load(path, weights_only=True)
+    data["config"]["joint_names"] = data["config"]["joint_names"][::-1]
+    torch.save(data, path)
+    with pytest.raises(ValueError, match="joint_names"):
+        load_lifter(path)
+
+
+def test_training_geometry_matches_project_camera():
+    """The training script's vectorized camera and clip sampling equal the project's own."""
+    tl = _train_lifter_module()
+    R = tl.camera_rotations(np.array([0.3, -2.0]), np.array([-0.4, 0.2]))
+    np.testing.assert_allclose(R[0], camera_rotation(0.3, -0.4).matrix(), atol=1e-12)
+    np.testing.assert_allclose(R[1], camera_rotation(-2.0, 0.2).matrix(), atol=1e-12)
+    np.testing.assert_allclose(tl.FOCAL, K[0, 0])
+    np.testing.assert_allclose(tl.CENTER, K[:2, 2])
+    bank = tl.ClipBank(["walk"])  # a closed loop: wraps like clips.sample(loop=True)
+    t = np.array([0.0, 0.37, 1.9, 3.3])
+    expected = np.array([sample(bank.clips[0], ti) for ti in t])
+    np.testing.assert_allclose(bank.positions(0, t), expected, atol=1e-12)
+    assert not set(tl.HELD_OUT_CLIPS) & {n for n in tl.available_clips() if n not in tl.HELD_OUT_CLIPS}
+
+
+@pytest.mark.parametrize("clip_name", sorted(HELD_OUT_BOUNDS_M))
+def test_shipped_weights_accuracy_on_held_out_clip(shipped, clip_name):
+    """Held-out motion, exact 2D, a few drone viewpoints: MPJPE of the lifted last frame."""
+    errors, baseline = [], []
+    rng = np.random.default_rng(3)
+    for _ in range(6):
+        uv, p_C = drone_view(
+            clip_name,
+            height=rng.uniform(1.5, 2.0),
+            distance=rng.uniform(4.0, 9.0),
+            cam_height=rng.uniform(1.5, 5.0),
+            bearing=rng.uniform(0, 2 * np.pi),
+            rate=rng.uniform(8.0, 25.0),
+            n_frames=3 * shipped.window,
+        )
+        for end in range(shipped.window, len(uv) + 1, 4):
+            pred = lift_window(shipped, uv[end - shipped.window : end])
+            errors.append(scaled_mpjpe(pred, p_C[end - 1]))
+            baseline.append(scaled_mpjpe(flat_baseline(uv[end - 1]), p_C[end - 1]))
+    mpjpe = float(np.mean(errors))
+    assert mpjpe < HELD_OUT_BOUNDS_M[clip_name]
+    # And well below a lift that knows nothing about depth.
+    assert mpjpe < 0.7 * float(np.mean(baseline))
+
+
+def _detections(uv, rate, t0=0.0):
+    return [
+        Skeleton2d(
+            uv=uv[k],
+            confidence=np.ones(14),
+            observed=np.ones(14, bool),
+            person_found=True,
+            time=t0 + k / rate,
+        )
+        for k in range(len(uv))
+    ]
+
+
+def test_pose_lifter_system(shipped):
+    """Detections at 7.5 Hz sampled by a 30 Hz PoseLifter through a Simulator."""
+    W, rate, period = shipped.window, 7.5, 1.0 / 30.0
+    uv, p_C = drone_view("dance_b", 1.75, 6.0, 3.0, 2.0, rate, W + 2, t0=0.4)
+    dets = _detections(uv, rate)
+    dut = PoseLifter(shipped, period=period, max_misses=3)
+    context = dut.CreateDefaultContext()
+    port = dut.GetInputPort("joints_2d")
+    out = dut.GetOutputPort("pose_3d_normalized")
+    assert isinstance(out.Eval(context), Skeleton3d) and not out.Eval(context).valid
+    sim = Simulator(dut, context)
+
+    def feed(det):
+        # Four updates (t, t + 1/30, ...) see each detection before the next one arrives: it
+        # must count once, so the window fills at the W-th detection, not the (W/4)-th.
+        port.FixValue(context, det)
+        sim.AdvanceTo(det.time + 1.0 / rate - 1e-4)
+        return out.Eval(context)
+
+    for k, det in enumerate(dets[: W - 1]):
+        assert not feed(det).valid, f"valid after only {k + 1} detections"
+    pose = feed(dets[W - 1])
+    assert pose.valid and pose.time == pytest.approx(dets[W - 1].time)
+    np.testing.assert_allclose(pose.joints.mean(axis=0), 0.0, atol=1e-9)
+    # One frame of a held-out clip: a looser bound than the averages above.
+    assert scaled_mpjpe(pose.joints, p_C[W - 1]) < 0.110
+
+    # Misses: the last pose is kept (still valid) for max_misses - 1 frames without a person,
+    # and invalidated at the max_misses-th; then it takes W fresh detections again.
+    t = dets[W - 1].time
+    last = pose.joints.copy()
+    for miss in range(1, 4):
+        nobody = Skeleton2d(uv=uv[W - 1], person_found=False, time=t + miss / rate)
+        pose = feed(nobody)
+        np.testing.assert_array_equal(pose.joints, last)
+        assert pose.valid == (miss < 3), miss
+    restart = _detections(uv, rate, t0=t + 4 / rate)
+    for det in restart[: W - 1]:
+        assert not feed(det).valid
+    assert feed(restart[W - 1]).valid
+
+
+def test_pose_lifter_gap_restarts_window(shipped):
+    """A gap longer than max_frame_interval between detections starts a new window."""
+    W, rate = shipped.window, 15.0
+    uv, _ = drone_view("walk", 1.75, 6.0, 3.0, 0.0, rate, 2 * W)
+    dut = PoseLifter(shipped, period=1.0 / 30.0, max_frame_interval=0.3)
+    context = dut.CreateDefaultContext()
+    sim = Simulator(dut, context)
+    port, out = dut.GetInputPort("joints_2d"), dut.GetOutputPort("pose_3d_normalized")
+    dets = _detections(uv, rate)
+    late = [Skeleton2d(d.uv, d.confidence, d.observed, True, d.time + 1.0) for d in dets[W - 2 :]]
+    for det in dets[: W - 2] + late[: W - 1]:  # W - 2 frames, 1 s pause, then W - 1 more
+        port.FixValue(context, det)
+        sim.AdvanceTo(det.time + 1.0 / rate - 1e-4)
+    assert not out.Eval(context).valid  # the 1 s gap dropped the first W - 2 frames
+    port.FixValue(context, late[W - 1])
+    sim.AdvanceTo(late[W - 1].time + 1.0 / rate - 1e-4)
+    assert out.Eval(context).valid
