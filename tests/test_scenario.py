@@ -2,7 +2,17 @@
 
 import pytest
 
-from ttl_drake.scenario import DEFAULT_SCENARIO, LoadScenario, ScenarioError, Standing, WalkPath
+from ttl_drake.scenario import (
+    DEFAULT_SCENARIO,
+    BlazePoseDetector,
+    LoadScenario,
+    ScenarioError,
+    ThroughTheLens,
+    Track,
+    Turning,
+    View,
+    WalkPath,
+)
 
 
 def test_default_scenario_loads_with_paper_camera():
@@ -11,7 +21,20 @@ def test_default_scenario_loads_with_paper_camera():
     assert (s.camera.width, s.camera.height) == (1280, 720)  # the paper's Zenmuse X3 video
     assert (s.camera.processing_width, s.camera.processing_height) == (304, 176)  # paper Sec. V
     assert s.duration == 20.0
-    assert isinstance(s.subject.path, Standing)
+    # The default is the paper's loop on rendered pixels, and shows both filming modes.
+    assert isinstance(s.subject.path, Turning)
+    assert isinstance(s.perception.detector, BlazePoseDetector)
+    assert isinstance(s.flight, ThroughTheLens)
+    assert any(isinstance(c, View) for c in s.flight.commands)
+    assert any(isinstance(c, Track) for c in s.flight.commands)
+    assert s.budget.preset == "paper"
+
+
+def test_every_shipped_scenario_loads():
+    from pathlib import Path
+
+    for f in sorted((Path(DEFAULT_SCENARIO).parent).glob("*.yaml")):
+        LoadScenario(f)
 
 
 def test_tagged_union_selects_path_type():
@@ -28,8 +51,13 @@ def test_tagged_union_selects_path_type():
         ("camera: {fov_y_deg: wide}", "camera.fov_y_deg"),  # not a number
         ("subject: {path: !Flying {}}", "path"),  # unknown tag
         ("gimbal: {mount_offset: [0, 0]}", "gimbal.mount_offset"),  # wrong length
-        ("flight: {altitude: 0.5}", "flight.altitude"),  # below the 1 m safety floor
-        ("flight: {radius: 10, angular_rate_deg: 30}", "flight.max_speed"),  # 5.2 m/s orbit > 1.5 m/s
+        ("flight: !ScriptedOrbit {altitude: 0.5}", "flight.altitude"),  # below the 1 m safety floor
+        ("flight: !ScriptedOrbit {radius: 10, angular_rate_deg: 30}", "flight.max_speed"),  # 5.2 m/s > 1.5
+        ("flight: !ThroughTheLens {min_altitude: 0.2}", "flight.min_altitude"),
+        ("flight: !ThroughTheLens {commands: [!View {at: 30}]}", r"flight.commands\[0\].at"),
+        ("flight: !ThroughTheLens {commands: [!View {at: 3, zoom: 50}]}", r"flight.commands\[0\].zoom"),
+        ("perception: {detector: !BlazePoseDetector {mode: tiny}}", "perception.detector.mode"),
+        ("budget: {preset: fast}", "budget.preset"),
         ("camera: {processing_width: 2000}", "camera.processing_width"),
         ("subject: {path: !WalkPath {waypoints: [[0, 0]]}}", "subject.path.waypoints"),
         ("output: {video_codec: h264}", "output.video_codec"),
@@ -38,7 +66,7 @@ def test_tagged_union_selects_path_type():
     ],
 )
 def test_broken_scenario_names_the_field(data, field):
-    with pytest.raises(ScenarioError, match=field.replace(".", r"\.")):
+    with pytest.raises(ScenarioError, match=field if "\\" in field else field.replace(".", r"\.")):
         LoadScenario(data=data)
 
 

@@ -156,6 +156,7 @@ def _release(builder, name, port, period, offset, model=None, size=None):
 # Inputs a user-command source (e.g. the browser UI) may declare; MakeSimDiagram connects each
 # one it has to the diagram's signal of that name.
 USER_SOURCE_INPUTS = (
+    "camera_pose_history",
     "color_image",
     "joints_2d",
     "pose_3d_normalized",
@@ -410,6 +411,7 @@ def MakeSimDiagram(
         )
         shortcuts = {}
         signals = {
+            "camera_pose_history": history.get_output_port(),
             "color_image": vehicle.GetOutputPort("color_image"),
             "joints_2d": joints_2d,
             "pose_3d_normalized": pose_3d,

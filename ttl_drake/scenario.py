@@ -398,6 +398,12 @@ def _check_rules(s: Scenario):
         yield f"localization.method = {s.localization.method!r} must be 'anchored', 'least_squares' or 'eq5'"
     if s.budget.preset not in ("paper", "measured", "custom"):
         yield f"budget.preset = {s.budget.preset!r} must be 'paper', 'measured' or 'custom'"
+    if s.budget.preset == "custom":
+        for name in ("detector", "lifter", "scale", "localization", "viewpoint", "planning"):
+            stage = getattr(s.budget, name)
+            if stage.latency > stage.period:
+                # A processor cannot start a frame before it has finished the last one.
+                yield f"budget.{name}.latency = {stage.latency} s exceeds its period {stage.period} s"
     if s.simulator.integration_scheme not in _INTEGRATION_SCHEMES:
         scheme = s.simulator.integration_scheme
         yield f"simulator.integration_scheme = {scheme!r} is not one of {_INTEGRATION_SCHEMES}"

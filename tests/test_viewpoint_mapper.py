@@ -1,0 +1,76 @@
+"""ViewpointMapper in isolation: init manoeuvre, view commands (Eq. 7), hold, bad navigation."""
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from ttl_drake import skeleton as sk
+from ttl_drake.localization.camera_pose_history import PoseHistory
+from ttl_drake.localization.localizer import LocalizationStatus
+from ttl_drake.motion.clips import load_clip, retarget_height
+from ttl_drake.perception.messages import Skeleton3d
+from ttl_drake.planning.commands import UserCommand
+from ttl_drake.planning.viewpoint_mapper import ViewpointMapper
+from ttl_drake.world.gimbal import camera_rotation, look_angles
+
+FOV = np.radians(50)
+SUBJECT = np.array([0.0, 0.0, 0.95])
+CAMERA = np.array([5.0, 0.0, 2.0])  # east of the subject, looking west
+
+
+def _setup(localized=True, nav_ok=True, command=None):
+    R = camera_rotation(*look_angles(CAMERA, SUBJECT)).matrix()
+    p = CAMERA if nav_ok else np.full(3, np.nan)
+    history = PoseHistory().appended(0.0, R, p, 100).appended(50.0, R, p, 100)
+    body = retarget_height(load_clip("walk"), 1.8).positions[0]
+    pose = Skeleton3d(joints=sk.normalize_pose((body - CAMERA) @ R), valid=True, time=0.0)
+    dut = ViewpointMapper(period=0.1, fov_y=FOV, init_start=0.0)
+    context = dut.CreateDefaultContext()
+    status = LocalizationStatus.LOCALIZED if localized else LocalizationStatus.INITIALIZING
+    dut.GetInputPort("localization").FixValue(context, [*SUBJECT, 1.8, status, 0.0])
+    dut.GetInputPort("pose_3d_normalized").FixValue(context, pose)
+    dut.GetInputPort("camera_pose_history").FixValue(context, history)
+    dut.GetInputPort("user_command").FixValue(context, command or UserCommand())
+    return dut, context
+
+
+def _step(dut, context, t):
+    Simulator(dut, context).AdvanceTo(t)
+    return dut.GetOutputPort("viewpoint_request").Eval(context), dut.GetOutputPort("mapper_state").Eval(
+        context
+    )
+
+
+def test_initialization_manoeuvre_is_sideways_and_level():
+    dut, context = _setup(localized=False)
+    request, state = _step(dut, context, 0.05)
+    assert state.mode == "initializing" and request.request_id == 0
+    # 1.2 m of arc about a guess 5 m ahead, no elevation change.
+    assert request.camera_position_W[2] == pytest.approx(CAMERA[2])
+    assert np.linalg.norm(request.camera_position_W[:2] - CAMERA[:2]) == pytest.approx(1.2, rel=0.01)
+
+
+def test_view_command_orbits_the_virtual_camera():
+    dut, context = _setup(command=UserCommand("view", azimuth_deg=90.0, command_id=0))
+    request, state = _step(dut, context, 0.25)
+    assert state.mode == "view"
+    # Frame o's x points from the subject to the camera (+x here): azimuth 90 deg is due north,
+    # same distance and elevation, facing the subject (worked out by hand).
+    d = CAMERA - SUBJECT
+    expected = SUBJECT + np.array([0.0, np.hypot(d[0], d[1]), d[2]])
+    np.testing.assert_allclose(request.camera_position_W, expected, atol=1e-6)
+    assert np.cos(request.camera_yaw + np.pi / 2) == pytest.approx(1.0)  # looks south
+    np.testing.assert_allclose(request.subject_position_W, SUBJECT)
+
+
+def test_hold_stays_put():
+    dut, context = _setup(command=UserCommand("hold", command_id=0))
+    request, state = _step(dut, context, 0.25)
+    assert state.mode == "hold"
+    np.testing.assert_allclose(request.camera_position_W, CAMERA, atol=1e-9)
+
+
+def test_nan_navigation_issues_nothing():
+    dut, context = _setup(nav_ok=False, command=UserCommand("view", azimuth_deg=90.0, command_id=0))
+    request, _ = _step(dut, context, 0.25)
+    assert request.request_id == -1
