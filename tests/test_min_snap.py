@@ -264,7 +264,8 @@ def test_altitude_dip_and_subject_keep_out_are_infeasible():
 
 def test_waypoints_below_min_altitude_are_raised():
     result = plan_min_snap(np.array([[0.0, 0.0, 2.0, 0.0], [1.0, 0.0, 0.2, 0.0]]))
-    assert result.trajectory.value(result.trajectory.end_time())[2, 0] == pytest.approx(1.0)
+    # Raised to the 1 m floor plus the planner's 1 mm margin against solver round-off.
+    assert result.trajectory.value(result.trajectory.end_time())[2, 0] == pytest.approx(1.001)
 
 
 def test_sample_kinematics_matches_analytic_derivatives():

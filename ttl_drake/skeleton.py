@@ -100,3 +100,17 @@ def facing_heading(joints: np.ndarray) -> float:
     left = joint(joints, "left_shoulder") - joint(joints, "right_shoulder")
     forward = np.cross(left, [0.0, 0.0, 1.0])
     return float(np.arctan2(forward[1], forward[0]))
+
+
+def body_facing_heading(joints: np.ndarray) -> float:
+    """Like ``facing_heading`` but from the shoulder and the hip lines together: a lifted pose's
+    shoulders alone swing with the arms, the hips with the legs."""
+
+    def forward(a, b):
+        left = joint(joints, a) - joint(joints, b)
+        f = np.cross(left, [0.0, 0.0, 1.0])
+        n = np.linalg.norm(f)
+        return f / n if n > 1e-9 else np.zeros(3)
+
+    f = forward("left_shoulder", "right_shoulder") + forward("left_hip", "right_hip")
+    return float(np.arctan2(f[1], f[0]))

@@ -60,6 +60,7 @@ BOUNDARY_ORDER = 3
 # Relative slack on the limit checks, so that a trajectory exactly at a limit passes.
 _LIMIT_TOL = 1e-6
 _LENGTH_TOL = 1e-9
+_ALTITUDE_MARGIN = 1e-3
 KKT_SOLVER_NAME = "numpy KKT"
 # The choices of plan_min_snap's ``solver``.
 SOLVERS = ("program", "clarabel", "kkt")
@@ -614,7 +615,8 @@ def plan_min_snap(
     waypoints = np.array(waypoints, dtype=float)
     if waypoints.ndim != 2 or waypoints.shape[1] != NUM_DIMS or waypoints.shape[0] < 2:
         raise ValueError(f"waypoints must be (M + 1, 4) with M >= 1, got {waypoints.shape}")
-    waypoints[1:, 2] = np.maximum(waypoints[1:, 2], limits.min_altitude)
+    # A millimetre above the floor: the solver's ~1e-6 m errors must not dip a waypoint below it.
+    waypoints[1:, 2] = np.maximum(waypoints[1:, 2], limits.min_altitude + _ALTITUDE_MARGIN)
     if start_derivatives is not None:
         start_derivatives = np.asarray(start_derivatives, dtype=float).reshape(-1, NUM_DIMS)
     if segment_times is None:

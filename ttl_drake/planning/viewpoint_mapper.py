@@ -42,6 +42,11 @@ class MapperState:
     virtual: VirtualCamera | None = None  # in frame o
     tracking_view: VirtualCamera | None = None  # in the subject frame s
     subject_heading: float = float("nan")  # filtered facing heading
+    heading_time: float = -np.inf  # capture time of the last pose used for it
+    heading_outliers: int = 0  # consecutive measurements rejected as left/right flips
+    target_W: np.ndarray | None = None  # tracking: the last computed desired camera position
+    target_velocity_W: np.ndarray | None = None  # and its filtered rate of change
+    target_time: float = float("nan")
     last_command_id: int = -1
     init_requested: bool = False
     init_time: float = float("nan")  # when the last manoeuvre was requested
@@ -52,7 +57,7 @@ class MapperState:
 
 def subject_heading_W(pose: Skeleton3d, R_WC: np.ndarray) -> float:
     """The subject's facing heading in world from the lifted pose (rotation only: scale-free)."""
-    return sk.facing_heading(np.asarray(pose.joints) @ np.asarray(R_WC).T)
+    return sk.body_facing_heading(np.asarray(pose.joints) @ np.asarray(R_WC).T)
 
 
 class ViewpointMapper(LeafSystem):
@@ -80,10 +85,11 @@ class ViewpointMapper(LeafSystem):
         init_displacement: float = 1.2,
         init_start: float = 0.5,
         replan_distance: float = 0.15,
-        heading_time_constant: float = 0.6,
+        heading_time_constant: float = 1.2,
         offset: float = 0.0,
         mount_offset=(0.0, 0.0, 0.0),
         init_retry: float = 5.0,
+        lookahead: float = 0.6,
     ):
         super().__init__()
         # The planner flies the airframe: a requested camera position becomes the body position
@@ -98,6 +104,8 @@ class ViewpointMapper(LeafSystem):
         self._replan_distance = replan_distance
         # Low-pass on the subject's heading: the lifted shoulders jitter by a few degrees a frame.
         self._heading_gain = 1.0 - np.exp(-period / heading_time_constant)
+        self._lookahead = lookahead
+        self._velocity_gain = 1.0 - np.exp(-period / 0.8)
         self._command = self.DeclareAbstractInputPort("user_command", AbstractValue.Make(UserCommand()))
         self._localization = self.DeclareVectorInputPort("localization", LOC_SIZE)
         self._pose = self.DeclareAbstractInputPort("pose_3d_normalized", AbstractValue.Make(Skeleton3d()))
@@ -167,15 +175,28 @@ class ViewpointMapper(LeafSystem):
                     replace(new, last_command_id=command.command_id), command, t, p_cam, p_WS, localized
                 )
             elif new.mode == TRACKING and localized and np.isfinite(new.subject_heading):
-                target = to_world(new.tracking_view, p_WS, new.subject_heading, 1.0, self._fov, self._limits)
-                previous = new.desired_camera_W
-                moved = np.inf if previous is None else np.linalg.norm(target.p_WC - previous)
-                if moved > self._replan_distance:
-                    new = self._issue(new, t, target.p_WC, target.yaw, p_WS, "tracking", target.adjusted)
+                new = self._track(new, t, p_WS)
 
         if new is not s:
             state.get_mutable_abstract_state(self._state).set_value(new)
             state.get_mutable_abstract_state(self._request).set_value(new.request)
+
+    def _track(self, s: MapperState, t: float, p_WS: np.ndarray) -> MapperState:
+        """Eq. 9 every update; requests lead the moving viewpoint by ``lookahead`` seconds, since
+        each plan ends at rest and the pipeline's latency puts the drone behind."""
+        target = to_world(s.tracking_view, p_WS, s.subject_heading, 1.0, self._fov, self._limits)
+        velocity = np.zeros(3) if s.target_velocity_W is None else s.target_velocity_W
+        if s.target_W is not None and t > s.target_time:
+            measured = (target.p_WC - s.target_W) / (t - s.target_time)
+            velocity = velocity + self._velocity_gain * (measured - velocity)
+        s = replace(s, target_W=target.p_WC, target_velocity_W=velocity, target_time=t)
+        lead = target.p_WC + self._lookahead * velocity
+        lead[2] = max(lead[2], self._limits.min_altitude)
+        previous = s.desired_camera_W
+        moved = np.inf if previous is None else np.linalg.norm(lead - previous)
+        if moved > self._replan_distance:
+            s = self._issue(s, t, lead, target.yaw, p_WS, "tracking", target.adjusted)
+        return s
 
     def _initialization_request(self, s, t, p_cam, axis) -> MapperState:
         # The subject is somewhere along the optical axis: orbit a guess 5 m out, level, so the
@@ -196,12 +217,21 @@ class ViewpointMapper(LeafSystem):
         X = history.at(pose.time) if pose.valid else None
         if X is None or not np.all(np.isfinite(pose.joints)):
             return s
+        if not pose.time > s.heading_time:
+            return s  # this pose was used already
         h = subject_heading_W(pose, X.rotation().matrix())
         if not np.isfinite(s.subject_heading):
-            return replace(s, subject_heading=h)
+            return replace(s, subject_heading=h, heading_time=pose.time)
+        step = float(np.angle(np.exp(1j * (h - s.subject_heading))))
+        # A jump of more than 100 deg between frames is a left/right flip of the lifted pose, not a
+        # turn; three in a row mean the filter is wrong, so start over from the measurement.
+        if abs(step) > np.radians(100):
+            if s.heading_outliers < 2:
+                return replace(s, heading_outliers=s.heading_outliers + 1, heading_time=pose.time)
+            return replace(s, subject_heading=h, heading_outliers=0, heading_time=pose.time)
         # Filter on the circle: step a fraction of the wrapped difference.
-        step = np.angle(np.exp(1j * (h - s.subject_heading)))
-        return replace(s, subject_heading=float(s.subject_heading + self._heading_gain * step))
+        heading = float(s.subject_heading + self._heading_gain * step)
+        return replace(s, subject_heading=heading, heading_outliers=0, heading_time=pose.time)
 
     def _apply(self, s: MapperState, command: UserCommand, t, p_cam, p_WS, localized) -> MapperState:
         if command.mode == HOLD:
