@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-CLIPS = ("walk", "dance_a", "dance_b", "jump", "kick", "punch", "spin", "spinkick", "getup_faceup", "crawl")
+# Upright motions, as the paper's (standing, jumping, walking...): a lying body has no stature to fit.
+CLIPS = ("walk", "run", "dance_a", "dance_b", "jump", "kick", "punch", "spin", "spinkick")
 DISTANCES = (3.0, 5.0, 7.0, 9.0, 11.0)
 _lifter = None
 
