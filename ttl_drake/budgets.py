@@ -27,12 +27,12 @@ PAPER_RUNTIME_MS = {
 }
 # This machine (2-core CPU), milliseconds per frame: scripts/bench_runtime.py.
 MEASURED_RUNTIME_MS = {
-    "detector": 30.0,
-    "lifter": 1.5,
-    "scale": 0.5,
-    "localization": 0.2,
-    "viewpoint": 0.2,
-    "planning": 6.5,
+    "detector": 35.0,
+    "lifter": 2.3,
+    "scale": 0.7,
+    "localization": 0.04,
+    "viewpoint": 0.01,
+    "planning": 8.0,
 }
 
 
