@@ -145,6 +145,13 @@ def _launch_state(scenario: Scenario, joints0: np.ndarray) -> np.ndarray:
     return x0
 
 
+def _log_abstract(builder, name, port, model, period, offset) -> AbstractLogger:
+    """Records a structured signal once per ``period``, at ``offset`` (just after it changes)."""
+    logger = builder.AddNamedSystem(f"log_{name}", AbstractLogger(AbstractValue.Make(model), period, offset))
+    builder.Connect(port, logger.get_input_port())
+    return logger
+
+
 def _release(builder, name, port, period, offset, model=None, size=None):
     """A zero-order hold that makes a stage's result visible at its release time."""
     hold = ZeroOrderHold(period, model, offset) if model is not None else ZeroOrderHold(period, size, offset)
@@ -387,27 +394,21 @@ def MakeSimDiagram(
         builder.Connect(joints_2d, aim.GetInputPort("joints_2d"))
         builder.Connect(history.get_output_port(), aim.GetInputPort("camera_pose_history"))
         builder.Connect(localization, aim.GetInputPort("localization"))
-        abstract_loggers["plan_status"] = builder.AddNamedSystem(
-            "log_plan_status",
-            AbstractLogger(
-                AbstractValue.Make(PlanStatus()),
-                budgets.planning.period,
-                times["planning"][0] + 0.5 * _EPSILON,
-            ),
+        abstract_loggers["plan_status"] = _log_abstract(
+            builder,
+            "plan_status",
+            planner.GetOutputPort("plan_status"),
+            PlanStatus(),
+            budgets.planning.period,
+            times["planning"][0] + 0.5 * _EPSILON,
         )
-        builder.Connect(
-            planner.GetOutputPort("plan_status"), abstract_loggers["plan_status"].get_input_port()
-        )
-        abstract_loggers["mapper_state"] = builder.AddNamedSystem(
-            "log_mapper_state",
-            AbstractLogger(
-                AbstractValue.Make(MapperState()),
-                budgets.viewpoint.period,
-                times["viewpoint"][0] + 0.5 * _EPSILON,
-            ),
-        )
-        builder.Connect(
-            mapper.GetOutputPort("mapper_state"), abstract_loggers["mapper_state"].get_input_port()
+        abstract_loggers["mapper_state"] = _log_abstract(
+            builder,
+            "mapper_state",
+            mapper.GetOutputPort("mapper_state"),
+            MapperState(),
+            budgets.viewpoint.period,
+            times["viewpoint"][0] + 0.5 * _EPSILON,
         )
         shortcuts = {}
         signals = {
@@ -471,14 +472,9 @@ def MakeSimDiagram(
         ("joints_2d", joints_2d, Skeleton2d(), "detector"),
         ("pose_3d_normalized", pose_3d, Skeleton3d(), "lifter"),
     ]:
-        logger = builder.AddNamedSystem(
-            f"log_{name}",
-            AbstractLogger(
-                AbstractValue.Make(model), budgets.stage(stage).period, times[stage][1] + 0.5 * _EPSILON
-            ),
+        abstract_loggers[name] = _log_abstract(
+            builder, name, port, model, budgets.stage(stage).period, times[stage][1] + 0.5 * _EPSILON
         )
-        builder.Connect(port, logger.get_input_port())
-        abstract_loggers[name] = logger
 
     if meshcat is not None:
         from pydrake.geometry import MeshcatVisualizer
