@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from ttl_drake.scenario import DEFAULT_SCENARIO, LoadScenario, ScenarioError
+from ttl_drake.scenario import DEFAULT_SCENARIO, LoadScenario, ScenarioError, ScriptedOrbit
 
 
 def _simulate(args) -> int:
@@ -16,6 +16,14 @@ def _simulate(args) -> int:
         if args.duration <= 0:
             raise ScenarioError(f"--duration must be positive, got {args.duration}")
         scenario.duration = args.duration
+    if args.ui and isinstance(scenario.flight, ScriptedOrbit):
+        print(
+            f"ttl-drake: --ui needs a scenario whose flight is !ThroughTheLens; "
+            f"{args.scenario or DEFAULT_SCENARIO} flies a !ScriptedOrbit, which takes no commands "
+            "(try diagrams/ui_demo.yaml)",
+            file=sys.stderr,
+        )
+        return 2
     from ttl_drake.simulate import default_run_folder, run_simulation
 
     out = Path(args.out) if args.out else default_run_folder()
@@ -25,8 +33,32 @@ def _simulate(args) -> int:
 
         meshcat = Meshcat()
         print(f"Meshcat: {meshcat.web_url()}")
-    print(f"Simulating {args.scenario or DEFAULT_SCENARIO} for {scenario.duration:g} s -> {out}/")
-    summary = run_simulation(scenario, out, meshcat=meshcat, progress=not args.quiet)
+    ui = None
+    if args.ui:
+        import torch
+
+        # Real time on 2 shared cores: torch's second thread makes each lift ~100x slower
+        # (spin-waiting for a busy core) instead of faster.
+        torch.set_num_threads(1)
+        # The page's server threads wait for the GIL while the simulation holds it: hand it over
+        # every millisecond (default 5 ms) so a click reaches the UI's queue within a few ms.
+        sys.setswitchinterval(0.001)
+        from ttl_drake.ui import MakeThroughTheLensUI
+
+        try:
+            ui = MakeThroughTheLensUI(scenario, host=args.host, port=args.port, log_folder=out)
+        except OSError as e:
+            print(f"ttl-drake: cannot serve the UI on {args.host}:{args.port}: {e}", file=sys.stderr)
+            return 2
+        print(f"Through-the-lens UI: {ui.url}", flush=True)
+    print(f"Simulating {args.scenario or DEFAULT_SCENARIO} for {scenario.duration:g} s -> {out}/", flush=True)
+    try:
+        summary = run_simulation(
+            scenario, out, meshcat=meshcat, progress=not args.quiet, realtime=ui is not None, user_commands=ui
+        )
+    finally:
+        if ui is not None:
+            ui.close()
     print(
         json.dumps({k: summary[k] for k in ("real_time_factor", "render_ms_per_frame", "tracking_error_m")})
     )
@@ -50,6 +82,40 @@ def _localize(args) -> int:
     return 0
 
 
+def _fly(args) -> int:
+    from ttl_drake.fly import dry_run, fly, hardware_scenario
+
+    scenario = LoadScenario(args.scenario)
+    if args.duration is not None:
+        scenario.duration = args.duration
+    overrides = dict(
+        url=args.mavlink,
+        video=args.video,
+        allow_arming=True if args.allow_arming else None,
+        autopilot=args.autopilot,
+        gimbal=args.gimbal,
+        signing_key_file=args.signing_key,
+        takeoff_altitude=args.takeoff_altitude,
+        geofence_radius=args.geofence_radius,
+        max_altitude=args.max_altitude,
+        engage_on_start=False if args.no_engage else None,
+    )
+    scenario = hardware_scenario(scenario, **overrides)
+    if args.dry_run:
+        return dry_run(scenario, args.wait)
+    out = Path(args.out) if args.out else Path("runs") / "flight"
+    summary = fly(scenario, out, wait=args.wait, progress=not args.quiet)
+    print(
+        json.dumps(
+            {
+                k: summary.get(k)
+                for k in ("connected", "localized_fraction", "height_estimate_m", "released_to_hold")
+            }
+        )
+    )
+    return 0 if summary.get("connected") else 1
+
+
 def _clips(args) -> int:
     from ttl_drake.motion.clips import available_clips, load_clip
 
@@ -71,6 +137,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--meshcat", action="store_true", help="also show the scene in Meshcat (recording at the end)"
     )
+    p.add_argument(
+        "--ui",
+        action="store_true",
+        help="run in real time with the through-the-lens browser UI as the user (flight: !ThroughTheLens)",
+    )
+    p.add_argument(
+        "--host", default="127.0.0.1", help="address the UI listens on (default 127.0.0.1: this machine only)"
+    )
+    p.add_argument("--port", type=int, default=8000, help="port of the UI page (0: any free port)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_simulate)
     p = sub.add_parser("localize", help="localize the subject in a recording (frames + camera poses)")
@@ -80,6 +155,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lifter", default=None, help="lifter weights (default: models/lifter/lifter.pt)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_localize)
+    p = sub.add_parser("fly", help="fly a real drone over MAVLink with a real video source")
+    p.add_argument("scenario", nargs="?", default=None, help="scenario YAML (default: the default scenario)")
+    p.add_argument(
+        "--mavlink", default=None, help="connection URL, e.g. udpin:0.0.0.0:14550, tcp:127.0.0.1:5760"
+    )
+    p.add_argument("--video", default=None, help="video source: a file, a device index, or an RTSP/UDP URL")
+    p.add_argument("--dry-run", action="store_true", help="connect, read telemetry, show what would be sent")
+    p.add_argument("--allow-arming", action="store_true", help="allow arming and takeoff (off by default)")
+    p.add_argument("--autopilot", choices=("auto", "ardupilot", "px4"), default=None)
+    p.add_argument("--gimbal", choices=("auto", "v2", "mount"), default=None)
+    p.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file")
+    p.add_argument("--takeoff-altitude", type=float, default=None)
+    p.add_argument("--geofence-radius", type=float, default=None)
+    p.add_argument("--max-altitude", type=float, default=None)
+    p.add_argument("--no-engage", action="store_true", help="connect and stay in hold")
+    p.add_argument("--duration", type=float, default=None)
+    p.add_argument("--out", default=None, help="run folder (default: runs/flight)")
+    p.add_argument("--wait", type=float, default=10.0, help="seconds to wait for telemetry")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_fly)
     p = sub.add_parser("clips", help="list the motion clips in models/motions")
     p.set_defaults(func=_clips)
     args = parser.parse_args(argv)

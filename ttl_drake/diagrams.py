@@ -174,58 +174,30 @@ USER_SOURCE_INPUTS = (
 )
 
 
-def MakeSimDiagram(
-    scenario: Scenario, *, video_filename=None, meshcat=None, recording_folder=None, user_commands=None
-) -> SimDiagram:
-    """The full simulated filming diagram for ``scenario``.
+@dataclass
+class Pipeline:
+    """The onboard pipeline's signals, as wired by _AddPipeline."""
 
-    Args:
-        video_filename: where to write the camera video (None: render and time frames only).
-        meshcat: a pydrake Meshcat to visualize the scene in, or None.
-        recording_folder: also write a recording for `ttl-drake localize` there.
-        user_commands: a LeafSystem with an output port ``user_command`` (UserCommand) to use
-            instead of the scenario's scripted commands (the browser UI); any of its input ports
-            named in USER_SOURCE_INPUTS is connected to that signal.
-    """
-    builder = DiagramBuilder()
-    scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
-    AddRenderer(scene_graph, scenario.camera, scenario.scene)
-    AddGroundAndProps(scene_graph, scenario.scene, scenario.random_seed)
-    budgets = ResolveBudgets(scenario.budget, scenario.camera.fps)
-    times = StageTimes(budgets)
+    joints_2d: object
+    pose_3d: object
+    scale: object
+    localization: object
+    setpoint: object  # the TrajectorySetpoint system
+    aim: object  # the gimbal aim system
+    abstract_loggers: dict
+    shortcuts: dict
+
+
+def _AddPipeline(
+    builder, scenario: Scenario, budgets, times, vehicle, gimbal0, human=None, orbit=None, user_commands=None
+):
+    """Perception -> localization -> viewpoint -> planning -> setpoint and gimbal aim, around a
+    vehicle block (simulated or hardware). ``human`` (simulation only) feeds the projected
+    detector and the scripted orbit's ground-truth aim; ``orbit`` selects the scripted flight."""
     info = camera_info(scenario.camera)
     K = intrinsic_matrix(info)
     fov = np.radians(scenario.camera.fov_y_deg)
-
-    human = builder.AddNamedSystem("human_motion", HumanMotion(scenario.subject))
-    joints0 = human.joints_at(0.0)
-    mannequin = builder.AddNamedSystem(
-        "mannequin", MannequinGeometry(scene_graph, scenario.subject, joints0, human.clip.stature)
-    )
-    builder.Connect(human.GetOutputPort("joints_W"), mannequin.GetInputPort("joints_W"))
-    builder.Connect(
-        mannequin.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(mannequin.source_id)
-    )
-
-    scripted = isinstance(scenario.flight, ScriptedOrbit)
-    orbit = None
-    if scripted:
-        # Ground-truth flight: orbit the subject's start position, facing the way the subject faces.
-        orbit = orbit_trajectory(
-            sk.mid_hip(joints0), sk.facing_heading(joints0), scenario.flight, scenario.duration
-        )
-        x0 = initial_vehicle_state(orbit)
-    else:
-        x0 = _launch_state(scenario, joints0)
-    gimbal0 = look_angles(x0[0:3], joints0.mean(axis=0))
-
-    vehicle = builder.AddNamedSystem("vehicle", MakeSimVehicle(scenario, scene_graph, gimbal0))
-    vehicle_geometry = vehicle.GetSubsystemByName("vehicle_geometry")
-    builder.Connect(
-        vehicle.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(vehicle_geometry.source_id)
-    )
-    builder.Connect(scene_graph.get_query_output_port(), vehicle.GetInputPort("query_object"))
-
+    scripted = orbit is not None
     # --- Perception (paper Sec. III-A) -------------------------------------------------------
     detector_spec = scenario.perception.detector
     b = budgets.detector
@@ -435,6 +407,69 @@ def MakeSimDiagram(
             "2D joints projected from the true joints (perception.detector: !ProjectedDetector)"
         )
 
+    return Pipeline(joints_2d, pose_3d, scale_out, localization, setpoint, aim, abstract_loggers, shortcuts)
+
+
+def MakeSimDiagram(
+    scenario: Scenario, *, video_filename=None, meshcat=None, recording_folder=None, user_commands=None
+) -> SimDiagram:
+    """The full simulated filming diagram for ``scenario``.
+
+    Args:
+        video_filename: where to write the camera video (None: render and time frames only).
+        meshcat: a pydrake Meshcat to visualize the scene in, or None.
+        recording_folder: also write a recording for `ttl-drake localize` there.
+        user_commands: a LeafSystem with an output port ``user_command`` (UserCommand) to use
+            instead of the scenario's scripted commands (the browser UI); any of its input ports
+            named in USER_SOURCE_INPUTS is connected to that signal.
+    """
+    builder = DiagramBuilder()
+    scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
+    AddRenderer(scene_graph, scenario.camera, scenario.scene)
+    AddGroundAndProps(scene_graph, scenario.scene, scenario.random_seed)
+    budgets = ResolveBudgets(scenario.budget, scenario.camera.fps)
+    times = StageTimes(budgets)
+    info = camera_info(scenario.camera)
+    K = intrinsic_matrix(info)
+
+    human = builder.AddNamedSystem("human_motion", HumanMotion(scenario.subject))
+    joints0 = human.joints_at(0.0)
+    mannequin = builder.AddNamedSystem(
+        "mannequin", MannequinGeometry(scene_graph, scenario.subject, joints0, human.clip.stature)
+    )
+    builder.Connect(human.GetOutputPort("joints_W"), mannequin.GetInputPort("joints_W"))
+    builder.Connect(
+        mannequin.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(mannequin.source_id)
+    )
+
+    scripted = isinstance(scenario.flight, ScriptedOrbit)
+    orbit = None
+    if scripted:
+        # Ground-truth flight: orbit the subject's start position, facing the way the subject faces.
+        orbit = orbit_trajectory(
+            sk.mid_hip(joints0), sk.facing_heading(joints0), scenario.flight, scenario.duration
+        )
+        x0 = initial_vehicle_state(orbit)
+    else:
+        x0 = _launch_state(scenario, joints0)
+    gimbal0 = look_angles(x0[0:3], joints0.mean(axis=0))
+
+    vehicle = builder.AddNamedSystem("vehicle", MakeSimVehicle(scenario, scene_graph, gimbal0))
+    vehicle_geometry = vehicle.GetSubsystemByName("vehicle_geometry")
+    builder.Connect(
+        vehicle.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(vehicle_geometry.source_id)
+    )
+    builder.Connect(scene_graph.get_query_output_port(), vehicle.GetInputPort("query_object"))
+
+    pipe = _AddPipeline(builder, scenario, budgets, times, vehicle, gimbal0, human, orbit, user_commands)
+    joints_2d, pose_3d, scale_out, localization = pipe.joints_2d, pipe.pose_3d, pipe.scale, pipe.localization
+    setpoint, aim, abstract_loggers, shortcuts = (
+        pipe.setpoint,
+        pipe.aim,
+        pipe.abstract_loggers,
+        pipe.shortcuts,
+    )
+
     writer = builder.AddNamedSystem(
         "video_writer",
         CameraVideoWriter(
@@ -486,3 +521,82 @@ def MakeSimDiagram(
     return SimDiagram(
         diagram, scenario, x0, writer, loggers, abstract_loggers, shortcuts, budgets, times, orbit
     )
+
+
+@dataclass
+class HardwareDiagram:
+    """The pipeline around a MAVLink vehicle block (``vehicle`` in the diagram)."""
+
+    diagram: Diagram
+    scenario: Scenario
+    loggers: dict[str, VectorLogSink]
+    abstract_loggers: dict[str, AbstractLogger]
+    video_writer: CameraVideoWriter
+    budgets: Budgets
+
+    @property
+    def mavlink_vehicle(self):
+        return self.diagram.GetSubsystemByName("vehicle").GetSubsystemByName("mavlink_vehicle")
+
+    def Close(self) -> None:
+        from ttl_drake.hardware.diagram import CloseHardwareVehicle
+
+        CloseHardwareVehicle(self.diagram.GetSubsystemByName("vehicle"))
+
+
+def MakeHardwareDiagram(
+    scenario: Scenario, *, video_filename=None, user_commands=None, link=None
+) -> HardwareDiagram:
+    """The same pipeline as MakeSimDiagram with the vehicle block swapped for a MAVLink vehicle
+    (``scenario.vehicle: !MavlinkVehicle``) and a real video source. Building it connects; nothing
+    is commanded until the diagram runs. Call ``Close()`` when done."""
+    from pydrake.systems.primitives import ConstantVectorSource, Demultiplexer
+
+    from ttl_drake.hardware.config import MavlinkVehicle
+    from ttl_drake.hardware.diagram import MakeHardwareVehicle
+    from ttl_drake.hardware.mavlink_vehicle import LinkStatus
+
+    if not isinstance(scenario.vehicle, MavlinkVehicle):
+        raise ValueError("MakeHardwareDiagram needs scenario.vehicle: !MavlinkVehicle")
+    builder = DiagramBuilder()
+    budgets = ResolveBudgets(scenario.budget, scenario.camera.fps)
+    times = StageTimes(budgets)
+    info = camera_info(scenario.camera)
+    vehicle = builder.AddNamedSystem(
+        "vehicle", MakeHardwareVehicle(scenario.vehicle, scenario.gimbal, scenario.camera, link=link)
+    )
+    # The gimbal starts level, looking ahead; GimbalAim takes over at the first detection.
+    pipe = _AddPipeline(builder, scenario, budgets, times, vehicle, (0.0, -0.2), user_commands=user_commands)
+    # The vehicle keeps its distance to the localized subject (safety limits): pelvis position.
+    demux = builder.AddNamedSystem("localization_position", Demultiplexer([3, LOC_SIZE - 3]))
+    builder.Connect(pipe.localization, demux.get_input_port())
+    builder.Connect(demux.get_output_port(0), vehicle.GetInputPort("subject_position_W"))
+    writer = builder.AddNamedSystem(
+        "video_writer",
+        CameraVideoWriter(
+            video_filename, scenario.camera.fps, intrinsic_matrix(info), (info.width(), info.height()), False
+        ),
+    )
+    no_truth = builder.AddNamedSystem(
+        "no_ground_truth", ConstantVectorSource(np.full(3 * sk.NUM_JOINTS, np.nan))
+    )
+    builder.Connect(vehicle.GetOutputPort("color_image"), writer.GetInputPort("color_image"))
+    builder.Connect(vehicle.GetOutputPort("X_WC"), writer.GetInputPort("X_WC"))
+    builder.Connect(no_truth.get_output_port(), writer.GetInputPort("joints_W"))
+    builder.Connect(pipe.joints_2d, writer.GetInputPort("joints_2d"))
+    builder.Connect(pipe.localization, writer.GetInputPort("localization"))
+    period = 1.0 / scenario.output.log_rate
+    loggers = {
+        "vehicle_state": LogVectorOutput(vehicle.GetOutputPort("vehicle_state"), builder, period),
+        "setpoint": LogVectorOutput(pipe.setpoint.GetOutputPort("setpoint"), builder, period),
+        "gimbal_angles": LogVectorOutput(vehicle.GetOutputPort("gimbal_angles"), builder, period),
+        "scale": LogVectorOutput(pipe.scale, builder, period),
+        "localization": LogVectorOutput(pipe.localization, builder, period),
+    }
+    abstract_loggers = dict(pipe.abstract_loggers)
+    abstract_loggers["link_status"] = _log_abstract(
+        builder, "link_status", vehicle.GetOutputPort("link_status"), LinkStatus(), 0.1, 0.0
+    )
+    diagram = builder.Build()
+    diagram.set_name("ttl_drake_hardware")
+    return HardwareDiagram(diagram, scenario, loggers, abstract_loggers, writer, budgets)

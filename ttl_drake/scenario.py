@@ -17,6 +17,8 @@ from pathlib import Path
 from pydrake.common.yaml import yaml_load, yaml_load_typed
 from pydrake.systems.analysis import SimulatorConfig
 
+from ttl_drake.hardware.config import CheckMavlinkVehicle, MavlinkVehicle
+
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "diagrams" / "default.yaml"
 
 
@@ -294,7 +296,8 @@ class Scenario:
     )
     camera: CameraSpec = field(default_factory=CameraSpec)
     gimbal: GimbalSpec = field(default_factory=GimbalSpec)
-    vehicle: SimVehicle = field(default_factory=SimVehicle)
+    # The simulated quadrotor, or a real one over MAVLink (`ttl-drake fly`).
+    vehicle: SimVehicle | MavlinkVehicle = field(default_factory=SimVehicle)
     subject: SubjectSpec = field(default_factory=SubjectSpec)
     # The flight: the paper's through-the-lens loop, or a ground-truth orbit (perception tests).
     flight: ScriptedOrbit | ThroughTheLens = field(default_factory=ScriptedOrbit)
@@ -391,6 +394,12 @@ def _check_rules(s: Scenario):
                     yield f"flight.commands[{i}].elevation_deg = {c.elevation_deg} is outside [-89, 89]"
             if c.at > s.duration:
                 yield f"flight.commands[{i}].at = {c.at} s is after the end of the run ({s.duration} s)"
+    if isinstance(s.vehicle, MavlinkVehicle):
+        yield from CheckMavlinkVehicle(s.vehicle)
+        if isinstance(s.flight, ScriptedOrbit):
+            yield "flight: !ScriptedOrbit needs ground truth; a real vehicle flies !ThroughTheLens"
+        if isinstance(s.perception.detector, ProjectedDetector):
+            yield "perception.detector: !ProjectedDetector needs ground truth; use !BlazePoseDetector"
     detector = s.perception.detector
     if isinstance(detector, BlazePoseDetector) and detector.mode not in ("crop", "downscale"):
         yield f"perception.detector.mode = {detector.mode!r} must be 'crop' or 'downscale'"

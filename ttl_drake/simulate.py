@@ -23,14 +23,33 @@ def default_run_folder() -> Path:
 
 
 def run_simulation(
-    scenario: Scenario, out: Path, *, meshcat=None, progress: bool = True, realtime: bool = False
+    scenario: Scenario,
+    out: Path,
+    *,
+    meshcat=None,
+    progress: bool = True,
+    realtime: bool = False,
+    user_commands=None,
 ) -> dict:
-    """Builds and runs the simulated diagram; writes the run folder; returns the summary."""
+    """Builds and runs the simulated diagram; writes the run folder; returns the summary.
+
+    Args:
+        realtime: pace the simulation at the wall clock (Simulator target realtime rate 1).
+        user_commands: a user-command source to use instead of the scenario's script (the browser
+            UI, MakeSimDiagram's ``user_commands``); its ``command_times`` (simulated times of
+            the commands it gave), if it has them, feed the summary's planning ``responses``.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     video = out / "camera.mp4" if scenario.output.video else None
     recording = out / "recording" if scenario.output.recording else None
-    sim = MakeSimDiagram(scenario, video_filename=video, meshcat=meshcat, recording_folder=recording)
+    sim = MakeSimDiagram(
+        scenario,
+        video_filename=video,
+        meshcat=meshcat,
+        recording_folder=recording,
+        user_commands=user_commands,
+    )
     write_diagram_picture(sim, out)
 
     simulator = Simulator(sim.diagram)
@@ -65,8 +84,11 @@ def run_simulation(
     signals = collect_signals(sim, context)
     signals["true_height"] = np.array(scenario.subject.height)
     signals["planning_latency"] = np.array(sim.budgets.planning.latency)
-    commands = getattr(scenario.flight, "commands", [])
-    signals["command_times"] = np.array([c.at for c in commands])
+    if user_commands is not None and hasattr(user_commands, "command_times"):
+        signals["command_times"] = np.array(user_commands.command_times)
+    else:
+        commands = getattr(scenario.flight, "commands", [])
+        signals["command_times"] = np.array([c.at for c in commands])
     np.savez_compressed(out / "signals.npz", **signals)
     summary = summarize(sim, signals, wall)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

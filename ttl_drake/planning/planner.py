@@ -297,9 +297,17 @@ class TrajectoryPlanner(LeafSystem):
     def _update(self, context, state):
         request = self._request_port.Eval(context)
         status = context.get_abstract_state(self._status_index).get_value()
+        trajectory = context.get_abstract_state(self._trajectory_index).get_value()
+        if not np.all(np.isfinite(trajectory.value(trajectory.end_time()))):
+            # No finite vehicle state at initialization (a real vehicle's first telemetry can come
+            # later): hover where the vehicle is as soon as it reports.
+            x = self._vehicle_state_port.Eval(context)
+            if not (np.all(np.isfinite(x[0:3])) and np.isfinite(x[5])):
+                return
+            trajectory = hover_trajectory(x[0:3], float(x[5]), context.get_time())
+            state.get_mutable_abstract_state(self._trajectory_index).set_value(trajectory)
         if request.request_id == NO_REQUEST or request.request_id == status.last_request_id:
             return
-        trajectory = context.get_abstract_state(self._trajectory_index).get_value()
         new, new_status = replan(
             trajectory, context.get_time(), request, self._config, self._latency, status.active_request_id
         )

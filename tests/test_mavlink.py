@@ -1,0 +1,704 @@
+"""The hardware vehicle block: frames, safety limits, the MAVLink link and the Drake block, flown
+against a MAVLink 2 vehicle emulator on 127.0.0.1 (tests/mavlink_emulator.py), and the video source.
+
+Expected values are worked by hand (frames, limits), come from Drake (RollPitchYaw), or are the
+emulator's own vehicle state; none is the code's own output fed back.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import threading
+import time
+from dataclasses import field, make_dataclass
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from mavlink_emulator import VehicleEmulator, _supported_type_mask
+from pydrake.common.yaml import yaml_load_typed
+from pydrake.math import RollPitchYaw, RotationMatrix
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource
+
+from ttl_drake.control.tracking_controller import body_rates_from_rpy_rates, hover_setpoint
+from ttl_drake.hardware import frames
+from ttl_drake.hardware.config import CheckMavlinkVehicle, MavlinkVehicle
+from ttl_drake.hardware.diagram import CloseHardwareVehicle, MakeHardwareVehicle
+from ttl_drake.hardware.mavlink_link import (
+    TYPE_MASK_FULL,
+    TYPE_MASK_POSITION_YAW,
+    LinkSnapshot,
+    MavlinkLink,
+    Received,
+    load_signing_key,
+    mavlink,
+    mode_name,
+    px4_custom_mode,
+    set_mode_params,
+)
+from ttl_drake.hardware.mavlink_vehicle import (
+    DryRun,
+    SafetyLimits,
+    Supervision,
+    limit_setpoint,
+    project_position,
+    supervise,
+    telemetry_from_snapshot,
+)
+from ttl_drake.hardware.video_source import VideoSource
+from ttl_drake.scenario import CameraSpec, GimbalSpec, SimVehicle, _check_fields
+from ttl_drake.world.gimbal import camera_pose
+
+# ---------------------------------------------------------------------------------------------
+# Frames
+# ---------------------------------------------------------------------------------------------
+
+
+def test_positions_and_velocities_by_hand():
+    # 1 m north, 2 m east, 3 m up (z = -3 down) is x = 2 (east), y = 1 (north), z = 3 in W.
+    np.testing.assert_allclose(frames.ned_to_world([1, 2, -3]), [2, 1, 3])
+    np.testing.assert_allclose(frames.world_to_ned([2, 1, 3]), [1, 2, -3])
+    v = np.random.default_rng(0).normal(size=(20, 3))
+    np.testing.assert_allclose(frames.world_to_ned(frames.ned_to_world(v)), v)
+    assert np.isclose(np.linalg.det(frames.R_NED_W), 1.0) and np.isclose(np.linalg.det(frames.R_FRD_B), 1.0)
+
+
+def test_yaw_by_hand():
+    # North is +y (90 deg counter-clockwise from east); east is 0; west is 180.
+    assert np.isclose(frames.yaw_ned_to_world(0.0), np.pi / 2)
+    assert np.isclose(frames.yaw_ned_to_world(np.pi / 2), 0.0)
+    assert np.isclose(abs(frames.yaw_ned_to_world(-np.pi / 2)), np.pi)
+    for yaw in np.linspace(-3, 3, 13):
+        assert np.isclose(frames.yaw_world_to_ned(frames.yaw_ned_to_world(yaw)), yaw)
+    assert frames.yaw_rate_ned_to_world(0.2) == -0.2  # clockwise -> counter-clockwise
+
+
+def test_attitude_by_hand():
+    # Level, nose north: R_WB is a 90 deg turn about z (body x along world +y).
+    R = frames.R_WB_from_ned_quaternion([1, 0, 0, 0])
+    np.testing.assert_allclose(R, RotationMatrix.MakeZRotation(np.pi / 2).matrix(), atol=1e-12)
+    # Nose up 10 deg (FRD pitch +10): the body x axis climbs; QuadrotorPlant's pitch is -10 deg.
+    q = frames.ned_quaternion_from_euler(0.0, np.radians(10), np.pi / 2)  # heading east
+    rpy = frames.rpy_world_from_ned_quaternion(q)
+    np.testing.assert_allclose(rpy, [0.0, np.radians(-10), 0.0], atol=1e-12)
+    assert frames.R_WB_from_ned_quaternion(q)[2, 0] > 0
+    # Right wing down 20 deg: same roll sign in both (the left wing, body +y, goes up).
+    q = frames.ned_quaternion_from_euler(np.radians(20), 0.0, 0.0)
+    rpy = frames.rpy_world_from_ned_quaternion(q)
+    np.testing.assert_allclose(rpy, [np.radians(20), 0.0, np.pi / 2], atol=1e-12)
+    assert frames.R_WB_from_ned_quaternion(q)[2, 1] > 0
+
+
+def test_attitude_round_trips_and_drake_rpy():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        rpy = rng.uniform([-1.2, -1.4, -np.pi], [1.2, 1.4, np.pi])
+        R_WB = RollPitchYaw(rpy).ToRotationMatrix().matrix()
+        q = frames.ned_quaternion_from_R_WB(R_WB)
+        np.testing.assert_allclose(frames.R_WB_from_ned_quaternion(q), R_WB, atol=1e-12)
+        np.testing.assert_allclose(frames.rpy_world_from_ned_quaternion(q), rpy, atol=1e-9)
+        R_any = frames.rotation_from_quaternion(rng.normal(size=4))
+        drake = RollPitchYaw(RotationMatrix(R_any)).vector()
+        np.testing.assert_allclose(frames.rpy_from_rotation(R_any), drake, atol=1e-9)
+    assert np.all(np.isnan(frames.rpy_world_from_ned_quaternion([0, 0, 0, 0])))
+
+
+def test_body_rates_by_hand_and_round_trip():
+    # A clockwise (seen from above) yaw rate of 0.1 rad/s while level: our yaw rate is -0.1.
+    x = frames.vehicle_state_from_ned([0, 0, -2], [1, 0, 0], [1, 0, 0, 0], [0, 0, 0.1])
+    np.testing.assert_allclose(x[9:12], [0, 0, -0.1], atol=1e-12)
+    np.testing.assert_allclose(x[0:3], [0, 0, 2])
+    np.testing.assert_allclose(x[6:9], [0, 1, 0])  # flying north is +y
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        rpy, rates = rng.uniform(-1, 1, 3), rng.normal(size=3)
+        w = body_rates_from_rpy_rates(rpy, rates)
+        np.testing.assert_allclose(frames.rpy_rates_from_body_rates(rpy, w), rates, atol=1e-9)
+
+
+def test_gimbal_attitude_by_hand():
+    # Looking east, 30 deg down, yaw in the earth frame: our [yaw 0, pitch -30 deg].
+    q = frames.ned_quaternion_from_euler(0.0, np.radians(-30), np.pi / 2)
+    earth = mavlink.GIMBAL_DEVICE_FLAGS_YAW_LOCK
+    np.testing.assert_allclose(
+        frames.gimbal_angles_from_device_quaternion(q, earth, 0.0), [0, np.radians(-30)]
+    )
+    # The same q relative to a vehicle heading east: 90 + 90 = 180 deg (south) is -90 deg in W.
+    vehicle = mavlink.GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME | mavlink.GIMBAL_DEVICE_FLAGS_YAW_LOCK
+    angles = frames.gimbal_angles_from_device_quaternion(q, vehicle, np.pi / 2)
+    assert np.isclose(angles[0], -np.pi / 2) and np.isclose(angles[1], np.radians(-30))
+    assert not frames.gimbal_yaw_is_earth_frame(0)  # follow mode: vehicle frame
+    q2 = frames.gimbal_device_quaternion(1.0, -0.4)
+    np.testing.assert_allclose(frames.gimbal_angles_from_device_quaternion(q2, earth, 0.0), [1.0, -0.4])
+
+
+def test_mode_encodings_and_type_masks():
+    assert set_mode_params("ardupilot", "GUIDED") == (1.0, 4.0, 0.0)
+    assert set_mode_params("px4", "OFFBOARD") == (1.0, 6.0, 0.0)
+    assert set_mode_params("px4", "AUTO.LOITER") == (1.0, 4.0, 3.0)
+    assert px4_custom_mode(6) == 6 << 16 == 393216
+    assert mode_name("px4", px4_custom_mode(4, 3)) == "AUTO.LOITER"
+    assert mode_name("ardupilot", 17) == "BRAKE"
+    with pytest.raises(ValueError):
+        set_mode_params("ardupilot", "OFFBOARD")
+    # Bits from common.xml: X 1 ... AZ 256, FORCE_SET 512, YAW 1024, YAW_RATE 2048.
+    assert TYPE_MASK_FULL == 0
+    assert TYPE_MASK_POSITION_YAW == 8 | 16 | 32 | 64 | 128 | 256 | 2048 == 2552
+    assert _supported_type_mask(TYPE_MASK_FULL) and _supported_type_mask(TYPE_MASK_POSITION_YAW)
+    assert not _supported_type_mask(512) and not _supported_type_mask(0b110)  # force; half a group
+
+
+def test_spec_loads_with_its_yaml_tag_and_is_checked():
+    # How scenario.Scenario will hold it (made at run time: this module's annotations are strings).
+    Schema = make_dataclass(
+        "Schema", [("vehicle", SimVehicle | MavlinkVehicle, field(default_factory=SimVehicle))], kw_only=True
+    )
+    data = "vehicle: !MavlinkVehicle {url: 'udpin:0.0.0.0:14550', allow_arming: true, max_speed: 50}"
+    loaded = yaml_load_typed(schema=Schema, data=data)
+    assert isinstance(loaded.vehicle, MavlinkVehicle) and loaded.vehicle.allow_arming
+    assert list(_check_fields(loaded, "")) == ["vehicle.max_speed = 50.0 is outside [0.1, 20.0]"]
+    assert list(CheckMavlinkVehicle(MavlinkVehicle())) == []
+    bad = list(CheckMavlinkVehicle(MavlinkVehicle(autopilot="inav", gimbal="x", takeoff_altitude=50.0)))
+    assert len(bad) == 3 and "vehicle.autopilot" in bad[0]
+
+
+def test_signing_key_files(tmp_path):
+    (tmp_path / "raw").write_bytes(bytes(range(32)))
+    (tmp_path / "hex").write_text(bytes(range(32)).hex() + "\n")
+    (tmp_path / "pass").write_text("correct horse\n")
+    assert load_signing_key(tmp_path / "raw") == load_signing_key(tmp_path / "hex") == bytes(range(32))
+    assert load_signing_key(tmp_path / "pass") == hashlib.sha256(b"correct horse").digest()
+
+
+# ---------------------------------------------------------------------------------------------
+# Safety limits
+# ---------------------------------------------------------------------------------------------
+LIMITS = SafetyLimits(center_xy=(0.0, 0.0), geofence_radius=30.0, max_altitude=20.0, max_speed=1.5)
+
+
+def test_projection_by_hand():
+    p, why = project_position([1, 2, -3], LIMITS)
+    np.testing.assert_allclose(p, [1, 2, 1])
+    assert why == ["altitude"]
+    p, why = project_position([100, 0, 5], LIMITS)
+    np.testing.assert_allclose(p, [30, 0, 5])
+    assert why == ["geofence"]
+    # 0.5 m from a subject at the same height: pushed out horizontally to 2 m.
+    p, why = project_position([0.5, 0, 1.5], LIMITS, subject=[0, 0, 1.5])
+    np.testing.assert_allclose(p, [2, 0, 1.5], atol=1e-8)
+    # 1.2 m above the subject: 2 m needs sqrt(4 - 1.44) = 1.6 m horizontally.
+    p, _ = project_position([0.1, 0, 2.7], LIMITS, subject=[0, 0, 1.5])
+    np.testing.assert_allclose(p, [1.6, 0, 2.7], atol=1e-8)
+
+
+def test_carrot_accelerates_cruises_and_stops_on_the_goal():
+    dt, target = 0.05, None
+    sp = hover_setpoint([10.0, 0.0, 2.0], yaw=0.3)
+    positions = []
+    for _ in range(400):
+        target = limit_setpoint(sp, target, [0, 0, 2], 0.0, LIMITS, dt)
+        positions.append(target.position)
+    x = np.array(positions)[:, 0]
+    speed = np.diff(np.concatenate([[0.0], x])) / dt
+    # First step: a * dt^2 = 2.5 * 0.05^2; cruise at 1.5 m/s; never past the goal; stops on it.
+    assert np.isclose(x[0], 2.5 * dt * dt)
+    assert np.isclose(speed.max(), 1.5) and np.all(np.abs(np.diff(speed)) <= 2.5 * dt + 1e-9)
+    assert x.max() <= 10 + 1e-9 and np.isclose(x[-1], 10.0)
+    assert np.isclose(target.yaw, 0.3)
+
+
+def test_non_finite_setpoint_holds_previous_target():
+    first = limit_setpoint(hover_setpoint([0, 0, 3]), None, [0, 0, 3], 0.2, LIMITS, 0.05)
+    held = limit_setpoint(np.full(14, np.nan), first, [0, 0, 3], 0.2, LIMITS, 0.05)
+    np.testing.assert_allclose(held.position, first.position)
+    assert "non-finite setpoint: hold" in held.limited and np.isclose(held.yaw, first.yaw)
+
+
+finite = st.floats(-1e4, 1e4, allow_nan=False)
+maybe_bad = st.one_of(finite, finite, finite, st.just(np.nan), st.just(np.inf), st.floats(-1e9, 1e9))
+setpoints = st.lists(maybe_bad, min_size=14, max_size=14)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    radius=st.floats(2.0, 100.0),
+    max_alt=st.floats(2.0, 50.0),
+    vmax=st.floats(0.2, 8.0),
+    amax=st.floats(0.2, 8.0),
+    dt=st.floats(0.01, 0.1),
+    center=st.tuples(st.floats(-50, 50), st.floats(-50, 50)),
+    start=st.tuples(st.floats(-200, 200), st.floats(-200, 200), st.floats(-10, 80)),
+    sequence=st.lists(setpoints, min_size=1, max_size=12),
+)
+def test_no_target_leaves_the_fence_altitude_band_or_speed_limits(
+    radius, max_alt, vmax, amax, dt, center, start, sequence
+):
+    limits = SafetyLimits(
+        center_xy=center, geofence_radius=radius, max_altitude=max_alt, max_speed=vmax, max_acceleration=amax
+    )
+    previous = None
+    for sp in sequence:
+        t = limit_setpoint(np.array(sp), previous, np.array(start), 0.0, limits, dt)
+        assert limits.min_altitude - 1e-9 <= t.position[2] <= max_alt + 1e-9
+        assert np.linalg.norm(t.position[:2] - np.array(center)) <= radius * (1 + 1e-9)
+        assert np.linalg.norm(t.velocity) <= vmax * (1 + 1e-9)
+        assert np.linalg.norm(t.acceleration) <= amax * (1 + 1e-9)
+        assert abs(t.yaw_rate) <= limits.max_yaw_rate + 1e-12 and np.isfinite(t.yaw)
+        if previous is not None:
+            assert np.linalg.norm(t.position - previous.position) <= vmax * dt * (1 + 1e-9) + 1e-12
+        previous = t
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    subject=st.tuples(st.floats(-10, 10), st.floats(-10, 10), st.floats(0, 3)),
+    sequence=st.lists(
+        st.tuples(st.floats(-12, 12), st.floats(-12, 12), st.floats(-2, 6)), min_size=1, max_size=8
+    ),
+)
+def test_targets_keep_their_distance_from_the_subject(subject, sequence):
+    limits = SafetyLimits(
+        geofence_radius=40.0, min_subject_distance=2.0, max_speed=100.0, max_acceleration=1e4
+    )
+    previous = None
+    for p in sequence:
+        t = limit_setpoint(
+            hover_setpoint(p), previous, [15, 0, 2], 0.0, limits, 0.05, subject=np.array(subject)
+        )
+        assert np.linalg.norm(t.position - np.array(subject)) >= 2.0 - 1e-6
+        previous = t
+
+
+def _snapshot(t, *, mode="GUIDED", armed=True, connected=True, z=3.0, msg_time=None) -> LinkSnapshot:
+    """A hand-made link snapshot: ArduPilot hovering at height ``z``, heading north."""
+    received = t if msg_time is None else msg_time
+    pos = mavlink.MAVLink_local_position_ned_message(0, 0.0, 0.0, -z, 0.0, 0.0, 0.0)
+    att = mavlink.MAVLink_attitude_quaternion_message(0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0, 0, 0, 0])
+    messages = {"LOCAL_POSITION_NED": Received(pos, received), "ATTITUDE_QUATERNION": Received(att, received)}
+    return LinkSnapshot(
+        time=t, connected=connected, autopilot="ardupilot", mode=mode, armed=armed, messages=messages
+    )
+
+
+def test_supervisor_holds_without_fighting_the_pilot():
+    spec = MavlinkVehicle()
+    setpoint = hover_setpoint([1.0, 0.0, 3.0])
+
+    def step(sup, snap, engage_requests=0):
+        return supervise(sup, snap, telemetry_from_snapshot(snap, 0.5), setpoint, None, spec, engage_requests)
+
+    sup = step(Supervision(), _snapshot(0.0))  # airborne in GUIDED, armed: engaged at once
+    assert sup.phase == "engaged" and sup.mode_wanted == "GUIDED" and sup.target is not None
+    sup = step(sup, _snapshot(0.05, mode="LOITER"))  # the pilot takes over
+    assert sup.phase == "hold" and sup.target is None and sup.mode_wanted is None
+    assert "LOITER" in sup.failsafe_reason
+    sup = step(sup, _snapshot(0.1), engage_requests=1)
+    assert sup.phase == "engaged"
+    # Stale telemetry: ask for BRAKE until the vehicle is in it, then leave the mode alone.
+    sup = step(sup, _snapshot(1.0, msg_time=0.1))
+    assert sup.phase == "hold" and sup.mode_wanted == "BRAKE" and sup.failsafe_count == 2
+    sup = step(sup, _snapshot(1.05, mode="BRAKE", msg_time=0.1))
+    assert sup.mode_wanted is None
+    sup = step(sup, _snapshot(1.1, mode="LOITER", msg_time=0.1))
+    assert sup.mode_wanted is None and sup.phase == "hold"
+    # No link: no request can be made; once it is back, BRAKE is asked for again.
+    sup = step(sup, _snapshot(1.2, connected=False, mode="LOITER"))
+    sup = step(sup, _snapshot(1.3, mode="RTL"))
+    assert sup.phase == "hold" and sup.mode_wanted == "BRAKE"
+
+
+# ---------------------------------------------------------------------------------------------
+# The link against the emulator
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture
+def cleanup():
+    """Things to close or stop at the end of a test, whatever happens."""
+    items = []
+    yield items
+    for item in reversed(items):
+        (item.stop if isinstance(item, VehicleEmulator) else item.close)()
+    errors = [e for item in items if isinstance(item, VehicleEmulator) for e in item.errors]
+    assert not errors, errors
+
+
+def _link(cleanup, **kwargs) -> MavlinkLink:
+    kwargs.setdefault("arming_retry_interval", 0.1)
+    link = MavlinkLink("udpin:127.0.0.1:0", **kwargs).start()
+    cleanup.append(link)
+    return link
+
+
+def _emulator(cleanup, port, **kwargs) -> VehicleEmulator:
+    emu = VehicleEmulator(port, **kwargs).start()
+    cleanup.append(emu)
+    return emu
+
+
+def _telemetry(s) -> bool:
+    return s.connected and "LOCAL_POSITION_NED" in s.messages and "ATTITUDE_QUATERNION" in s.messages
+
+
+def test_emulator_streams_only_heartbeat_until_asked_then_the_link_gets_telemetry(cleanup):
+    # A bare listener that never asks: HEARTBEAT only (at 1 Hz), like a fresh autopilot.
+    from pymavlink import mavutil
+
+    bare = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=250)
+    cleanup.append(bare)
+    emu = _emulator(cleanup, bare.port.getsockname()[1])
+    seen, deadline = set(), time.monotonic() + 1.1
+    while time.monotonic() < deadline:
+        m = bare.recv_match(blocking=True, timeout=0.05)
+        if m is not None:
+            seen.add(m.get_type())
+    assert seen == {"HEARTBEAT"}
+    emu.stop()
+
+    link = _link(cleanup)
+    _emulator(cleanup, link.local_port)
+    s = link.wait_for(_telemetry, 2.0)
+    assert s is not None and s.autopilot == "ardupilot" and s.mode == "STABILIZE" and not s.armed
+    assert link.wait_for(lambda s: "GIMBAL_DEVICE_ATTITUDE_STATUS" in s.messages, 1.0) is not None
+    assert s.heartbeat_age < 0.5 and s.counters.get("bad_data", 0) == 0
+
+
+def test_arming_only_when_allowed_then_retried_until_accepted(cleanup):
+    link = _link(cleanup, allow_arming=False)
+    emu = _emulator(cleanup, link.local_port, mode="GUIDED")
+    assert link.wait_for(_telemetry, 2.0)
+    link.set_intents(mode="GUIDED", arm=True)
+    time.sleep(0.6)
+    arm = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+    assert not any(c == arm for c, _ in emu.commands) and not emu.armed
+    assert "not allowed" in link.snapshot().arming
+
+    link2 = _link(cleanup, allow_arming=True)
+    emu2 = _emulator(cleanup, link2.local_port, mode="GUIDED", arm_refusals=3)
+    assert link2.wait_for(_telemetry, 2.0)
+    link2.set_intents(mode="GUIDED", arm=True)
+    statuses = set()
+    s = link2.wait_for(lambda s: statuses.add(s.arming) or s.armed, 5.0)
+    assert s is not None and emu2.armed
+    assert sum(c == arm for c, _ in emu2.commands) == 4  # three refusals, then accepted, no more
+    assert any("refused" in a and "PreArm: EKF3" in a for a in statuses)
+    assert s.counters["arming_refused"] == 3 and "accepted on attempt 4" in s.arming
+
+
+def test_commands_are_retried_and_only_their_own_ack_counts(cleanup):
+    link = _link(cleanup, ack_timeout=0.15)
+    # The first two COMMAND_LONGs vanish; every real ack is preceded by a stray FAILED ack for
+    # another command.
+    _emulator(cleanup, link.local_port, drop_commands=2, stray_acks=True)
+    assert link.wait_for(_telemetry, 3.0), "the first SET_MESSAGE_INTERVAL was never retried"
+    result = link.command(mavlink.MAV_CMD_DO_SET_MODE, set_mode_params("ardupilot", "GUIDED"))
+    assert result.accepted and result.attempts == 1
+    assert link.command(31000, ()).result == mavlink.MAV_RESULT_UNSUPPORTED
+    s = link.wait_for(lambda s: s.mode == "GUIDED", 1.0)
+    assert s.counters["command_retries"] >= 2 and s.counters["unmatched_acks"] >= 3
+
+
+def test_malformed_duplicate_and_out_of_order_messages_are_survived(cleanup):
+    link = _link(cleanup)
+    emu = _emulator(cleanup, link.local_port)
+    assert link.wait_for(_telemetry, 2.0)
+    emu.paused.add("LOCAL_POSITION_NED")
+    time.sleep(0.05)
+    rng = np.random.default_rng(3)
+    good = emu.mav.local_position_ned_encode(emu.time_boot_ms(), 1, 2, -3, 0, 0, 0).pack(emu.mav)
+    for i in range(100):
+        emu.send_raw(bytes(rng.integers(0, 256, rng.integers(1, 300), dtype=np.uint8)))
+        emu.send_raw(b"\xfd" + bytes(rng.integers(0, 256, rng.integers(0, 40), dtype=np.uint8)))
+        if i % 10 == 9:
+            time.sleep(0.005)  # a burst must not overflow the socket's receive buffer (a drop, not a bug)
+    emu.send_raw(good[:15])  # truncated
+    emu.send_raw(good[:-1] + bytes([good[-1] ^ 0xFF]))  # bad CRC
+    # pymavlink parses the datagrams as one byte stream: a garbage header may swallow up to 280
+    # bytes after it (newer telemetry then replaces what it hid). Bound that before the checks.
+    emu.send_raw(bytes(300))
+    t = emu.time_boot_ms() + 1000
+    newest = emu.mav.local_position_ned_encode(t, 5, 6, -7, 0, 0, 0).pack(emu.mav)
+    emu.send_raw(newest)
+    emu.send_raw(newest)  # duplicate
+    emu.send(emu.mav.local_position_ned_encode(t - 500, 99, 99, -99, 0, 0, 0))  # older: reordered
+    other = mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
+    emu.send_raw(other.local_position_ned_encode(t + 10, 42, 42, -42, 0, 0, 0).pack(other))
+    emu.send(emu.mav.command_ack_encode(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 255, 190))  # nobody asked
+    s = link.wait_for(
+        lambda s: s.counters.get("out_of_order", 0) >= 1 and s.counters.get("duplicates", 0) >= 1, 2
+    )
+    assert s is not None, link.snapshot().counters
+    p = s.messages["LOCAL_POSITION_NED"].msg
+    assert (p.x, p.y, p.z) == (5, 6, -7)  # the newest, not the last to arrive
+    assert (
+        s.counters["bad_data"] > 0 and s.counters["other_system"] >= 1 and s.counters["unmatched_acks"] >= 1
+    )
+    emu.paused.clear()
+    assert link.wait_for(lambda s: s.connected and s.age("HEARTBEAT") < 0.3, 1.0)
+    assert link._thread.is_alive()
+
+
+def test_signing(cleanup, tmp_path):
+    (tmp_path / "key").write_text("ttl drake test key")
+    key = hashlib.sha256(b"ttl drake test key").digest()
+    spec = MavlinkVehicle(url="udpin:127.0.0.1:0", signing_key_file=str(tmp_path / "key"))
+    link = MavlinkLink.FromSpec(spec).start()
+    cleanup.append(link)
+    _emulator(cleanup, link.local_port, signing_key=key)
+    s = link.wait_for(_telemetry, 2.0)
+    assert s is not None and s.messages["LOCAL_POSITION_NED"].msg.get_signed()
+    # Without the key our requests are rejected by the signing vehicle: no telemetry ever.
+    unsigned = _link(cleanup)
+    emu = _emulator(cleanup, unsigned.local_port, signing_key=key)
+    assert unsigned.wait_for(lambda s: s.connected, 2.0)
+    time.sleep(0.5)
+    assert "LOCAL_POSITION_NED" not in unsigned.snapshot().messages and emu.bad_data > 0
+
+
+def test_dry_run_reads_telemetry_and_sends_no_command(cleanup):
+    probe = MavlinkLink("udpin:127.0.0.1:0", dry_run=True, allow_arming=True)
+    probe.start()
+    cleanup.append(probe)
+    emu = _emulator(cleanup, probe.local_port, position_ned=(4, 3, 0))
+    spec = MavlinkVehicle(url="unused", allow_arming=True)
+    report = DryRun(spec, GimbalSpec(), gimbal_command=(0.5, -0.2), timeout=3.0, link=probe)
+    assert report.connected and report.telemetry == "ok"
+    np.testing.assert_allclose(report.vehicle_state[0:3], [3, 4, 0], atol=1e-6)  # NED (4, 3, 0)
+    kinds = [m.get("intent", m["mavpackettype"]) for m in report.would_send]
+    assert "DO_SET_MODE GUIDED" in kinds and "COMPONENT_ARM_DISARM arm" in kinds, kinds
+    target = next(m for m in report.would_send if m["mavpackettype"] == "SET_POSITION_TARGET_LOCAL_NED")
+    assert target["type_mask"] == 0 and target["coordinate_frame"] == mavlink.MAV_FRAME_LOCAL_NED
+    assert np.isclose(target["z"], -1.0) and "altitude" in report.limits_applied  # the 1 m floor
+    assert "would send (nothing was)" in report.summary()
+    time.sleep(0.1)
+    assert set(emu.received) <= {"HEARTBEAT", "COMMAND_LONG"}
+    assert {c for c, _ in emu.commands} == {mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
+    assert not emu.targets and not emu.armed and emu.mode == "STABILIZE"
+
+
+# ---------------------------------------------------------------------------------------------
+# The Drake block against the emulator (real time)
+# ---------------------------------------------------------------------------------------------
+class Rig:
+    """The hardware block with constant setpoint and gimbal command sources, in a Simulator."""
+
+    def __init__(self, cleanup, spec: MavlinkVehicle, setpoint, gimbal_command=(0.2, -0.3)):
+        builder = DiagramBuilder()
+        self.block = builder.AddNamedSystem(
+            "vehicle", MakeHardwareVehicle(spec, GimbalSpec(), CameraSpec(width=64, height=48, fps=10))
+        )
+        cleanup.append(self)
+        self.vehicle = self.block.GetSubsystemByName("mavlink_vehicle")
+        self.setpoint = builder.AddSystem(ConstantVectorSource(np.asarray(setpoint, float)))
+        self.gimbal = builder.AddSystem(ConstantVectorSource(np.asarray(gimbal_command, float)))
+        builder.Connect(self.setpoint.get_output_port(), self.block.GetInputPort("setpoint"))
+        builder.Connect(self.gimbal.get_output_port(), self.block.GetInputPort("gimbal_command"))
+        self.diagram = builder.Build()
+        self.simulator = Simulator(self.diagram)
+        self.simulator.set_target_realtime_rate(1.0)
+        self.context = self.simulator.get_mutable_context()
+
+    @property
+    def port(self) -> int:
+        return self.vehicle.link.local_port
+
+    def run(self, duration: float) -> None:
+        self.simulator.AdvanceTo(self.context.get_time() + duration)
+
+    def out(self, name: str):
+        return self.block.GetOutputPort(name).Eval(self.block.GetMyContextFromRoot(self.context))
+
+    def close(self) -> None:
+        CloseHardwareVehicle(self.block)
+
+
+def _spec(**kwargs) -> MavlinkVehicle:
+    defaults = dict(url="udpin:127.0.0.1:0", arming_retry_interval=0.1, takeoff_altitude=2.0, max_speed=2.0)
+    return MavlinkVehicle(**{**defaults, **kwargs})
+
+
+def test_closed_loop_from_the_ground_to_a_waypoint(cleanup):
+    rig = Rig(cleanup, _spec(allow_arming=True), hover_setpoint([3.0, 2.0, 2.5], yaw=0.5))
+    emu = _emulator(cleanup, rig.port, arm_refusals=2)
+    rig.run(6.0)
+    status = rig.out("link_status")
+    assert status.phase == "engaged" and status.mode == "GUIDED" and status.armed, status
+    # The emulator's own vehicle (NED) is at the waypoint: east 3, north 2, up 2.5, heading 0.5.
+    s = emu.state()
+    np.testing.assert_allclose(s["p"], [2.0, 3.0, -2.5], atol=0.1)
+    assert abs(frames.yaw_ned_to_world(s["yaw"]) - 0.5) < 0.05
+    np.testing.assert_allclose(rig.out("vehicle_state")[0:3], [3.0, 2.0, 2.5], atol=0.1)
+    assert emu.rejected_targets == 0 and len(emu.targets) > 40
+    assert all(
+        t["type_mask"] == TYPE_MASK_FULL and t["frame"] == mavlink.MAV_FRAME_LOCAL_NED for t in emu.targets
+    )
+    # Streamed at >= 20 Hz, never faster than max_speed, never below 1 m (z <= -1 in NED).
+    times = np.array([t["time"] for t in emu.targets])
+    assert np.median(np.diff(times)) < 0.06
+    assert all(math.dist((0, 0, 0), (t["vx"], t["vy"], t["vz"])) <= 2.0 + 1e-6 for t in emu.targets)
+    assert all(t["z"] <= -1.0 + 1e-6 for t in emu.targets)
+    # Three arming attempts (two refused); the takeoff; the gimbal over protocol v2, reporting.
+    assert sum(c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM for c, _ in emu.commands) == 3
+    assert any(c == mavlink.MAV_CMD_NAV_TAKEOFF for c, _ in emu.commands)
+    assert status.gimbal_protocol == "v2"
+    np.testing.assert_allclose(rig.out("gimbal_angles"), [0.2, -0.3], atol=1e-3)
+    X_WC = rig.out("X_WC")
+    expected = camera_pose(rig.out("vehicle_state"), rig.out("gimbal_angles"), GimbalSpec().mount_offset)
+    assert X_WC.IsNearlyEqualTo(expected, 1e-9)
+    assert rig.out("color_image").width() == 64
+
+
+def test_killing_the_vehicle_link_gives_a_clean_failsafe_and_reconnect_holds(cleanup):
+    rig = Rig(cleanup, _spec(), hover_setpoint([1.0, 1.0, 3.0]))
+    emu = _emulator(cleanup, rig.port, position_ned=(0, 0, -3), armed=True, mode="GUIDED")
+    rig.run(1.5)
+    assert rig.out("link_status").phase == "engaged"
+    emu.stop()
+    killed = time.monotonic()
+    rig.run(1.2)
+    status = rig.out("link_status")
+    assert not status.connected and status.phase == "hold" and status.failsafe_count >= 1
+    assert status.lost_at is not None and status.lost_at - killed < 1.0
+    assert status.link_lost_count == 1 and status.reason.startswith("link lost")
+
+    # The vehicle comes back (a new link from the same vehicle): hold, not the setpoints.
+    s = emu.state()
+    emu2 = _emulator(cleanup, rig.port, position_ned=s["p"], yaw_ned=s["yaw"], armed=True, mode="GUIDED")
+    rig.run(1.5)
+    status = rig.out("link_status")
+    assert status.connected and status.phase == "hold" and emu2.mode == "BRAKE", status
+    assert not emu2.targets and emu2.rejected_targets == 0
+    rig.vehicle.RequestEngage()
+    rig.run(1.0)
+    assert rig.out("link_status").phase == "engaged" and emu2.mode == "GUIDED" and emu2.targets
+    assert rig.vehicle.ReleaseToHold(timeout=1.0) and emu2.mode == "BRAKE"  # the end of a run
+
+
+def test_stale_or_non_finite_telemetry_holds_until_re_engaged(cleanup):
+    rig = Rig(cleanup, _spec(), hover_setpoint([2.0, 0.0, 3.0]))
+    emu = _emulator(cleanup, rig.port, position_ned=(0, 0, -3), armed=True, mode="GUIDED")
+    rig.run(1.0)
+    assert rig.out("link_status").phase == "engaged"
+    emu.paused.add("LOCAL_POSITION_NED")
+    rig.run(1.0)
+    status = rig.out("link_status")
+    assert (
+        status.connected and status.phase == "hold" and status.failsafe_reason.startswith("stale telemetry")
+    )
+    assert emu.mode == "BRAKE" and emu.targets[-1]["time"] < time.monotonic() - 0.3
+    emu.paused.clear()
+    rig.run(0.5)
+    assert rig.out("link_status").phase == "hold"  # good telemetry again is not a re-engage
+    rig.vehicle.RequestEngage()
+    rig.run(0.8)
+    assert rig.out("link_status").phase == "engaged" and emu.mode == "GUIDED"
+    emu.nan_position = True
+    rig.run(0.4)
+    status = rig.out("link_status")
+    assert status.phase == "hold" and status.failsafe_reason == "non-finite telemetry"
+    assert np.all(np.isfinite(rig.out("vehicle_state")))  # the last good state stays on the port
+
+
+def test_px4_offboard_needs_streaming_first_and_then_flies(cleanup):
+    link = _link(cleanup)
+    emu = _emulator(cleanup, link.local_port, autopilot="px4", position_ned=(0, 0, -3), armed=True)
+    assert link.wait_for(_telemetry, 2.0)
+    early = link.command(mavlink.MAV_CMD_DO_SET_MODE, set_mode_params("px4", "OFFBOARD"))
+    assert early.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED and "Offboard" in early.reasons[0]
+    link.close()
+    emu.stop()
+
+    rig = Rig(cleanup, _spec(), hover_setpoint([1.0, 2.0, 3.0], yaw=1.0), gimbal_command=(1.2, -0.5))
+    emu = _emulator(
+        cleanup, rig.port, autopilot="px4", position_ned=(0, 0, -3), yaw_ned=0.3, armed=True,
+        gimbal_yaw_in_vehicle_frame=True,
+    )  # fmt: skip
+    rig.run(3.5)
+    status = rig.out("link_status")
+    assert status.autopilot == "px4" and status.mode == "OFFBOARD" and status.phase == "engaged", status
+    np.testing.assert_allclose(emu.state()["p"], [2.0, 1.0, -3.0], atol=0.15)
+    # The gimbal reports its yaw relative to the heading; the block makes it absolute again.
+    np.testing.assert_allclose(rig.out("gimbal_angles"), [1.2, -0.5], atol=2e-3)
+
+
+def test_mount_fallback_and_last_command_when_the_gimbal_reports_nothing(cleanup):
+    rig = Rig(cleanup, _spec(engage_on_start=False), hover_setpoint([0, 0, 3]), gimbal_command=(0.3, -2.0))
+    emu = _emulator(
+        cleanup, rig.port, position_ned=(0, 0, -3), yaw_ned=0.7, gimbal_v2=False, gimbal_reports=False
+    )
+    rig.run(1.0)
+    status = rig.out("link_status")
+    assert status.gimbal_protocol == "mount" and status.phase == "hold" and not emu.targets
+    assert emu.mode == "STABILIZE"  # never engaged: the mode is left alone
+    commands = [c for c, _ in emu.commands]
+    assert (
+        mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW in commands
+        and mavlink.MAV_CMD_DO_MOUNT_CONTROL in commands
+    )
+    # The pitch command is clamped to the gimbal's -90 deg; the angles are the last command.
+    np.testing.assert_allclose(rig.out("gimbal_angles"), [0.3, -np.pi / 2])
+    # DO_MOUNT_CONTROL's yaw is relative to the heading: the emulator's absolute yaw is ours.
+    assert np.isclose(frames.yaw_ned_to_world(emu.gimbal_target[0]), 0.3, atol=1e-4)
+
+
+# ---------------------------------------------------------------------------------------------
+# Video source
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    """12 frames at 10 fps, frame k a uniform grey of 20 k."""
+    path = tmp_path_factory.mktemp("video") / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    for k in range(12):
+        writer.write(np.full((48, 64, 3), 20 * k, np.uint8))
+    writer.release()
+    return str(path)
+
+
+def _grey(image) -> float:
+    return float(np.asarray(image.data)[:, :, :3].mean())
+
+
+def test_video_file_paced_by_simulated_time_loops(clip):
+    source = VideoSource(clip, fps=10, size=(32, 24), pace="sim", loop=True)
+    simulator = Simulator(source)
+    context = simulator.get_mutable_context()
+    simulator.AdvanceTo(0.55)  # latched at 0.5 s: frame 5
+    image = source.GetOutputPort("color_image").Eval(context)
+    assert (image.width(), image.height()) == (32, 24) and abs(_grey(image) - 100) < 4
+    assert np.isclose(source.GetOutputPort("frame_time").Eval(context)[0], 0.5)
+    simulator.AdvanceTo(1.35)  # frame 13 = frame 1 of the second pass
+    assert abs(_grey(source.GetOutputPort("color_image").Eval(context)) - 20) < 4
+    source.close()
+
+
+def test_video_file_on_the_wall_clock_keeps_only_the_newest_frame(clip):
+    source = VideoSource(clip, fps=4, size=(64, 48), pace="wall")
+    simulator = Simulator(source)
+    simulator.set_target_realtime_rate(1.0)
+    simulator.AdvanceTo(1.6)
+    context = simulator.get_context()
+    # 12 frames arrived at 10 fps; latching at 4 Hz dropped the ones in between; the last stays.
+    assert source.frames_read == 12 and source.frames_dropped >= 5
+    assert abs(_grey(source.GetOutputPort("color_image").Eval(context)) - 220) < 4
+    assert 1.0 < source.GetOutputPort("frame_time").Eval(context)[0] < 1.6
+    source.close()
+    blank = VideoSource("", fps=10, size=(8, 6))
+    image = blank.GetOutputPort("color_image").Eval(blank.CreateDefaultContext())
+    assert _grey(image) == 0 and np.isnan(
+        blank.GetOutputPort("frame_time").Eval(blank.CreateDefaultContext())[0]
+    )
+
+
+def test_thread_count_returns_to_normal(cleanup):
+    """Closing the block ends its threads (a long session must not leak links)."""
+    before = threading.active_count()
+    rig = Rig(cleanup, _spec(video=""), hover_setpoint([0, 0, 2]))
+    rig.run(0.1)
+    rig.close()
+    cleanup.remove(rig)
+    time.sleep(0.05)
+    assert threading.active_count() <= before
