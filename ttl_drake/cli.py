@@ -143,9 +143,11 @@ def main(argv: list[str] | None = None) -> int:
         help="run in real time with the through-the-lens browser UI as the user (flight: !ThroughTheLens)",
     )
     p.add_argument(
-        "--host", default="127.0.0.1", help="address the UI listens on (default 127.0.0.1: this machine only)"
+        "--host",
+        default="127.0.0.1",
+        help="address the UI page and its Meshcat listen on (default 127.0.0.1: this machine only)",
     )
-    p.add_argument("--port", type=int, default=8000, help="port of the UI page (0: any free port)")
+    p.add_argument("--port", type=int, default=8000, help="port of the UI page (default 8000; 0: any free)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_simulate)
     p = sub.add_parser("localize", help="localize the subject in a recording (frames + camera poses)")

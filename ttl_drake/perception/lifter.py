@@ -337,6 +337,9 @@ class PoseLifter(LeafSystem):
             raise ValueError(f"max_misses must be at least 1, got {max_misses}")
         if not max_frame_interval > 0.0:
             raise ValueError(f"max_frame_interval must be positive, got {max_frame_interval}")
+        # One thread: a 400k-parameter LSTM is fastest single-threaded, and torch's default pool
+        # fights the renderer and BlazePose for the cores (235 ms instead of 2 ms a lift here).
+        torch.set_num_threads(1)
         self._model = model if isinstance(model, Seq2SeqLifter) else load_lifter(model)
         self._model.eval()
         self._window = self._model.window

@@ -1,0 +1,190 @@
+"""ThroughTheLensUI without a browser: its conversions, and the system with fixed inputs and HTTP clicks."""
+
+import json
+import urllib.error
+import urllib.request
+
+import cv2
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.sensors import ImageRgba8U
+
+from ttl_drake import skeleton as sk
+from ttl_drake.localization.camera_pose_history import PoseHistory
+from ttl_drake.localization.localizer import LOC_SIZE, SCALE_SIZE, LocalizationStatus
+from ttl_drake.localization.scale_math import normalized_stature
+from ttl_drake.motion.clips import load_clip, retarget_height
+from ttl_drake.perception.messages import Skeleton2d, Skeleton3d
+from ttl_drake.planning.commands import HOLD, TRACK, VIEW
+from ttl_drake.planning.messages import PlanStatus
+from ttl_drake.planning.viewpoint import VirtualCamera, rotation_z
+from ttl_drake.planning.viewpoint_mapper import INITIALIZING, VIEWING, MapperState
+from ttl_drake.ui.through_the_lens_ui import (
+    ThroughTheLensUI,
+    model_joints_o,
+    provisional_heading,
+    segment_matrix,
+    view_from_preview_camera,
+)
+from ttl_drake.world.gimbal import camera_rotation
+
+
+def test_view_from_preview_camera_by_hand():
+    # (0, 4, 3): straight along +y (azimuth 90), 3-4-5 triangle: elevation asin(3/5), distance 5.
+    azimuth, elevation, distance = view_from_preview_camera([0.0, 4.0, 3.0])
+    assert azimuth == pytest.approx(90.0)
+    assert elevation == pytest.approx(np.degrees(np.arcsin(0.6)))
+    assert distance == pytest.approx(5.0)
+    # Behind the subject (-x) and below it: azimuth 180, negative elevation.
+    azimuth, elevation, _ = view_from_preview_camera([-2.0, 0.0, -2.0])
+    assert abs(azimuth) == pytest.approx(180.0)
+    assert elevation == pytest.approx(-45.0)
+    # Straight overhead is clipped to the elevations the mapper accepts.
+    assert view_from_preview_camera([1e-9, 0.0, 3.0])[1] == pytest.approx(89.0)
+
+
+def test_model_is_the_true_pose_in_frame_o():
+    # A real pose seen by a camera 5 m away: the lifter's ideal output is the camera-frame pose,
+    # normalized. The model must give back the metric pose about its pelvis, in frame o.
+    joints_W = retarget_height(load_clip("walk"), 1.8).positions[10] + np.array([3.0, -1.0, 0.0])
+    R_WC = camera_rotation(np.radians(200.0), np.radians(-12.0)).matrix()
+    p_WC = sk.mid_hip(joints_W) - 5.0 * R_WC[:, 2]
+    P_hat = sk.normalize_pose((joints_W - p_WC) @ R_WC)  # rows: R_CW (p - p_WC)
+    heading = np.radians(20.0)
+    model = model_joints_o(P_hat, R_WC, normalized_stature(joints_W), heading)
+    expected = (joints_W - sk.mid_hip(joints_W)) @ rotation_z(-heading).T
+    np.testing.assert_allclose(model, expected, atol=1e-9)
+    # Before frame o exists: from the subject back toward the camera (200 deg - 180 = 20 deg).
+    assert provisional_heading(R_WC) == pytest.approx(heading)
+
+
+def test_segment_matrix_maps_the_unit_cylinder_onto_the_bone():
+    a, b = np.array([1.0, 2.0, 0.5]), np.array([1.0, 2.6, 1.3])
+    M = segment_matrix(a, b)
+    ends = M @ np.array([[0, 0, -0.5, 1], [0, 0, 0.5, 1]]).T
+    np.testing.assert_allclose(ends[:3].T, [a, b], atol=1e-12)
+
+
+def _post(url, action):
+    request = urllib.request.Request(
+        url + "command",
+        data=json.dumps({"action": action, "clicked_at_ms": 0}).encode(),
+        headers={"Content-Type": "application/json"},
+    )
+    with urllib.request.urlopen(request, timeout=5) as reply:
+        return json.loads(reply.read())
+
+
+def _get(url, path):
+    with urllib.request.urlopen(url + path, timeout=5) as reply:
+        return reply.headers["Content-Type"], reply.read()
+
+
+@pytest.fixture
+def ui():
+    dut = ThroughTheLensUI(camera_fps=30.0, aspect=2.0, fov_y_deg=50.0, port=0)
+    yield dut
+    dut.close()
+
+
+def _fix_inputs(dut, context, mapper: MapperState):
+    X_WC = RigidTransform(camera_rotation(np.pi, -0.2), [5.0, 0.0, 2.0])
+    history = PoseHistory().appended(0.0, X_WC.rotation().matrix(), X_WC.translation(), 3.0)
+    dut.GetInputPort("camera_pose_history").FixValue(context, history)
+    image = ImageRgba8U(64, 32)
+    image.mutable_data[:] = 200
+    dut.GetInputPort("color_image").FixValue(context, image)
+    dut.GetInputPort("joints_2d").FixValue(context, Skeleton2d())
+    dut.GetInputPort("pose_3d_normalized").FixValue(context, Skeleton3d())
+    scale = np.array([1.74, 1.74, 1.0, 0.01, 2.0])
+    assert len(scale) == SCALE_SIZE
+    dut.GetInputPort("scale").FixValue(context, scale)
+    loc = np.array([0.0, 0.0, 0.95, 1.74, LocalizationStatus.LOCALIZED, 0.0])
+    assert len(loc) == LOC_SIZE
+    dut.GetInputPort("localization").FixValue(context, loc)
+    dut.GetInputPort("mapper_state").FixValue(context, mapper)
+    dut.GetInputPort("plan_status").FixValue(
+        context, PlanStatus(3, 4, False, 2, "subject distance 1.2 < 2.0 m")
+    )
+
+
+def test_clicks_become_latched_user_commands(ui):
+    context = ui.CreateDefaultContext()
+    virtual = VirtualCamera(0.0, np.radians(14.0), 4.8, np.radians(50.0))
+    mapper = MapperState(mode=VIEWING, frame_heading=0.3, virtual=virtual, note="view", adjusted=("raised",))
+    _fix_inputs(ui, context, mapper)
+    simulator = Simulator(ui, context)
+    simulator.AdvanceTo(0.05)
+    assert ui.GetOutputPort("user_command").Eval(context).command_id == -1
+
+    # No browser has reported a camera: "Fly to this view" flies to the preview's virtual camera.
+    assert _post(ui.url, "view")["accepted"]
+    simulator.AdvanceTo(0.1)
+    command = ui.GetOutputPort("user_command").Eval(context)
+    assert (command.mode, command.command_id) == (VIEW, 0)
+    assert command.azimuth_deg == pytest.approx(0.0)
+    assert command.elevation_deg == pytest.approx(14.0)
+    assert command.distance == pytest.approx(4.8)
+    assert command.time == pytest.approx(0.06, abs=0.011)  # latched at the next 10 ms poll
+
+    assert _post(ui.url, "track")["accepted"]
+    simulator.AdvanceTo(0.15)
+    command = ui.GetOutputPort("user_command").Eval(context)
+    assert (command.mode, command.command_id, command.azimuth_deg) == (TRACK, 1, None)
+    assert _post(ui.url, "stop")["accepted"]
+    simulator.AdvanceTo(0.2)
+    assert ui.GetOutputPort("user_command").Eval(context).mode == HOLD
+    assert ui.command_times == pytest.approx([0.06, 0.11, 0.16], abs=0.011)
+
+    # The status the page shows, and the camera view.
+    _, body = _get(ui.url, "status.json")
+    status = json.loads(body)
+    assert status["ready"] and status["mode"] == VIEWING and status["localization"] == "localized"
+    assert status["height_text"].startswith("Estimated height: 1.74 m")
+    assert status["plan_text"] == "Request 4 infeasible: subject distance 1.2 < 2.0 m"
+    assert not status["plan_feasible"]
+    assert status["adjusted_text"] == "Adjusted: raised"
+    kind, jpeg = _get(ui.url, "frame.jpg")
+    assert kind == "image/jpeg"
+    frame = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert frame.shape == (32, 64, 3) and abs(int(frame.mean()) - 200) <= 2
+    kind, page = _get(ui.url, "")
+    assert kind.startswith("text/html") and b"Fly to this view" in page
+    assert f"MESHCAT_PORT = {ui.meshcat.port()}".encode() in page
+
+
+def test_clicks_before_localization_are_refused(ui):
+    context = ui.CreateDefaultContext()
+    _fix_inputs(ui, context, MapperState(mode=INITIALIZING, note="initialization manoeuvre"))
+    simulator = Simulator(ui, context)
+    simulator.AdvanceTo(0.2)
+    status = json.loads(_get(ui.url, "status.json")[1])
+    assert not status["ready"]
+    assert status["mode_text"].startswith("Initializing: initialization manoeuvre")
+    reply = _post(ui.url, "view")
+    assert not reply["accepted"] and "not localized" in reply["message"]
+    simulator.AdvanceTo(0.3)
+    assert ui.GetOutputPort("user_command").Eval(context).command_id == -1
+
+
+def test_the_page_is_served_on_loopback_by_default(ui):
+    assert ui.url.startswith("http://127.0.0.1:")
+    with pytest.raises(urllib.error.HTTPError) as error:
+        urllib.request.urlopen(
+            urllib.request.Request(ui.url + "command", data=b'{"action": "fly"}'), timeout=5
+        )
+    assert error.value.code == 400
+
+
+def test_cli_refuses_the_ui_for_a_scripted_orbit(tmp_path, capsys):
+    from ttl_drake.cli import main
+
+    # A !ScriptedOrbit flight takes no commands: nothing for the UI to do.
+    scenario = tmp_path / "orbit.yaml"
+    scenario.write_text("flight: !ScriptedOrbit {radius: 4.0}\n")
+    assert main(["simulate", str(scenario), "--ui", "--port", "0", "--out", str(tmp_path / "out")]) == 2
+    assert not (tmp_path / "out").exists()
+    err = capsys.readouterr().err
+    assert "!ThroughTheLens" in err and "!ScriptedOrbit" in err
