@@ -32,17 +32,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+from ttl_drake.ui.browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
+
 TARGET_S, PAPER_S = 0.050, 0.300
 SPACING = 2.0  # simulated seconds between clicks
 # The status the script waits on is refreshed at camera frames, and the pipeline runs once per

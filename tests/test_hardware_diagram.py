@@ -1,6 +1,7 @@
 """The hardware diagram (the sim pipeline around the MAVLink vehicle block) against the emulator:
 a closed loop from a video file source, and a clean failsafe when the vehicle goes away."""
 
+import threading
 import time
 from pathlib import Path
 
@@ -41,7 +42,9 @@ flight: !ThroughTheLens {{init_start: 0.5}}
     return hardware_scenario(s, url="udpin:127.0.0.1:0", video=str(video), video_pace="sim", video_loop=True)
 
 
-def test_hardware_diagram_flies_the_pipeline_against_the_emulator(video, tmp_path, monkeypatch):
+def _emulate_vehicle(monkeypatch, stop_after=None) -> list:
+    """Starts an emulated vehicle (hovering at 2 m in GUIDED) on the port the hardware block opens
+    when fly() builds it; optionally stops it ``stop_after`` seconds later."""
     from ttl_drake.hardware import diagram as hw_diagram
 
     emulators = []
@@ -50,10 +53,18 @@ def test_hardware_diagram_flies_the_pipeline_against_the_emulator(video, tmp_pat
     def make_and_start(*args, **kwargs):
         block = original(*args, **kwargs)
         port = block.GetSubsystemByName("mavlink_vehicle").link.local_port
-        emulators.append(VehicleEmulator(port, position_ned=(0, 0, -2.0), armed=True, mode="GUIDED").start())
+        emu = VehicleEmulator(port, position_ned=(0, 0, -2.0), armed=True, mode="GUIDED").start()
+        emulators.append(emu)
+        if stop_after is not None:
+            threading.Timer(stop_after, emu.stop).start()
         return block
 
     monkeypatch.setattr(hw_diagram, "MakeHardwareVehicle", make_and_start)
+    return emulators
+
+
+def test_hardware_diagram_flies_the_pipeline_against_the_emulator(video, tmp_path, monkeypatch):
+    emulators = _emulate_vehicle(monkeypatch)
     try:
         summary = fly(_scenario(video, 6.0), tmp_path, wait=5.0, progress=False)
     finally:
@@ -72,23 +83,8 @@ def test_hardware_diagram_flies_the_pipeline_against_the_emulator(video, tmp_pat
 
 
 def test_vehicle_lost_mid_flight_ends_in_a_clean_failsafe(video, tmp_path, monkeypatch):
-    from ttl_drake.hardware import diagram as hw_diagram
-
-    emulators = []
-    original = hw_diagram.MakeHardwareVehicle
-
-    def make_and_start(*args, **kwargs):
-        block = original(*args, **kwargs)
-        port = block.GetSubsystemByName("mavlink_vehicle").link.local_port
-        emu = VehicleEmulator(port, position_ned=(0, 0, -2.0), armed=True, mode="GUIDED").start()
-        emulators.append(emu)
-        # The vehicle disappears 2 s into the flight.
-        import threading
-
-        threading.Timer(2.0 + 1.0, emu.stop).start()
-        return block
-
-    monkeypatch.setattr(hw_diagram, "MakeHardwareVehicle", make_and_start)
+    # The vehicle disappears about 2 s into the flight (after ~1 s of connecting).
+    _emulate_vehicle(monkeypatch, stop_after=3.0)
     start = time.monotonic()
     summary = fly(_scenario(video, 5.0), tmp_path, wait=5.0, progress=False)
     assert time.monotonic() - start < 20

@@ -29,18 +29,8 @@ import pytest
 
 from ttl_drake.planning.viewpoint import rotation_z
 from ttl_drake.scenario import LoadScenario
+from ttl_drake.ui.browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO = REPO / "diagrams" / "ui_demo.yaml"
 ARTIFACTS = REPO / "runs" / "artifacts"
