@@ -103,7 +103,7 @@ class ViewpointMapper(LeafSystem):
         self._init_retry = init_retry
         self._replan_distance = replan_distance
         # Low-pass on the subject's heading: the lifted shoulders jitter by a few degrees a frame.
-        self._heading_gain = 1.0 - np.exp(-period / heading_time_constant)
+        self._heading_time_constant = heading_time_constant
         self._lookahead = lookahead
         self._velocity_gain = 1.0 - np.exp(-period / 0.8)
         self._command = self.DeclareAbstractInputPort("user_command", AbstractValue.Make(UserCommand()))
@@ -229,8 +229,10 @@ class ViewpointMapper(LeafSystem):
             if s.heading_outliers < 2:
                 return replace(s, heading_outliers=s.heading_outliers + 1, heading_time=pose.time)
             return replace(s, subject_heading=h, heading_outliers=0, heading_time=pose.time)
-        # Filter on the circle: step a fraction of the wrapped difference.
-        heading = float(s.subject_heading + self._heading_gain * step)
+        # Filter on the circle: step a fraction of the wrapped difference, by the time since the
+        # last measurement (the mapper may run faster than poses arrive).
+        gain = 1.0 - np.exp(-max(pose.time - s.heading_time, 0.0) / self._heading_time_constant)
+        heading = float(s.subject_heading + gain * step)
         return replace(s, subject_heading=heading, heading_outliers=0, heading_time=pose.time)
 
     def _apply(self, s: MapperState, command: UserCommand, t, p_cam, p_WS, localized) -> MapperState:
