@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ttl_drake import skeleton as sk
+from ttl_drake.geometry import rotation_z
 from ttl_drake.localization.scale_math import (
     SCALE_METHODS,
     subject_position,
@@ -57,7 +58,9 @@ def run_trial(trial: Trial, lifter=None) -> dict:
     for k in range(n):
         i = max(k - (window - 1), 0)  # pre-roll frames hold the first position
         s = i / (FRAMES - 1)
-        body = _rotate_z(sample(clip, t0 + k * dt), heading) + np.array([*(start + s * (end - start)), 0.0])
+        body = sample(clip, t0 + k * dt) @ rotation_z(heading).T + np.array(
+            [*(start + s * (end - start)), 0.0]
+        )
         centre = body.mean(axis=0)  # aim at the body's centre
         pelvis = sk.mid_hip(body)
         # The camera slides sideways (perpendicular to the initial line of sight), level.
@@ -103,9 +106,3 @@ def _moving_path(radius: float, rng) -> tuple[np.ndarray, np.ndarray]:
         return r * np.array([np.cos(a), np.sin(a)])
 
     return point(), point()
-
-
-def _rotate_z(points, angle):
-    """Rows of ``points`` rotated by ``angle`` about world z."""
-    c, s = np.cos(angle), np.sin(angle)
-    return points @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])

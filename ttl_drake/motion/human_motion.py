@@ -6,14 +6,9 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ttl_drake import skeleton as sk
+from ttl_drake.geometry import rotation_z
 from ttl_drake.motion.clips import MotionClip, in_place, load_clip, retarget_height, root_speed, sample
 from ttl_drake.scenario import Native, Standing, SubjectSpec, Turning, WalkPath
-
-
-def _rotate_z(points: np.ndarray, heading: float) -> np.ndarray:
-    c, s = np.cos(heading), np.sin(heading)
-    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return points @ R.T
 
 
 class RootPath:
@@ -75,7 +70,7 @@ class HumanMotion(LeafSystem):
         self._speed = subject.speed
         self._loop = True
         self._root = RootPath(subject.path, self.clip)
-        self.DeclareVectorOutputPort(
+        self._joints_port = self.DeclareVectorOutputPort(
             "joints_W",
             BasicVector(3 * sk.NUM_JOINTS),
             self._calc_joints,
@@ -96,13 +91,17 @@ class HumanMotion(LeafSystem):
         """(14, 3) joints in world at time t."""
         local = sample(self.clip, self._speed * t, loop=self._loop)
         origin, heading = self._root.position_and_heading(t)
-        return _rotate_z(local, heading) + origin
+        return local @ rotation_z(heading).T + origin
 
     def _calc_joints(self, context, output):
         output.SetFromVector(self.joints_at(context.get_time()).ravel())
 
+    def _joints(self, context) -> np.ndarray:
+        # The joints port caches its value for this time: derive the other outputs from it.
+        return np.reshape(self._joints_port.Eval(context), (sk.NUM_JOINTS, 3))
+
     def _calc_position(self, context, output):
-        output.SetFromVector(sk.mid_hip(self.joints_at(context.get_time())))
+        output.SetFromVector(sk.mid_hip(self._joints(context)))
 
     def _calc_centre(self, context, output):
-        output.SetFromVector(self.joints_at(context.get_time()).mean(axis=0))
+        output.SetFromVector(self._joints(context).mean(axis=0))

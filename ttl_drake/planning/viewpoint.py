@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ttl_drake.geometry import rotation_z
+
 
 @dataclass(frozen=True)
 class VirtualCamera:
@@ -65,11 +67,6 @@ class WorldViewpoint:
     p_WC: np.ndarray
     yaw: float
     adjusted: tuple[str, ...] = ()
-
-
-def rotation_z(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def world_distance(virtual: VirtualCamera, beta: float, fov_real: float) -> float:
