@@ -12,6 +12,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.sensors import ImageRgba8U
 
 from ttl_drake import skeleton as sk
+from ttl_drake.geometry import rotation_z
 from ttl_drake.localization.camera_pose_history import PoseHistory
 from ttl_drake.localization.localizer import LOC_SIZE, SCALE_SIZE, LocalizationStatus
 from ttl_drake.localization.scale_math import normalized_stature
@@ -19,7 +20,7 @@ from ttl_drake.motion.clips import load_clip, retarget_height
 from ttl_drake.perception.messages import Skeleton2d, Skeleton3d
 from ttl_drake.planning.commands import HOLD, TRACK, VIEW
 from ttl_drake.planning.messages import PlanStatus
-from ttl_drake.planning.viewpoint import VirtualCamera, rotation_z
+from ttl_drake.planning.viewpoint import VirtualCamera
 from ttl_drake.planning.viewpoint_mapper import INITIALIZING, VIEWING, MapperState
 from ttl_drake.ui.through_the_lens_ui import (
     ThroughTheLensUI,

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ttl_drake.planning.viewpoint import rotation_z
+from ttl_drake.geometry import rotation_z
 from ttl_drake.scenario import LoadScenario
 from ttl_drake.ui.browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
 

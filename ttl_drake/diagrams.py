@@ -34,6 +34,7 @@ from ttl_drake.budgets import STAGES, Budgets, ResolveBudgets
 from ttl_drake.camera import intrinsic_matrix
 from ttl_drake.control.gimbal_aim import GimbalAim
 from ttl_drake.control.tracking_controller import TrackingController, TrajectorySetpoint
+from ttl_drake.geometry import rotation_z
 from ttl_drake.localization.camera_pose_history import CameraPoseHistory
 from ttl_drake.localization.localizer import LOC_SIZE, SCALE_SIZE, ScaleEstimator, SubjectLocalizer
 from ttl_drake.motion.human_motion import HumanMotion
@@ -45,7 +46,7 @@ from ttl_drake.planning.messages import PlanStatus, ViewpointRequest
 from ttl_drake.planning.min_snap import KinematicLimits
 from ttl_drake.planning.orbit import orbit_trajectory
 from ttl_drake.planning.planner import PlannerConfig, TrajectoryPlanner
-from ttl_drake.planning.viewpoint import ViewpointLimits, rotation_z
+from ttl_drake.planning.viewpoint import ViewpointLimits
 from ttl_drake.planning.viewpoint_mapper import MapperState, ViewpointMapper
 from ttl_drake.recording import AbstractLogger, CameraVideoWriter
 from ttl_drake.scenario import BlazePoseDetector, Scenario, ScriptedOrbit

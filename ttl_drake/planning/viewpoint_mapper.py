@@ -23,12 +23,13 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
 from ttl_drake import skeleton as sk
+from ttl_drake.geometry import rotation_z
 from ttl_drake.localization.camera_pose_history import PoseHistory
 from ttl_drake.localization.localizer import LOC_POSITION, LOC_SIZE, LOC_STATUS, LocalizationStatus
 from ttl_drake.perception.messages import Skeleton3d
 from ttl_drake.planning.commands import HOLD, TRACK, UserCommand
 from ttl_drake.planning.messages import ViewpointRequest
-from ttl_drake.planning.viewpoint import ViewpointLimits, VirtualCamera, record_in_frame, rotation_z, to_world
+from ttl_drake.planning.viewpoint import ViewpointLimits, VirtualCamera, record_in_frame, to_world
 
 INITIALIZING, VIEWING, TRACKING, HOLDING = "initializing", "view", "tracking", "hold"
 

@@ -50,6 +50,7 @@ from pydrake.systems.framework import EventStatus, LeafSystem
 from pydrake.systems.sensors import ImageRgba8U
 
 from ttl_drake import skeleton as sk
+from ttl_drake.geometry import rotation_z
 from ttl_drake.localization.camera_pose_history import PoseHistory
 from ttl_drake.localization.localizer import (
     LOC_POSITION,
@@ -65,7 +66,7 @@ from ttl_drake.localization.scale_math import ANKLE_HEIGHT_FRACTION, normalized_
 from ttl_drake.perception.messages import Skeleton2d, Skeleton3d
 from ttl_drake.planning.commands import HOLD, TRACK, VIEW, UserCommand
 from ttl_drake.planning.messages import PlanStatus
-from ttl_drake.planning.viewpoint import VirtualCamera, rotation_z
+from ttl_drake.planning.viewpoint import VirtualCamera
 from ttl_drake.planning.viewpoint_mapper import INITIALIZING, MapperState
 from ttl_drake.recording import draw_detection
 from ttl_drake.ui.page import render_page
