@@ -1,4 +1,9 @@
-"""A small MAVLink 2 vehicle emulator for the hardware-block tests (UDP on 127.0.0.1 only).
+"""A small MAVLink 2 vehicle emulator for the hardware-block tests (127.0.0.1 only: it sends UDP to
+the link's port, or, with ``tcp=True``, listens on ``port`` for the link's TCP connection).
+
+It is our own stand-in, written from the documentation: it agrees with our reading of MAVLink by
+construction. The real-autopilot suite (tests/test_sitl.py) checks the same behaviour against
+ArduCopter and PX4.
 
 It models the autopilot behaviour the block relies on, as documented for ArduPilot (and PX4's
 offboard rules), not a flight stack:
@@ -24,6 +29,10 @@ offboard rules), not a flight stack:
   vehicle-frame q with GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME). MAV_CMD_DO_MOUNT_CONTROL (yaw
   relative to the heading) as the fallback; either can be switched off.
 * MAVLink 2 signing (``signing_key``): outgoing signed, unsigned incoming rejected (counted).
+* EXTENDED_SYS_STATE (landed state: on the ground below 0.2 m, else in air) when asked for.
+* The pilot: ``pilot_mode(name)`` (an RC mode switch) and ``pilot_disarm()`` take effect at once
+  and show in an immediate HEARTBEAT. ``gimbal_needs_configure``: PITCHYAW is DENIED until
+  MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE gave control to the sender (PX4's gimbal manager).
 
 Dynamics: first-order position tracking with velocity feedforward (time constant ``tau``), a
 first-order velocity lag and a speed limit; attitude from the acceleration; a first-order gimbal.
@@ -104,6 +113,9 @@ class VehicleEmulator:
         sysid: int = 1,
         compid: int = 1,
         physics_period: float = 0.01,
+        tcp: bool = False,
+        gimbal_needs_configure: bool = False,
+        text_after_ack: bool = False,
     ):
         self.autopilot = autopilot
         self._modes = ARDUPILOT_MODES if autopilot == "ardupilot" else PX4_MODES
@@ -136,17 +148,21 @@ class VehicleEmulator:
         # What it saw.
         self.received: Counter[str] = Counter()
         self.commands: list[tuple[int, tuple]] = []
+        self.command_times: list[float] = []
         self.targets: list[dict] = []
         self.rejected_targets = 0
         self.bad_data = 0
         self.errors: list[str] = []  # exceptions inside the emulator (a test fails on any)
         self.mode_history: list[str] = [self.mode]
+        self.mode_times: list[tuple[float, str]] = [(time.monotonic(), self.mode)]
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._t0 = time.monotonic()
-        self._conn = mavutil.mavlink_connection(
-            f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=compid
-        )
+        self.gimbal_needs_configure = gimbal_needs_configure
+        self.text_after_ack = text_after_ack  # ArduPilot: the refusal's reason after its ack
+        self.gimbal_controller: tuple[int, int] | None = None
+        url = f"tcpin:127.0.0.1:{port}" if tcp else f"udpout:127.0.0.1:{port}"
+        self._conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
         if signing_key is not None:
             self._conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None)
         self._thread = threading.Thread(target=self._run, name="vehicle emulator", daemon=True)
@@ -161,6 +177,27 @@ class VehicleEmulator:
         self._stop.set()
         self._thread.join(timeout=2.0)
         self._conn.close()
+
+    def pilot_mode(self, name: str) -> None:
+        """The pilot flips the mode switch: the mode changes now and the next HEARTBEAT shows it."""
+        with self._lock:
+            self._set_mode(name)
+            self._send_stream(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+
+    def pilot_disarm(self) -> None:
+        with self._lock:
+            self.armed = False
+            self._send_stream(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+
+    def commands_after(self, t: float) -> list[tuple[int, tuple]]:
+        """COMMAND_LONGs received after time.monotonic() ``t``."""
+        with self._lock:
+            return [c for c, when in zip(self.commands, self.command_times, strict=True) if when > t]
+
+    def mode_changes_after(self, t: float) -> list[str]:
+        """Modes entered after time.monotonic() ``t``."""
+        with self._lock:
+            return [m for when, m in self.mode_times if when > t]
 
     @property
     def airborne(self) -> bool:
@@ -231,6 +268,7 @@ class VehicleEmulator:
         if name != self.mode:
             self.mode = name
             self.mode_history.append(name)
+            self.mode_times.append((time.monotonic(), name))
             self.hold_point = self.p.copy()
 
     def _handle(self, msg) -> None:
@@ -247,7 +285,11 @@ class VehicleEmulator:
                 return
             params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
             self.commands.append((msg.command, params))
+            self.command_times.append(time.monotonic())
+            self._pending_texts: list[str] = []
             self._ack(msg, msg.command, self._command(msg.command, params))
+            for text in self._pending_texts:
+                self._text(text)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self._position_target(msg)
 
@@ -260,6 +302,7 @@ class VehicleEmulator:
                 R.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                 R.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
                 R.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS,
+                R.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
             }
             if msg_id not in known:
                 return R.MAV_RESULT_UNSUPPORTED
@@ -296,7 +339,11 @@ class VehicleEmulator:
                     return R.MAV_RESULT_ACCEPTED
                 if self.arm_refusals > 0:
                     self.arm_refusals -= 1
-                    self._text("PreArm: EKF3 waiting for GPS config data")
+                    reason = "PreArm: EKF3 waiting for GPS config data"
+                    if self.text_after_ack:
+                        self._pending_texts.append(reason)
+                    else:
+                        self._text(reason)
                     return R.MAV_RESULT_FAILED
                 if self.autopilot == "ardupilot" and self.mode not in ARDUPILOT_ARMABLE:
                     self._text("Arm: Mode not armable")
@@ -313,7 +360,13 @@ class VehicleEmulator:
             self.takeoff_altitude = float(p[6])
             self.hold_point = self.p.copy()
             return R.MAV_RESULT_ACCEPTED
+        if command == R.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE and self.gimbal_v2:
+            self.gimbal_controller = (int(p[0]), int(p[1]))
+            return R.MAV_RESULT_ACCEPTED
         if command == R.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW and self.gimbal_v2:
+            if self.gimbal_needs_configure and self.gimbal_controller is None:
+                self._text("GIMBAL_MANAGER_PITCHYAW denied, in control: 0/0")
+                return R.MAV_RESULT_DENIED
             pitch, yaw, flags = p[0], p[1], int(p[4])
             if np.isfinite(pitch):
                 self.gimbal_target[1] = np.radians(pitch)
@@ -419,6 +472,9 @@ class VehicleEmulator:
             ap = R.MAV_AUTOPILOT_ARDUPILOTMEGA if self.autopilot == "ardupilot" else R.MAV_AUTOPILOT_PX4
             status = R.MAV_STATE_ACTIVE if self.armed else R.MAV_STATE_STANDBY
             mav.heartbeat_send(R.MAV_TYPE_QUADROTOR, ap, base, self.custom_mode, status)
+        elif msg_id == R.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            landed = R.MAV_LANDED_STATE_IN_AIR if self.airborne else R.MAV_LANDED_STATE_ON_GROUND
+            mav.extended_sys_state_send(R.MAV_VTOL_STATE_UNDEFINED, landed)
         elif msg_id == R.MAVLINK_MSG_ID_LOCAL_POSITION_NED and "LOCAL_POSITION_NED" not in self.paused:
             p = np.full(3, np.nan) if self.nan_position else self.p
             mav.local_position_ned_send(t, *map(float, p), *map(float, self.v))

@@ -7,8 +7,10 @@ emulator's own vehicle state; none is the code's own output fed back.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
+import socket
 import threading
 import time
 from dataclasses import field, make_dataclass
@@ -25,16 +27,14 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
-from ttl_drake.control.tracking_controller import body_rates_from_rpy_rates, hover_setpoint
+from ttl_drake.control.tracking_controller import body_rates_from_rpy_rates, hover_setpoint, make_setpoint
 from ttl_drake.hardware import frames
 from ttl_drake.hardware.config import CheckMavlinkVehicle, MavlinkVehicle
 from ttl_drake.hardware.diagram import CloseHardwareVehicle, MakeHardwareVehicle
-from ttl_drake.hardware.mavlink_link import (
+from ttl_drake.hardware.mavlink_link import LinkSnapshot, MavlinkLink, Received
+from ttl_drake.hardware.mavlink_protocol import (
     TYPE_MASK_FULL,
     TYPE_MASK_POSITION_YAW,
-    LinkSnapshot,
-    MavlinkLink,
-    Received,
     load_signing_key,
     mavlink,
     mode_name,
@@ -199,17 +199,74 @@ def test_projection_by_hand():
 def test_carrot_accelerates_cruises_and_stops_on_the_goal():
     dt, target = 0.05, None
     sp = hover_setpoint([10.0, 0.0, 2.0], yaw=0.3)
-    positions = []
+    positions, velocities, accelerations = [], [], []
     for _ in range(400):
         target = limit_setpoint(sp, target, [0, 0, 2], 0.0, LIMITS, dt)
         positions.append(target.position)
-    x = np.array(positions)[:, 0]
+        velocities.append(target.velocity)
+        accelerations.append(target.acceleration)
+    x, v, a = np.array(positions)[:, 0], np.array(velocities), np.array(accelerations)
     speed = np.diff(np.concatenate([[0.0], x])) / dt
-    # First step: a * dt^2 = 2.5 * 0.05^2; cruise at 1.5 m/s; never past the goal; stops on it.
-    assert np.isclose(x[0], 2.5 * dt * dt)
-    assert np.isclose(speed.max(), 1.5) and np.all(np.abs(np.diff(speed)) <= 2.5 * dt + 1e-9)
-    assert x.max() <= 10 + 1e-9 and np.isclose(x[-1], 10.0)
+    # Never faster than 1.5 m/s nor changing speed faster than 2.5 m/s^2; cruises at the limit;
+    # never past the goal; on it (1 mm) within 20 s. The sent velocity is the step it takes and the
+    # sent acceleration the change of that velocity: one consistent motion, not two.
+    assert speed.max() <= 1.5 + 1e-9 and np.isclose(speed.max(), 1.5)
+    assert np.all(np.abs(np.diff(speed)) <= 2.5 * dt + 1e-9)
+    np.testing.assert_allclose(0.5 * (v[:, 0] + np.concatenate([[0.0], v[:-1, 0]])), speed, atol=1e-9)
+    np.testing.assert_allclose(a[1:, 0], np.diff(v[:, 0]) / dt, atol=1e-6)
+    assert x.max() <= 10 + 1e-6 and abs(x[-1] - 10.0) < 1e-3
     assert np.isclose(target.yaw, 0.3)
+
+
+def test_on_a_feasible_trajectory_the_feedforward_is_the_trajectory_itself():
+    # A smooth path well inside the limits, with its derivatives by hand: x = A sin(w t).
+    A, w, dt = 2.0, 0.5, 0.05  # peak speed 1.0 m/s, peak acceleration 0.5 m/s^2
+    target, sent = None, []
+    for k in range(200):
+        t = k * dt
+        sp = make_setpoint(
+            [A * np.sin(w * t), 0.0, 3.0], [A * w * np.cos(w * t), 0, 0], [-A * w * w * np.sin(w * t), 0, 0]
+        )
+        # Engaged on the path: the vehicle is at its start, moving with it.
+        target = limit_setpoint(sp, target, [0, 0, 3], 0.0, LIMITS, dt, None, [A * w, 0, 0])
+        sent.append((t, target.position[0], target.velocity[0], target.acceleration[0]))
+    # After 3 s (the start is one step off the path: the first target leads the vehicle by dt).
+    t, p, v, a = np.array(sent[60:]).T
+    # The sent state is the path's at the setpoint's time (the acceleration is the mean over the
+    # step just taken, so at its midpoint).
+    np.testing.assert_allclose(p, A * np.sin(w * t), atol=1e-3)
+    np.testing.assert_allclose(v, A * w * np.cos(w * t), atol=1e-3)
+    np.testing.assert_allclose(a, -A * w * w * np.sin(w * (t - dt / 2)), atol=2e-3)
+    # No alternating feed-forward: the acceleration changes sign only where the path's does.
+    assert np.sum(np.diff(np.sign(a)) != 0) <= np.sum(np.diff(np.sign(np.sin(w * t))) != 0) + 1
+
+
+def test_engaging_from_a_climb_starts_at_the_vehicle_and_never_descends_below_the_floor():
+    # Engaging 2.3 m up while still climbing at 0.5 m/s, with a request 1.3 m lower at the floor.
+    dt, target, zs, vz = 0.05, None, [], []
+    for _ in range(200):
+        target = limit_setpoint(
+            hover_setpoint([0, 0, 0.2]), target, [0, 0, 2.3], 0.0, LIMITS, dt, None, [0, 0, 0.5]
+        )
+        zs.append(target.position[2])
+        vz.append(target.velocity[2])
+    assert abs(zs[0] - (2.3 + 0.5 * (0.5 + vz[0]) * dt)) < 1e-12 and vz[0] > 0  # from the vehicle, climbing
+    assert min(zs) >= 1.0 - 1e-9 and abs(zs[-1] - 1.0) < 0.01  # the floor, approached, never crossed
+    # The descent slows near the ground: at most sqrt(2 * 0.25 * h) above the floor (and 1 m/s).
+    h = np.array(zs[:-1]) - 1.0
+    assert np.all(-np.array(vz[1:]) <= np.minimum(1.0, np.sqrt(0.5 * np.maximum(h, 0))) + 1e-9)
+
+
+def test_a_vehicle_measured_below_the_floor_is_only_ever_asked_to_climb():
+    dt, previous = 0.05, None
+    for k in range(60):
+        measured = [0, 0, 0.6 + 0.002 * k]
+        sp = hover_setpoint([0, 0, 0.3] if k % 2 else [3, 0, 0.0])
+        t = limit_setpoint(sp, previous, measured, 0.0, LIMITS, dt)
+        assert t.velocity[2] >= 0 and "below the floor: climbing" in t.limited
+        if previous is not None:
+            assert t.position[2] >= previous.position[2]
+        previous = t
 
 
 def test_non_finite_setpoint_holds_previous_target():
@@ -224,6 +281,13 @@ maybe_bad = st.one_of(finite, finite, finite, st.just(np.nan), st.just(np.inf), 
 setpoints = st.lists(maybe_bad, min_size=14, max_size=14)
 
 
+def _distance_to_safe_set(p, limits) -> float:
+    """By hand: how far outside the altitude band and the fence cylinder ``p`` is."""
+    dz = max(limits.min_altitude - p[2], p[2] - limits.max_altitude, 0.0)
+    dr = max(np.linalg.norm(p[:2] - np.array(limits.center_xy)) - limits.geofence_radius, 0.0)
+    return math.hypot(dz, dr)
+
+
 @settings(max_examples=150, deadline=None)
 @given(
     radius=st.floats(2.0, 100.0),
@@ -235,22 +299,25 @@ setpoints = st.lists(maybe_bad, min_size=14, max_size=14)
     start=st.tuples(st.floats(-200, 200), st.floats(-200, 200), st.floats(-10, 80)),
     sequence=st.lists(setpoints, min_size=1, max_size=12),
 )
-def test_no_target_leaves_the_fence_altitude_band_or_speed_limits(
+def test_every_target_respects_the_speed_and_acceleration_limits_and_never_jumps(
     radius, max_alt, vmax, amax, dt, center, start, sequence
 ):
+    """Whatever is requested, also the first target after engaging and from outside the safe set:
+    each target is at most vmax * dt from the last (the first from the vehicle), |v| <= vmax,
+    |a| <= amax; inside the altitude band and fence it stays inside; outside, it moves to it."""
     limits = SafetyLimits(
         center_xy=center, geofence_radius=radius, max_altitude=max_alt, max_speed=vmax, max_acceleration=amax
     )
-    previous = None
+    previous, origin = None, np.array(start)
     for sp in sequence:
-        t = limit_setpoint(np.array(sp), previous, np.array(start), 0.0, limits, dt)
-        assert limits.min_altitude - 1e-9 <= t.position[2] <= max_alt + 1e-9
-        assert np.linalg.norm(t.position[:2] - np.array(center)) <= radius * (1 + 1e-9)
+        t = limit_setpoint(np.array(sp), previous, origin, 0.0, limits, dt)
+        last = origin if previous is None else previous.position
+        assert np.linalg.norm(t.position - last) <= vmax * dt * (1 + 1e-9) + 1e-12
         assert np.linalg.norm(t.velocity) <= vmax * (1 + 1e-9)
         assert np.linalg.norm(t.acceleration) <= amax * (1 + 1e-9)
         assert abs(t.yaw_rate) <= limits.max_yaw_rate + 1e-12 and np.isfinite(t.yaw)
-        if previous is not None:
-            assert np.linalg.norm(t.position - previous.position) <= vmax * dt * (1 + 1e-9) + 1e-12
+        if _distance_to_safe_set(last, limits) == 0:
+            assert _distance_to_safe_set(t.position, limits) <= 1e-9
         previous = t
 
 
@@ -272,6 +339,22 @@ def test_targets_keep_their_distance_from_the_subject(subject, sequence):
         )
         assert np.linalg.norm(t.position - np.array(subject)) >= 2.0 - 1e-6
         previous = t
+
+
+def test_a_subject_walking_into_the_drone_never_pushes_it_faster_than_the_speed_limit():
+    limits = SafetyLimits(min_subject_distance=2.0, max_speed=1.5, max_acceleration=2.5)
+    dt, previous = 0.05, None
+    for k in range(120):
+        # 3 m/s toward a drone hovering at x = 0, then a localization jump of 0.5 m under it.
+        subject = np.array([min(-3.0 + 3.0 * k * dt, -0.5) + (0.5 if k >= 20 else 0.0), 0.0, 1.0])
+        t = limit_setpoint(hover_setpoint([0, 0, 2]), previous, [0, 0, 2], 0.0, limits, dt, subject)
+        if previous is not None:
+            assert np.linalg.norm(t.position - previous.position) <= 1.5 * dt * (1 + 1e-9)
+        assert np.linalg.norm(t.acceleration) <= 2.5 * (1 + 1e-9)
+        previous = t
+    # Pushed out at the speed limit, finally outside the 2 m (1 m below: 1.73 m horizontally).
+    assert "subject distance" in previous.limited
+    assert np.linalg.norm(previous.position - subject) >= 2.0 - 1e-3
 
 
 def _snapshot(t, *, mode="GUIDED", armed=True, connected=True, z=3.0, msg_time=None) -> LinkSnapshot:
@@ -306,10 +389,64 @@ def test_supervisor_holds_without_fighting_the_pilot():
     assert sup.mode_wanted is None
     sup = step(sup, _snapshot(1.1, mode="LOITER", msg_time=0.1))
     assert sup.mode_wanted is None and sup.phase == "hold"
-    # No link: no request can be made; once it is back, BRAKE is asked for again.
+    # No link: no request can be made. Back in a mode that is not ours (the autopilot's own RTL
+    # failsafe, or the pilot's): left alone. Back still in GUIDED (ours): BRAKE is asked for.
     sup = step(sup, _snapshot(1.2, connected=False, mode="LOITER"))
-    sup = step(sup, _snapshot(1.3, mode="RTL"))
-    assert sup.phase == "hold" and sup.mode_wanted == "BRAKE"
+    assert sup.reason.startswith("link lost")
+    back = step(sup, _snapshot(1.3, mode="RTL"))
+    assert back.phase == "hold" and back.mode_wanted is None and not back.control
+    assert "RTL (not ours): left to it" in back.reason
+    back = step(sup, _snapshot(1.3, mode="GUIDED"))
+    assert back.phase == "hold" and back.mode_wanted == "BRAKE" and back.control
+
+
+def test_supervisor_ends_control_on_the_links_takeover_in_every_phase():
+    spec = MavlinkVehicle(allow_arming=True)
+    setpoint = hover_setpoint([1.0, 0.0, 3.0])
+
+    def step(sup, snap, engage_requests=0):
+        return supervise(sup, snap, telemetry_from_snapshot(snap, 0.5), setpoint, None, spec, engage_requests)
+
+    # On the ground, disarmed in STABILIZE: engaging (GUIDED, arm, takeoff) ...
+    sup = step(Supervision(), _snapshot(0.0, mode="STABILIZE", armed=False, z=0.3))
+    assert sup.phase == "engaging" and sup.takeoff_needed and sup.engagement == 1 and sup.control
+    assert sup.mode_wanted == "GUIDED" and sup.arm_wanted and sup.takeoff_altitude == spec.takeoff_altitude
+    # ... the pilot switches to LOITER while it arms: the link reports it, control ends, no hold.
+    took = dataclasses.replace(_snapshot(0.05, mode="LOITER", armed=False, z=0.3), engagement=1,
+                               takeover="mode changed from GUIDED to LOITER")  # fmt: skip
+    sup = step(sup, took)
+    assert sup.phase == "hold" and not sup.control and sup.mode_wanted is None and not sup.arm_wanted
+    assert sup.takeover.startswith("pilot took over") and not sup.command_hold
+    # A takeover from an earlier engagement does not end a new one.
+    again = dataclasses.replace(_snapshot(0.1), engagement=1, takeover=took.takeover)
+    sup = step(sup, again, engage_requests=1)
+    assert sup.engagement == 2 and sup.phase == "engaged"
+    # Arming that the autopilot kept refusing ends the engagement (and says why).
+    sup = step(Supervision(), _snapshot(0.0, mode="GUIDED", armed=False, z=0.0))
+    failed = dataclasses.replace(
+        _snapshot(0.05, mode="GUIDED", armed=False, z=0.0),
+        engagement=1,
+        arming_failed=True,
+        arming="failed after 3 attempts: PreArm: Battery",
+    )
+    sup = step(sup, failed)
+    assert sup.phase == "hold" and "PreArm: Battery" in sup.arming_failed and not sup.control
+
+
+def test_landed_state_decides_the_takeoff_not_the_altitude_reading():
+    spec = MavlinkVehicle(allow_arming=True)
+    nan = np.full(14, np.nan)
+    for landed, armed, z, needed in [
+        (mavlink.MAV_LANDED_STATE_ON_GROUND, True, 0.45, True),  # PX4 SIH reads 0.2-0.5 m on the ground
+        (mavlink.MAV_LANDED_STATE_ON_GROUND, True, 0.2, True),
+        (mavlink.MAV_LANDED_STATE_IN_AIR, True, 0.4, False),  # hovering low: no takeoff
+        (0, False, 3.0, True),  # disarmed is on the ground whatever the altitude says
+        (0, True, 0.3, True),  # nothing reported: the altitude decides
+        (0, True, 2.0, False),
+    ]:
+        snap = dataclasses.replace(_snapshot(0.0, mode="GUIDED", armed=armed, z=z), landed_state=landed)
+        sup = supervise(Supervision(), snap, telemetry_from_snapshot(snap, 0.5), nan, None, spec, 0)
+        assert sup.takeoff_needed == needed, (landed, armed, z)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -467,12 +604,21 @@ def test_dry_run_reads_telemetry_and_sends_no_command(cleanup):
     report = DryRun(spec, GimbalSpec(), gimbal_command=(0.5, -0.2), timeout=3.0, link=probe)
     assert report.connected and report.telemetry == "ok"
     np.testing.assert_allclose(report.vehicle_state[0:3], [3, 4, 0], atol=1e-6)  # NED (4, 3, 0)
-    kinds = [m.get("intent", m["mavpackettype"]) for m in report.would_send]
-    assert "DO_SET_MODE GUIDED" in kinds and "COMPONENT_ARM_DISARM arm" in kinds, kinds
-    target = next(m for m in report.would_send if m["mavpackettype"] == "SET_POSITION_TARGET_LOCAL_NED")
+    # Every first command, in order: GUIDED, arm, takeoff (on the ground), the first target, gimbal.
+    what = [w for w, _, _ in report.first_commands]
+    assert what == ["mode", "arm", "takeoff", "first target", "gimbal", "gimbal"], what
+    fields = {w: f for w, f, _ in report.first_commands}
+    assert fields["mode"]["command"] == mavlink.MAV_CMD_DO_SET_MODE and fields["mode"]["param2"] == 4
+    assert fields["arm"]["command"] == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and fields["arm"]["param1"] == 1
+    assert fields["takeoff"]["command"] == mavlink.MAV_CMD_NAV_TAKEOFF and fields["takeoff"]["param7"] == 2.5
+    target = fields["first target"]
     assert target["type_mask"] == 0 and target["coordinate_frame"] == mavlink.MAV_FRAME_LOCAL_NED
-    assert np.isclose(target["z"], -1.0) and "altitude" in report.limits_applied  # the 1 m floor
-    assert "would send (nothing was)" in report.summary()
+    # From where the vehicle is (NED x 4, y 3), one step up toward the takeoff height, slowly.
+    assert np.isclose(target["x"], 4) and np.isclose(target["y"], 3) and -0.05 < target["z"] < 0
+    gimbal = [f["command"] for w, f, _ in report.first_commands if w == "gimbal"]
+    assert gimbal == [mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW]
+    text = report.summary()
+    assert "would send first" in text and "MAV_CMD_NAV_TAKEOFF" in text and "landed state: on ground" in text
     time.sleep(0.1)
     assert set(emu.received) <= {"HEARTBEAT", "COMMAND_LONG"}
     assert {c for c, _ in emu.commands} == {mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
@@ -622,6 +768,123 @@ def test_px4_offboard_needs_streaming_first_and_then_flies(cleanup):
     np.testing.assert_allclose(emu.state()["p"], [2.0, 1.0, -3.0], atol=0.15)
     # The gimbal reports its yaw relative to the heading; the block makes it absolute again.
     np.testing.assert_allclose(rig.out("gimbal_angles"), [1.2, -0.5], atol=2e-3)
+
+
+# ---------------------------------------------------------------------------------------------
+# Pilot authority and link loss on the real I/O thread (the emulator is our stand-in; the same
+# flights against ArduCopter / PX4 SITL are in test_sitl.py)
+# ---------------------------------------------------------------------------------------------
+def _targets_after(emu, t: float) -> list[float]:
+    return [x["time"] for x in emu.targets if x["time"] > t]
+
+
+def test_a_pilot_mode_change_ends_control_at_once_and_is_never_reverted(cleanup):
+    rig = Rig(cleanup, _spec(), hover_setpoint([1.0, 1.0, 3.0]))
+    emu = _emulator(cleanup, rig.port, position_ned=(0, 0, -3), armed=True, mode="GUIDED")
+    rig.run(1.5)
+    assert rig.out("link_status").phase == "engaged" and emu.targets
+    emu.pilot_mode("LOITER")
+    switched = time.monotonic()
+    rig.run(2.0)
+    status = rig.out("link_status")
+    # Nobody asked for another mode; the last target left within 0.1 s of the switch (the time to
+    # the next HEARTBEAT and one poll); the vehicle is still in the pilot's mode.
+    assert emu.mode_changes_after(switched + 1e-3) == [] and emu.mode == "LOITER"
+    assert not [c for c, _ in emu.commands_after(switched) if c == mavlink.MAV_CMD_DO_SET_MODE]
+    late = _targets_after(emu, switched)
+    assert not late or late[-1] - switched < 0.1, late
+    assert (
+        status.phase == "hold" and "pilot took over" in status.failsafe_reason and "LOITER" in status.takeover
+    )
+    assert not status.in_control
+    # The user engages again: that, and only that, gives control back.
+    rig.vehicle.RequestEngage()
+    rig.run(1.0)
+    assert rig.out("link_status").phase == "engaged" and emu.mode == "GUIDED"
+    assert _targets_after(emu, time.monotonic() - 0.3)
+
+
+def test_a_pilot_mode_change_or_disarm_during_takeoff_is_not_overridden(cleanup):
+    rig = Rig(cleanup, _spec(allow_arming=True, takeoff_altitude=3.0), hover_setpoint([0, 0, 3]))
+    emu = _emulator(cleanup, rig.port)  # on the ground, disarmed, STABILIZE
+    deadline = time.monotonic() + 5.0
+    while not (emu.armed and emu.takeoff_altitude is not None) and time.monotonic() < deadline:
+        rig.run(0.1)
+    assert emu.armed and emu.mode == "GUIDED", emu.mode_history
+    emu.pilot_mode("LAND")  # mid-climb
+    switched = time.monotonic()
+    rig.run(1.5)
+    after = [c for c, _ in emu.commands_after(switched)]
+    assert mavlink.MAV_CMD_DO_SET_MODE not in after and mavlink.MAV_CMD_NAV_TAKEOFF not in after
+    assert emu.mode == "LAND" and rig.out("link_status").phase == "hold"
+    assert not _targets_after(emu, switched)
+
+    rig2 = Rig(cleanup, _spec(allow_arming=True, takeoff_altitude=3.0), hover_setpoint([0, 0, 3]))
+    emu2 = _emulator(cleanup, rig2.port)
+    deadline = time.monotonic() + 5.0
+    while not emu2.armed and time.monotonic() < deadline:
+        rig2.run(0.1)
+    emu2.pilot_disarm()
+    disarmed = time.monotonic()
+    rig2.run(1.5)
+    after = [c for c, _ in emu2.commands_after(disarmed)]
+    assert mavlink.MAV_CMD_COMPONENT_ARM_DISARM not in after and not emu2.armed
+    assert "disarmed" in rig2.out("link_status").takeover
+
+
+def test_arming_refusal_reasons_that_follow_the_ack_are_kept(cleanup):
+    link = _link(cleanup, allow_arming=True, arming_timeout=1.0)
+    # Like ArduPilot: the FAILED ack first, the PreArm text right after it.
+    _emulator(cleanup, link.local_port, mode="GUIDED", arm_refusals=100, text_after_ack=True)
+    assert link.wait_for(_telemetry, 2.0)
+    link.set_intents(mode="GUIDED", arm=True)
+    s = link.wait_for(lambda s: s.arming_failed, 5.0)
+    assert s is not None and "PreArm: EKF3 waiting for GPS" in s.arming and "failed after" in s.arming
+
+
+def _free_tcp_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_tcp_link_loss_is_detected_without_blocking_the_diagram_and_reconnects(cleanup):
+    port = _free_tcp_port()
+    emu = _emulator(cleanup, port, tcp=True, position_ned=(0, 0, -3), armed=True, mode="GUIDED")
+    rig = Rig(cleanup, _spec(url=f"tcp:127.0.0.1:{port}"), hover_setpoint([1.0, 0.0, 3.0]))
+    rig.run(1.5)
+    assert rig.out("link_status").phase == "engaged" and emu.targets
+    emu.stop()  # the autopilot process dies: its socket closes
+    killed = time.monotonic()
+    steps = []
+    for _ in range(15):  # 1.5 s of diagram time, each 0.1 s step timed on the wall clock
+        t0 = time.monotonic()
+        rig.run(0.1)
+        steps.append(time.monotonic() - t0)
+    status = rig.out("link_status")
+    assert not status.connected and status.lost_at is not None and status.lost_at - killed <= 1.0
+    assert status.phase == "hold" and status.reason.startswith("link lost")
+    assert max(steps) < 0.3, steps  # real time: the diagram never waited on the network
+    # The autopilot comes back on the same port: the thread reconnects by itself; hold (BRAKE).
+    emu2 = _emulator(cleanup, port, tcp=True, position_ned=(1, 0, -3), armed=True, mode="GUIDED")
+    rig.run(3.0)
+    status = rig.out("link_status")
+    assert status.connected and status.phase == "hold" and emu2.mode == "BRAKE", status
+    assert not emu2.targets
+
+
+def test_targets_stream_at_a_steady_rate_while_the_diagram_is_busy(cleanup):
+    rig = Rig(cleanup, _spec(), hover_setpoint([1.0, 1.0, 3.0]))
+    emu = _emulator(cleanup, rig.port, position_ned=(0, 0, -3), armed=True, mode="GUIDED")
+    rig.run(1.0)
+    # A stage that holds the diagram's thread for 150 ms every 0.5 s (BlazePose on a slow frame).
+    start = time.monotonic()
+    while time.monotonic() - start < 3.0:
+        rig.run(0.35)
+        time.sleep(0.15)  # the simulator thread stalls; the link's thread keeps streaming
+    times = np.array([t["time"] for t in emu.targets if t["time"] > start + 0.1])
+    gaps = np.diff(times)
+    assert len(gaps) > 40 and np.percentile(gaps, 99) <= 0.075, np.percentile(gaps, [50, 99, 100])
 
 
 def test_mount_fallback_and_last_command_when_the_gimbal_reports_nothing(cleanup):

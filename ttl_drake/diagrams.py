@@ -11,6 +11,7 @@ vehicle_state       out     12-vector (QuadrotorPlant layout): the navigation es
 gimbal_angles       out     gimbal [yaw, pitch] in world (rad)
 X_WC                out     camera pose (RigidTransform)
 color_image         out     the gimbal camera's image (ImageRgba8U)
+engagement          out     [engaged (1/0), engaged_since]: when the vehicle is ours to fly
 ==================  ======  ===========================================================
 
 The simulated block has two sim-only ports besides: ``query_object`` in (from SceneGraph, for
@@ -26,7 +27,13 @@ from pydrake.common.value import AbstractValue
 from pydrake.examples import QuadrotorPlant
 from pydrake.geometry import SceneGraph
 from pydrake.systems.framework import Diagram, DiagramBuilder
-from pydrake.systems.primitives import ConstantValueSource, LogVectorOutput, VectorLogSink, ZeroOrderHold
+from pydrake.systems.primitives import (
+    ConstantValueSource,
+    ConstantVectorSource,
+    LogVectorOutput,
+    VectorLogSink,
+    ZeroOrderHold,
+)
 from pydrake.trajectories import PiecewisePolynomial
 
 from ttl_drake import skeleton as sk
@@ -83,6 +90,9 @@ def MakeSimVehicle(scenario: Scenario, scene_graph: SceneGraph, initial_gimbal=(
     builder.Connect(plant.get_output_port(0), geometry.GetInputPort("vehicle_state"))
     builder.Connect(gimbal.GetOutputPort("X_WC"), geometry.GetInputPort("X_WC"))
     sensor = AddCameraSensor(builder, geometry.camera_frame_id, scenario.camera)
+    # The simulated vehicle is ours to fly from t = 0 (a real one from its engagement).
+    engaged = builder.AddNamedSystem("engagement", ConstantVectorSource(np.array([1.0, 0.0])))
+    builder.ExportOutput(engaged.get_output_port(), "engagement")
 
     builder.ExportInput(controller.GetInputPort("setpoint"), "setpoint")
     builder.ExportInput(gimbal.GetInputPort("attitude_command"), "gimbal_command")
@@ -334,7 +344,11 @@ def _AddPipeline(
                 mount_offset=scenario.gimbal.mount_offset,
             ),
         )
-        builder.Connect(commands.get_output_port(), mapper.GetInputPort("user_command"))
+        builder.Connect(commands.GetOutputPort("user_command"), mapper.GetInputPort("user_command"))
+        engagement = vehicle.GetOutputPort("engagement")
+        builder.Connect(engagement, mapper.GetInputPort("engagement"))
+        if commands.HasInputPort("engagement"):
+            builder.Connect(engagement, commands.GetInputPort("engagement"))
         builder.Connect(localization, mapper.GetInputPort("localization"))
         builder.Connect(pose_3d, mapper.GetInputPort("pose_3d_normalized"))
         builder.Connect(history.get_output_port(), mapper.GetInputPort("camera_pose_history"))
@@ -360,6 +374,7 @@ def _AddPipeline(
         )
         builder.Connect(request, planner.GetInputPort("viewpoint_request"))
         builder.Connect(vehicle.GetOutputPort("vehicle_state"), planner.GetInputPort("vehicle_state"))
+        builder.Connect(engagement, planner.GetInputPort("engagement"))
         builder.Connect(planner.GetOutputPort("trajectory"), setpoint.GetInputPort("trajectory"))
         aim = builder.AddNamedSystem(
             "gimbal_aim", GimbalAim(K, budgets.detector.period, gimbal0, offset=times["lifter"][0])
@@ -551,7 +566,7 @@ def MakeHardwareDiagram(
     """The same pipeline as MakeSimDiagram with the vehicle block swapped for a MAVLink vehicle
     (``scenario.vehicle: !MavlinkVehicle``) and a real video source. Building it connects; nothing
     is commanded until the diagram runs. Call ``Close()`` when done."""
-    from pydrake.systems.primitives import ConstantVectorSource, Demultiplexer
+    from pydrake.systems.primitives import Demultiplexer
 
     from ttl_drake.hardware.config import MavlinkVehicle
     from ttl_drake.hardware.diagram import MakeHardwareVehicle

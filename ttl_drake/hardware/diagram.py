@@ -8,6 +8,7 @@ port                dir     meaning
 ==================  ======  ===========================================================
 subject_position_W  in      optional: targets keep ``min_subject_distance`` from it
 link_status         out     ``mavlink_vehicle.LinkStatus`` (connected, mode, armed, ...)
+engagement          out     [engaged (1/0), engaged_since] (the simulated block has it too)
 frame_time          out     capture time of the latched video frame [s]
 ==================  ======  ===========================================================
 """
@@ -50,7 +51,7 @@ def MakeHardwareVehicle(
     )
     for name in ("setpoint", "gimbal_command", "subject_position_W"):
         builder.ExportInput(vehicle.GetInputPort(name), name)
-    for name in ("vehicle_state", "gimbal_angles", "X_WC", "link_status"):
+    for name in ("vehicle_state", "gimbal_angles", "X_WC", "link_status", "engagement"):
         builder.ExportOutput(vehicle.GetOutputPort(name), name)
     builder.ExportOutput(video.GetOutputPort("color_image"), "color_image")
     builder.ExportOutput(video.GetOutputPort("frame_time"), "frame_time")

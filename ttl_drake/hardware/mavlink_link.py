@@ -2,242 +2,87 @@
 
 Why a thread: the link's timing must not depend on the Drake simulator's progress. HEARTBEAT goes
 out at 1 Hz, a lost link is detected within ``link_timeout`` (0.8 s), COMMAND_LONG retries wait for
-their COMMAND_ACK for up to seconds, and the receive buffer is drained continuously so that only the
-newest of each message is kept (never a backlog). None of that may block or wait for a periodic
-event. The Drake side (``MavlinkVehicle``) only calls the non-blocking methods below: ``snapshot()``
-(a copy of the newest state, which it latches into its Context), ``set_intents()`` and
-``set_gimbal_target()`` (idempotent requests the thread reconciles), and ``send_position_target()``
-(one UDP send under the send lock).
+their COMMAND_ACK for up to seconds, position targets stream at a steady rate, and the receive
+buffer is drained continuously so that only the newest of each message is kept (never a backlog).
+**Only this thread touches the connection**: the Drake side (``MavlinkVehicle``) calls the
+non-blocking methods below, which copy state under a lock and return at once — ``snapshot()``,
+``set_intents()``, ``set_position_target()``, ``set_gimbal_target()``. No call from the diagram can
+block on the network, on any transport.
 
 What the thread does, per loop (every ``poll_period``, or sooner when bytes arrive):
 
+* (re)open the connection when it is down: pymavlink's own auto-reconnect is off (on TCP it blocks
+  inside send and receive for seconds); a TCP connect is one attempt bounded by 0.5 s, retried every
+  second; a TCP peer that closes or resets drops the connection at once.
 * drain every pending message; keep the newest of each type from the vehicle; drop older or
   duplicate time-stamped messages (``time_boot_ms``), count BAD_DATA (bad CRC, bad signature,
-  garbage) and handler errors instead of raising. (pymavlink parses datagrams as one byte
-  stream, so a garbage header can hide the next few messages; newer telemetry replaces them.)
+  garbage) and handler errors instead of raising.
 * send our HEARTBEAT (MAV_TYPE_GCS) at 1 Hz;
 * liveness: the vehicle is the first HEARTBEAT whose autopilot is not MAV_AUTOPILOT_INVALID (or the
   configured ``target_system``). The link is *connected* while that system sent any message within
-  ``link_timeout`` and a HEARTBEAT within ``heartbeat_timeout``; HEARTBEAT itself is requested at
-  ``heartbeat_rate_hz`` (5 Hz) so that a 1 Hz heartbeat is not the only sign of life;
-* on each (re)connection, request the telemetry with MAV_CMD_SET_MESSAGE_INTERVAL (a fresh
-  autopilot streams only HEARTBEAT);
-* run COMMAND_LONG transactions: one in flight per command id, resent with an incremented
+  ``link_timeout`` and a HEARTBEAT within ``heartbeat_timeout`` (``snapshot()`` checks the ages
+  itself too, so a stalled thread still reads as lost); on each (re)connection the telemetry is
+  requested with MAV_CMD_SET_MESSAGE_INTERVAL (a fresh autopilot streams only HEARTBEAT).
+* COMMAND_LONG transactions: one in flight per command id, resent with an incremented
   ``confirmation`` when no ack arrives, finished only by a COMMAND_ACK for that command id from the
-  vehicle (addressed to us, if the ack says); MAV_RESULT_IN_PROGRESS extends the wait; STATUSTEXT
-  received meanwhile is attached as the reasons;
-* reconcile the intents: the flight mode (MAV_CMD_DO_SET_MODE with the autopilot's custom mode),
-  arming (MAV_CMD_COMPONENT_ARM_DISARM, only if ``allow_arming``; retried with backoff, with the
-  STATUSTEXT reasons, until accepted or ``arming_timeout``), ArduPilot's MAV_CMD_NAV_TAKEOFF;
-* stream the gimbal target: MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW (gimbal protocol v2) or
+  vehicle (addressed to us, if the ack says); MAV_RESULT_IN_PROGRESS extends the wait.
+* **control** (see ``set_intents``): while we control the vehicle, the thread asks for our flight
+  mode (once per request: retried until the HEARTBEAT shows it, never re-asked after), arms (only
+  if ``allow_arming``; retried with backoff; the STATUSTEXT reasons kept, also those that arrive
+  just after the refusal) and sends ArduPilot's MAV_CMD_NAV_TAKEOFF. **Pilot authority**: a mode
+  change we did not ask for, a disarm, or an autopilot reboot ends our control at once, on the
+  HEARTBEAT that shows it: no more targets, gimbal commands, mode requests or arming, until the user
+  engages again (a new engagement number). That includes a mode the autopilot chose on its own
+  (a failsafe RTL/LAND), also one seen only after a link loss.
+* stream the position target at ``stream_rate_hz`` while in control, extrapolated along its
+  velocity for up to ``target_hold_time`` if the diagram is late; after that the vehicle is told
+  to stop where the target got to (position only).
+* stream the gimbal target: MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW (gimbal protocol v2, after taking
+  control of the gimbal manager with MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, as PX4 requires) or
   MAV_CMD_DO_MOUNT_CONTROL, whichever was configured or was the first to be ACCEPTED.
 
-MAVLink 2 is forced: importing this module sets ``MAVLINK20=1`` for the process (pymavlink's
-switch) and selects the ``ardupilotmega`` dialect (a superset of ``common``). With a signing key,
-outgoing messages are signed and unsigned incoming ones are rejected (pymavlink ``setup_signing``).
-
-In ``dry_run`` mode only HEARTBEAT and MAV_CMD_SET_MESSAGE_INTERVAL are sent (without them a fresh
-autopilot sends no telemetry); every other message is recorded in ``would_send`` instead.
+With a signing key, outgoing messages are signed and unsigned incoming ones are rejected
+(pymavlink ``setup_signing``). In ``dry_run`` mode only HEARTBEAT and
+MAV_CMD_SET_MESSAGE_INTERVAL are sent; every other message is recorded in ``would_send``.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import os
 import socket
 import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-os.environ["MAVLINK20"] = "1"
-from pymavlink import mavutil  # noqa: E402  (after MAVLINK20: pymavlink reads it on dialect load)
-
-mavutil.set_dialect("ardupilotmega")
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
-
-from ttl_drake.hardware import frames  # noqa: E402
-
-# --- Flight modes -------------------------------------------------------------------------------
-# ArduCopter's custom_mode numbers (ArduCopter/mode.h).
-ARDUCOPTER_MODES = {
-    "STABILIZE": 0,
-    "ACRO": 1,
-    "ALT_HOLD": 2,
-    "AUTO": 3,
-    "GUIDED": 4,
-    "LOITER": 5,
-    "RTL": 6,
-    "CIRCLE": 7,
-    "LAND": 9,
-    "DRIFT": 11,
-    "SPORT": 13,
-    "FLIP": 14,
-    "AUTOTUNE": 15,
-    "POSHOLD": 16,
-    "BRAKE": 17,
-    "THROW": 18,
-    "GUIDED_NOGPS": 20,
-    "SMART_RTL": 21,
-}
-# PX4's custom_mode packs main_mode in bits 16-23 and sub_mode in bits 24-31 (px4_custom_mode.h).
-PX4_MAIN_MODES = {
-    "MANUAL": 1,
-    "ALTCTL": 2,
-    "POSCTL": 3,
-    "AUTO": 4,
-    "ACRO": 5,
-    "OFFBOARD": 6,
-    "STABILIZED": 7,
-}
-PX4_AUTO_SUB_MODES = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
-
-# The mode we fly in and the one we hold in, per autopilot (PX4's "HOLD" is AUTO.LOITER).
-OFFBOARD_MODE = {"ardupilot": "GUIDED", "px4": "OFFBOARD"}
-HOLD_MODE = {"ardupilot": "BRAKE", "px4": "AUTO.LOITER"}
-
-# --- SET_POSITION_TARGET_LOCAL_NED type_mask (POSITION_TARGET_TYPEMASK in common.xml) -------------
-# A set bit means "ignore this field": X/Y/Z 1, 2, 4; VX/VY/VZ 8, 16, 32; AX/AY/AZ 64, 128, 256;
-# FORCE_SET 512 (afx..afz are forces: never used); YAW 1024; YAW_RATE 2048.
-TYPE_MASK_POSITION_IGNORE = (
-    mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
-)
-TYPE_MASK_VELOCITY_IGNORE = (
-    mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE
-)
-TYPE_MASK_ACCELERATION_IGNORE = (
-    mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-)
-TYPE_MASK_FORCE_SET = mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET
-TYPE_MASK_YAW_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
-TYPE_MASK_YAW_RATE_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
-# Position + velocity + acceleration (as accelerations, FORCE_SET clear) + yaw + yaw rate: no bit set.
-TYPE_MASK_FULL = 0
-# Position + yaw only (a hold): velocity, acceleration and yaw rate ignored, 8|16|...|256|2048 = 2552.
-TYPE_MASK_POSITION_YAW = TYPE_MASK_VELOCITY_IGNORE | TYPE_MASK_ACCELERATION_IGNORE | TYPE_MASK_YAW_RATE_IGNORE
-
-# GIMBAL_MANAGER_FLAGS for our commands: roll and pitch horizon-stabilized, yaw locked to north
-# (earth frame), which is how our gimbal angles are defined (see world/gimbal.py).
-GIMBAL_MANAGER_FLAGS_EARTH_LOCKED = (
-    mavlink.GIMBAL_MANAGER_FLAGS_ROLL_LOCK
-    | mavlink.GIMBAL_MANAGER_FLAGS_PITCH_LOCK
-    | mavlink.GIMBAL_MANAGER_FLAGS_YAW_LOCK
+from ttl_drake.hardware import frames
+from ttl_drake.hardware.mavlink_protocol import (
+    DRY_RUN_ALLOWED_COMMANDS,
+    GIMBAL_MANAGER_FLAGS_EARTH_LOCKED,
+    NON_VEHICLE_TYPES,
+    REBOOT_JUMP_MS,
+    TYPE_MASK_FULL,
+    TYPE_MASK_POSITION_YAW,
+    autopilot_name,
+    load_signing_key,
+    mavlink,
+    mavutil,
+    mode_name,
+    result_name,
+    set_mode_params,
 )
 
-# HEARTBEAT types that are not the vehicle itself.
-_NON_VEHICLE_TYPES = {
-    mavlink.MAV_TYPE_GCS,
-    mavlink.MAV_TYPE_GIMBAL,
-    mavlink.MAV_TYPE_CAMERA,
-    mavlink.MAV_TYPE_ADSB,
-    mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-    mavlink.MAV_TYPE_ANTENNA_TRACKER,
-    mavlink.MAV_TYPE_CHARGING_STATION,
-    mavlink.MAV_TYPE_FLARM,
-    mavlink.MAV_TYPE_SERVO,
-}
-# An older time_boot_ms is a reordered packet, unless it is this much older: the autopilot rebooted.
-_REBOOT_JUMP_MS = 10_000
-# Commands sent even in dry-run mode (they only configure telemetry).
-_DRY_RUN_ALLOWED_COMMANDS = {mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
-_RESULT_NAMES = {
-    mavlink.MAV_RESULT_ACCEPTED: "ACCEPTED",
-    mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED",
-    mavlink.MAV_RESULT_DENIED: "DENIED",
-    mavlink.MAV_RESULT_UNSUPPORTED: "UNSUPPORTED",
-    mavlink.MAV_RESULT_FAILED: "FAILED",
-    mavlink.MAV_RESULT_IN_PROGRESS: "IN_PROGRESS",
-}
-
-
-def result_name(result: int | None) -> str:
-    return "no ack" if result is None else _RESULT_NAMES.get(result, f"MAV_RESULT {result}")
-
-
-def autopilot_name(autopilot: int) -> str:
-    """'ardupilot' / 'px4' / 'unknown' from HEARTBEAT.autopilot."""
-    if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
-        return "ardupilot"
-    if autopilot == mavlink.MAV_AUTOPILOT_PX4:
-        return "px4"
-    return "unknown"
-
-
-def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
-    """PX4's HEARTBEAT.custom_mode for (main_mode, sub_mode)."""
-    return (main_mode & 0xFF) << 16 | (sub_mode & 0xFF) << 24
-
-
-def px4_modes_from_custom(custom_mode: int) -> tuple[int, int]:
-    """(main_mode, sub_mode) of a PX4 custom_mode."""
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-
-
-def mode_name(autopilot: str, custom_mode: int) -> str:
-    """A readable flight mode ('GUIDED', 'OFFBOARD', 'AUTO.LOITER', ...) from HEARTBEAT.custom_mode."""
-    if autopilot == "ardupilot":
-        names = {v: k for k, v in ARDUCOPTER_MODES.items()}
-        return names.get(custom_mode, f"MODE_{custom_mode}")
-    if autopilot == "px4":
-        main, sub = px4_modes_from_custom(custom_mode)
-        mains = {v: k for k, v in PX4_MAIN_MODES.items()}
-        name = mains.get(main, f"MAIN_{main}")
-        if main == PX4_MAIN_MODES["AUTO"]:
-            subs = {v: k for k, v in PX4_AUTO_SUB_MODES.items()}
-            name += "." + subs.get(sub, f"SUB_{sub}")
-        return name
-    return f"MODE_{custom_mode}"
-
-
-def set_mode_params(autopilot: str, name: str) -> tuple[float, float, float]:
-    """MAV_CMD_DO_SET_MODE's (param1, param2, param3) for mode ``name``.
-
-    param1 is MAV_MODE_FLAG_CUSTOM_MODE_ENABLED; ArduPilot takes its mode number in param2; PX4 its
-    main mode in param2 and sub mode in param3 (OFFBOARD: 6, 0; AUTO.LOITER: 4, 3).
-
-    Raises:
-        ValueError: an unknown mode or autopilot.
-    """
-    flag = float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
-    if autopilot == "ardupilot":
-        if name not in ARDUCOPTER_MODES:
-            raise ValueError(f"unknown ArduCopter mode {name!r}")
-        return flag, float(ARDUCOPTER_MODES[name]), 0.0
-    if autopilot == "px4":
-        main, _, sub = name.partition(".")
-        if main not in PX4_MAIN_MODES or (sub and sub not in PX4_AUTO_SUB_MODES):
-            raise ValueError(f"unknown PX4 mode {name!r}")
-        return flag, float(PX4_MAIN_MODES[main]), float(PX4_AUTO_SUB_MODES[sub] if sub else 0)
-    raise ValueError(f"cannot set a mode on autopilot {autopilot!r}")
-
-
-def load_signing_key(path: str | Path) -> bytes:
-    """A 32-byte MAVLink 2 signing key from a file: raw 32 bytes, 64 hex digits, or a passphrase
-    (its SHA-256, MAVProxy's convention)."""
-    data = Path(path).read_bytes()
-    if len(data) == 32:
-        return data
-    text = data.decode("utf-8", errors="replace").strip()
-    try:
-        key = bytes.fromhex(text)
-        if len(key) == 32:
-            return key
-    except ValueError:
-        pass
-    if not text:
-        raise ValueError(f"signing key file {path} is empty")
-    return hashlib.sha256(text.encode()).digest()
+# A TCP connect is one attempt of at most this long [s]; a lost connection is reopened this often.
+_CONNECT_TIMEOUT = 0.5
+_RECONNECT_INTERVAL = 1.0
+# STATUSTEXT arriving this long after a refused arming ack still explains it (ArduPilot sends the
+# FAILED ack first and the "PreArm: ..." text in the same millisecond, after it).
+_REASON_GRACE = 0.5
+# A requested mode not shown by the HEARTBEAT within this long is given up (and reported).
+_MODE_TIMEOUT = 10.0
 
 
 @dataclass(frozen=True)
@@ -255,7 +100,7 @@ class CommandResult:
     command: int
     result: int | None  # MAV_RESULT, or None: no ack (after every retry), link lost, dry run
     attempts: int
-    reasons: tuple[str, ...] = ()  # STATUSTEXT received while waiting
+    reasons: tuple[str, ...] = ()  # STATUSTEXT received while waiting (not for gimbal commands)
     note: str = ""
 
     @property
@@ -284,15 +129,23 @@ class LinkSnapshot:
     mode: str = ""
     armed: bool = False
     system_status: int = 0
+    landed_state: int = 0  # EXTENDED_SYS_STATE.landed_state (0: undefined / not reported)
     heartbeat_age: float = float("inf")
     message_age: float = float("inf")  # since any message from the vehicle
     messages: Mapping[str, Received] = field(default_factory=dict)
     statustexts: tuple[tuple[float, int, str], ...] = ()
     gimbal_protocol: str = ""  # "v2", "mount", "none" (neither accepted), "" (not yet known)
+    gimbal_note: str = ""  # how the gimbal protocol was chosen
     arming: str = ""  # the arming intent's progress, with the autopilot's reasons
+    arming_failed: bool = False
     last_error: str = ""
     lost_at: float | None = None  # when the link was last detected lost
     lost_detection_delay: float = 0.0  # silence before it was declared lost [s]
+    engagement: int = 0  # the engagement the control state below belongs to
+    in_control: bool = False  # we may command the vehicle (see set_intents)
+    takeover: str = ""  # why our control ended ("" if it did not): the pilot's or autopilot's act
+    takeover_at: float | None = None
+    events: tuple[tuple[float, str], ...] = ()  # timeline: mode, armed, link, control (monotonic)
     counters: Mapping[str, int] = field(default_factory=dict)
 
     def age(self, message_type: str) -> float:
@@ -303,13 +156,14 @@ class LinkSnapshot:
 class _Transaction:
     """One COMMAND_LONG and its retries, owned by the I/O thread."""
 
-    def __init__(self, command, params, retries, ack_timeout, on_done=None, label=""):
+    def __init__(self, command, params, retries, ack_timeout, on_done=None, label="", reasons=True):
         self.command = int(command)
         self.params = tuple(float(p) for p in params) + (0.0,) * (7 - len(params))
         self.retries = retries
         self.ack_timeout = ack_timeout
         self.on_done = on_done
         self.label = label or str(command)
+        self.collects_reasons = reasons
         self.attempts = 0
         self.deadline = 0.0
         self.reasons: list[str] = []
@@ -331,6 +185,42 @@ class CommandHandle:
         return self._tx.result
 
 
+class _TcpConnection(mavutil.mavtcp):
+    """pymavlink's TCP client without its auto-reconnect, which blocks send and receive for
+    seconds: one connect attempt bounded by ``_CONNECT_TIMEOUT``; a peer that closes or resets the
+    connection marks it ``dead`` (the link's thread opens a new one)."""
+
+    def __init__(self, device: str, **kwargs):
+        self.dead = ""
+        super().__init__(device, autoreconnect=False, retries=0, **kwargs)
+
+    def do_connect(self):
+        self.port = socket.create_connection(self.destination_addr, timeout=_CONNECT_TIMEOUT)
+        self.port.setblocking(False)
+        self.port.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    def handle_eof(self):
+        self.dead = "the vehicle closed the TCP connection"
+
+    def handle_disconnect(self):
+        self.dead = "the TCP connection was reset"
+
+    def reconnect(self):
+        pass  # never from inside recv/write: the link's thread reopens
+
+    def recv(self, n=None):
+        return b"" if self.dead else super().recv(n)
+
+    def write(self, buf):
+        if self.dead or self.port is None:
+            raise ConnectionError(self.dead or "not connected")
+        try:
+            self.port.send(buf)  # non-blocking: a full buffer raises BlockingIOError (counted)
+        except (ConnectionResetError, BrokenPipeError) as e:
+            self.dead = f"TCP send: {e}"
+            raise
+
+
 class MavlinkLink:
     """The connection to one vehicle. Construct, ``start()``, use, ``close()``.
 
@@ -344,6 +234,8 @@ class MavlinkLink:
         signing_key: 32 bytes to sign with (and require signatures), or None.
         message_rates: {message id: Hz} to request on every (re)connection.
         gimbal: "auto", "v2" or "mount".
+        stream_rate_hz: rate of the position-target stream.
+        target_hold_time: how long a target is extrapolated when the diagram sends no new one [s].
         dry_run: send only HEARTBEAT and SET_MESSAGE_INTERVAL; record everything else.
     """
 
@@ -369,6 +261,8 @@ class MavlinkLink:
         gimbal: str = "auto",
         gimbal_rate_hz: float = 10.0,
         heartbeat_period: float = 1.0,
+        stream_rate_hz: float = 20.0,
+        target_hold_time: float = 0.3,
         baud: int = 57600,
         dry_run: bool = False,
         poll_period: float = 0.01,
@@ -388,6 +282,8 @@ class MavlinkLink:
                 mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
                 mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 30.0,
                 mavlink.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS: 10.0,
+                mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+                mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
             }
         )
         self._link_timeout = link_timeout
@@ -399,25 +295,34 @@ class MavlinkLink:
         self._arming_timeout = arming_timeout
         self._gimbal_period = 1.0 / gimbal_rate_hz
         self._heartbeat_period = heartbeat_period
+        self._stream_period = 1.0 / stream_rate_hz
+        self._target_hold_time = target_hold_time
         self._baud = baud
         self.dry_run = bool(dry_run)
         self._poll = poll_period
         self._clock = clock
+        # Builds message objects anywhere; packing (sequence, signing) happens in the thread's send.
+        self._encoder = mavlink.MAVLink(None, srcSystem=self._ids[0], srcComponent=self._ids[1])
 
         self._lock = threading.RLock()  # everything below, shared with callers
-        self._send_lock = threading.Lock()  # pymavlink's sequence number and signing state
         self._conn = None
+        self._conn_note = "not opened yet"
+        self._next_open = 0.0
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._t0 = clock()
         self._latest: dict[str, Received] = {}
         self._statustexts: deque[tuple[float, int, str]] = deque(maxlen=32)
+        self._events: deque[tuple[float, str]] = deque(maxlen=500)
         self._counters: Counter[str] = Counter()
         self._last_error = ""
         self._autopilot = ""
         self._custom_mode = 0
         self._base_mode = 0
         self._system_status = 0
+        self._landed_state = 0
+        self._heard_mode: str | None = None  # the mode of the last vehicle HEARTBEAT
+        self._heard_armed: bool | None = None
         self._last_heartbeat = -np.inf
         self._last_message = -np.inf
         self._connected = False
@@ -427,23 +332,38 @@ class MavlinkLink:
         self._next_heartbeat = 0.0
         self._inflight: dict[int, _Transaction] = {}
         self._queue: deque[_Transaction] = deque()
+        self._outbox: deque = deque(maxlen=100)  # messages handed in by other threads
         self.would_send: deque[dict] = deque(maxlen=500)
-        # Intents (set by callers, reconciled by the thread).
-        self._want_mode: str | None = None
+        # Control (set_intents): the engagement it belongs to and what we ask of the vehicle.
+        self._engagement = 0
+        self._in_control = False
+        self._takeover = ""
+        self._takeover_at: float | None = None
+        self._mode_request: str | None = None  # asked for, not yet shown by the HEARTBEAT
+        self._mode_requested_at = 0.0
         self._mode_next_try = 0.0
         self._mode_backoff = 0.5
         self._want_armed = False
+        self._armed_seen = False
+        self._armed_at = -np.inf
         self._arming_started: float | None = None
         self._arming_next_try = 0.0
         self._arming_attempts = 0
         self._arming_status = ""
+        self._arming_reasons: list[str] = []
+        self._arming_reasons_until = -np.inf
         self._arming_failed = False
         self._want_takeoff: float | None = None
         self._takeoff_done = False
         self._takeoff_next_try = 0.0
-        self._dry_run_noted: set[str] = set()
+        # Position-target stream: (p, v, a, yaw, yaw_rate, time set) in W, or None.
+        self._stream_target: tuple | None = None
+        self._next_stream = 0.0
+        self._stream_times: deque[float] = deque(maxlen=20000)
         # Gimbal.
         self._gimbal_protocol = gimbal if gimbal in ("v2", "mount") else ""
+        self._gimbal_note = f"configured: {gimbal}" if self._gimbal_protocol else ""
+        self._gimbal_configured = False  # v2: we took control of the gimbal manager
         self._gimbal_target: tuple[float, float] | None = None
         self._gimbal_sent: tuple[float, float, float] | None = None  # yaw, pitch, time
         self._gimbal_discovering = False
@@ -466,6 +386,8 @@ class MavlinkLink:
                 mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: spec.telemetry_rate_hz,
                 mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: spec.telemetry_rate_hz,
                 mavlink.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS: spec.gimbal_rate_hz,
+                mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+                mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
             },
             link_timeout=spec.link_timeout,
             heartbeat_timeout=spec.heartbeat_timeout,
@@ -473,6 +395,7 @@ class MavlinkLink:
             arming_timeout=spec.arming_timeout,
             gimbal=spec.gimbal,
             gimbal_rate_hz=spec.gimbal_rate_hz,
+            stream_rate_hz=spec.stream_rate_hz,
             baud=spec.baud,
             dry_run=spec.dry_run,
         )
@@ -480,23 +403,11 @@ class MavlinkLink:
         return cls(spec.url, **kwargs)
 
     def start(self) -> MavlinkLink:
-        """Opens the connection and starts the I/O thread (idempotent)."""
+        """Opens the connection (one bounded attempt; the thread retries) and starts the I/O thread
+        (idempotent)."""
         if self._thread is not None:
             return self
-        self._conn = mavutil.mavlink_connection(
-            self.url,
-            baud=self._baud,
-            source_system=self._ids[0],
-            source_component=self._ids[1],
-            autoreconnect=True,
-        )
-        sock = getattr(self._conn, "port", None)
-        if hasattr(sock, "setsockopt"):
-            # Room for telemetry bursts after a stall (best effort: the kernel may cap it).
-            with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        if self._signing_key is not None:
-            self._conn.setup_signing(self._signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+        self._open(self._clock())
         self._thread = threading.Thread(target=self._run, name=f"mavlink {self.url}", daemon=True)
         self._thread.start()
         return self
@@ -506,15 +417,54 @@ class MavlinkLink:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
-        if self._conn is not None:
-            with contextlib.suppress(Exception):
-                self._conn.close()
+        self._drop_connection("closed")
 
     def __enter__(self):
         return self.start()
 
     def __exit__(self, *exc):
         self.close()
+
+    def _open(self, now: float) -> None:
+        """One attempt to open the connection (called by start() and then by the thread only)."""
+        self._next_open = now + _RECONNECT_INTERVAL
+        try:
+            if self.url.startswith("tcp:"):
+                conn = _TcpConnection(self.url[4:], source_system=self._ids[0], source_component=self._ids[1])
+            else:
+                conn = mavutil.mavlink_connection(
+                    self.url,
+                    baud=self._baud,
+                    source_system=self._ids[0],
+                    source_component=self._ids[1],
+                    autoreconnect=False,
+                )
+        except Exception as e:
+            with self._lock:
+                self._counters["open_failures"] += 1
+                self._conn_note = f"cannot open {self.url}: {type(e).__name__}: {e}"
+                self._last_error = self._conn_note
+            return
+        sock = getattr(conn, "port", None)
+        if hasattr(sock, "setsockopt"):
+            # Room for telemetry bursts after a stall (best effort: the kernel may cap it).
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        if self._signing_key is not None:
+            conn.setup_signing(self._signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+        with self._lock:
+            if self._counters["opened"]:
+                self._event(now, f"connection to {self.url} reopened")
+            self._counters["opened"] += 1
+            self._conn, self._conn_note = conn, ""
+
+    def _drop_connection(self, why: str) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            with contextlib.suppress(Exception):
+                conn.close()
+        with self._lock:
+            self._conn_note = why
 
     @property
     def local_port(self) -> int | None:
@@ -533,25 +483,35 @@ class MavlinkLink:
     def snapshot(self) -> LinkSnapshot:
         now = self._clock()
         with self._lock:
+            # Checked here too: a thread that stalls must not keep the link looking alive.
+            connected = self._connected and now - self._last_message <= self._link_timeout
             return LinkSnapshot(
                 time=now,
-                connected=self._connected,
+                connected=connected,
                 ever_connected=self._ever_connected,
                 target_system=self._target[0],
                 target_component=self._target[1],
                 autopilot=self._autopilot,
-                mode=mode_name(self._autopilot, self._custom_mode) if self._autopilot else "",
+                mode=self._heard_mode or "",
                 armed=bool(self._base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
                 system_status=self._system_status,
+                landed_state=self._landed_state,
                 heartbeat_age=now - self._last_heartbeat,
                 message_age=now - self._last_message,
                 messages=dict(self._latest),
                 statustexts=tuple(self._statustexts),
                 gimbal_protocol=self._gimbal_protocol,
-                arming=self._arming_status,
+                gimbal_note=self._gimbal_note,
+                arming=self._arming_description(),
+                arming_failed=self._arming_failed,
                 last_error=self._last_error,
                 lost_at=self._lost_at,
                 lost_detection_delay=self._lost_delay,
+                engagement=self._engagement,
+                in_control=self._in_control,
+                takeover=self._takeover,
+                takeover_at=self._takeover_at,
+                events=tuple(self._events),
                 counters=dict(self._counters),
             )
 
@@ -565,6 +525,11 @@ class MavlinkLink:
             if time.monotonic() > deadline:
                 return None
             time.sleep(0.01)
+
+    def stream_times(self) -> np.ndarray:
+        """time.monotonic() of every position target sent (the last 20000)."""
+        with self._lock:
+            return np.array(self._stream_times)
 
     # --- commands -------------------------------------------------------------------------------
     def command_long(
@@ -593,27 +558,66 @@ class MavlinkLink:
         return self.command_long(command, params, **kwargs).wait(timeout)
 
     def set_intents(
-        self, *, mode: str | None, arm: bool = False, takeoff_altitude: float | None = None
+        self,
+        *,
+        mode: str | None,
+        arm: bool = False,
+        takeoff_altitude: float | None = None,
+        engagement: int = 1,
+        control: bool = True,
     ) -> None:
         """What the vehicle should be doing; the thread reconciles (idempotent, non-blocking).
 
         Args:
-            mode: the flight mode to be in (None: leave the mode alone).
-            arm: be armed (only acted upon if ``allow_arming``).
+            mode: the flight mode to be in (None: ask for none). It is asked for once (retried
+                until the HEARTBEAT shows it); after that a change to any other mode is the
+                pilot's (or the autopilot's) and ends our control.
+            arm: be armed (only acted upon if ``allow_arming``; never again once it was armed in
+                this engagement: a disarm ends our control).
             takeoff_altitude: ArduPilot: send MAV_CMD_NAV_TAKEOFF to this height once armed in
-                GUIDED on the ground (None: no takeoff).
+                GUIDED (None: no takeoff).
+            engagement: which engagement this is (the user's "engage" count). Control that ended
+                by a takeover comes back only with a new engagement number.
+            control: False releases the vehicle: nothing is asked of it any more (the mode is the
+                pilot's), but a takeover is still reported.
         """
         with self._lock:
-            if mode != self._want_mode:
-                self._want_mode, self._mode_next_try, self._mode_backoff = mode, 0.0, 0.5
-            if arm and not self._want_armed:
+            now = self._clock()
+            if engagement != self._engagement:
+                self._engagement = engagement
+                self._takeover, self._takeover_at = "", None
+                self._armed_seen = False
+                self._arming_started, self._arming_attempts, self._arming_failed = None, 0, False
+                self._arming_next_try, self._arming_status, self._arming_reasons = 0.0, "", []
+                self._takeoff_done, self._takeoff_next_try = False, 0.0
+                self._mode_request = None
+            if self._takeover or not control:
+                if self._in_control:
+                    self._event(now, "control released" if not self._takeover else "control ended")
+                self._in_control = False
+                self._mode_request, self._want_armed, self._want_takeoff = None, False, None
+                self._stream_target = None
+                return
+            if not self._in_control:
+                self._event(now, f"control taken (engagement {engagement})")
+            self._in_control = True
+            if mode is None:
+                self._mode_request = None
+            elif mode != self._heard_mode and mode != self._mode_request:
+                self._mode_request, self._mode_requested_at = mode, now
+                self._mode_next_try, self._mode_backoff = 0.0, 0.5
+            if arm and not self._want_armed and not self._armed_seen:
                 self._arming_started, self._arming_attempts, self._arming_failed = None, 0, False
                 self._arming_next_try = 0.0
-            if not arm and self._want_armed:
-                self._arming_status = ""
-            self._want_armed = bool(arm)
+            self._want_armed = bool(arm) and not self._armed_seen
             if takeoff_altitude != self._want_takeoff:
                 self._want_takeoff, self._takeoff_done, self._takeoff_next_try = takeoff_altitude, False, 0.0
+
+    def release(self) -> None:
+        """Ask nothing more of the vehicle (the end of a run, a hold reached)."""
+        with self._lock:
+            engagement = self._engagement
+        self.set_intents(mode=None, engagement=engagement, control=False)
 
     def takeoff_accepted(self) -> bool:
         with self._lock:
@@ -631,7 +635,7 @@ class MavlinkLink:
     ):
         """SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) for a target given in W."""
         p, v, a = frames.world_to_ned(p_W), frames.world_to_ned(v_W), frames.world_to_ned(a_W)
-        return self._conn.mav.set_position_target_local_ned_encode(
+        return self._encoder.set_position_target_local_ned_encode(
             self._time_boot_ms(),
             self._target[0],
             self._target[1],
@@ -644,70 +648,105 @@ class MavlinkLink:
             float(frames.yaw_rate_world_to_ned(yaw_rate_W)),
         )
 
-    def send_position_target(self, p_W, v_W, a_W, yaw_W, yaw_rate_W, type_mask=TYPE_MASK_FULL) -> bool:
-        """Sends one target now (from the caller's thread); False if not connected or dry run."""
-        with self._lock:
-            if not self._connected:
-                return False
-        msg = self.position_target_message(p_W, v_W, a_W, yaw_W, yaw_rate_W, type_mask)
-        sent = self.send_control(msg)
-        if sent:
-            with self._lock:
-                self._counters["targets_sent"] += 1
-        return sent
+    def command_message(self, command: int, params=()):
+        """The COMMAND_LONG for ``command`` (to the vehicle), for reports and the dry run."""
+        params = tuple(float(p) for p in params) + (0.0,) * (7 - len(params))
+        return self._encoder.command_long_encode(*self._target, int(command), 0, *params)
 
-    # --- internals: sending ---------------------------------------------------------------------
+    def set_position_target(self, p_W, v_W, a_W, yaw_W, yaw_rate_W) -> bool:
+        """The target to stream from now on (W); False if it will not be sent (not connected, not
+        in control, dry run: then it is only recorded)."""
+        target = tuple(np.array(x, float) for x in (p_W, v_W, a_W)) + (float(yaw_W), float(yaw_rate_W))
+        with self._lock:
+            if self.dry_run:
+                self.would_send.append(_fields(self.position_target_message(*target)))
+                self._counters["dry_run_suppressed"] += 1
+                return False
+            if not self._in_control or self._takeover:
+                self._stream_target = None
+                return False
+            self._stream_target = (*target, self._clock())
+            return self._connected
+
+    # The old name: one call, the same stream.
+    send_position_target = set_position_target
+
+    def clear_position_target(self) -> None:
+        """Stop streaming targets."""
+        with self._lock:
+            self._stream_target = None
+
+    def send_control(self, msg) -> bool:
+        """Hands a message that acts on the vehicle to the thread, unless dry run (then it is
+        recorded in ``would_send``); True if it will be sent."""
+        with self._lock:
+            if self.dry_run:
+                self.would_send.append(_fields(msg))
+                self._counters["dry_run_suppressed"] += 1
+                return False
+            self._outbox.append(msg)
+            return True
+
+    # --- internals: sending (the thread only) ---------------------------------------------------
     def _time_boot_ms(self) -> int:
         return int((self._clock() - self._t0) * 1000) & 0xFFFFFFFF
 
-    def _send(self, msg) -> None:
-        try:
-            with self._send_lock:
-                self._conn.mav.send(msg)
-        except Exception as e:  # a closed socket, a serial error: report, never raise into Drake
-            with self._lock:
-                self._counters["send_errors"] += 1
-                self._last_error = f"send failed: {e}"
-
-    def send_control(self, msg) -> bool:
-        """Sends a message that acts on the vehicle, unless dry run (then it is recorded in
-        ``would_send``); True if sent."""
-        if self.dry_run:
-            with self._lock:
-                self.would_send.append({"mavpackettype": msg.get_type(), **_fields(msg)})
-                self._counters["dry_run_suppressed"] += 1
+    def _send(self, msg) -> bool:
+        conn = self._conn
+        if conn is None:
+            self._counters["send_errors"] += 1
             return False
-        self._send(msg)
-        return True
+        try:
+            conn.mav.send(msg)
+            return True
+        except Exception as e:  # a full buffer, a closed socket, a serial error: report, never raise
+            self._counters["send_errors"] += 1
+            self._last_error = f"send failed: {type(e).__name__}: {e}"
+            return False
 
     def _send_command(self, tx: _Transaction, now: float) -> None:
-        msg = self._conn.mav.command_long_encode(
+        msg = self._encoder.command_long_encode(
             self._target[0], self._target[1], tx.command, min(tx.attempts, 255), *tx.params
         )
         tx.attempts += 1
         tx.deadline = now + tx.ack_timeout
-        if self.dry_run and tx.command not in _DRY_RUN_ALLOWED_COMMANDS:
-            self.send_control(msg)
+        if self.dry_run and tx.command not in DRY_RUN_ALLOWED_COMMANDS:
+            self.would_send.append(_fields(msg))
             self._finish(tx, None, "dry run: not sent")
             return
         self._send(msg)
 
     def _send_heartbeat(self) -> None:
         self._send(
-            self._conn.mav.heartbeat_encode(
+            self._encoder.heartbeat_encode(
                 mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
             )
         )
 
+    def _event(self, now: float, text: str) -> None:
+        self._events.append((now, text))
+
     # --- internals: the thread ------------------------------------------------------------------
     def _run(self) -> None:
         while not self._stop.is_set():
+            now = self._clock()
+            conn = self._conn
+            if conn is not None and getattr(conn, "dead", ""):
+                self._drop_connection(conn.dead)
+                conn = None
+            if conn is None:
+                if now >= self._next_open:
+                    self._open(now)
+                else:
+                    time.sleep(self._poll)
+            else:
+                try:
+                    conn.select(self._poll)
+                except Exception:
+                    time.sleep(self._poll)
             try:
-                self._conn.select(self._poll)
-            except Exception:
-                time.sleep(self._poll)
-            try:
-                self._drain()
+                if self._conn is not None:
+                    self._drain()
                 self._tick(self._clock())
             except Exception as e:  # keep the link alive whatever happens in one iteration
                 with self._lock:
@@ -716,16 +755,20 @@ class MavlinkLink:
 
     def _drain(self, limit: int = 2000) -> None:
         """Parses everything that has arrived; each message is handled as it comes (newest wins)."""
+        conn = self._conn
         for _ in range(limit):
             try:
-                msg = self._conn.recv_msg()
+                msg = conn.recv_msg()
             except Exception as e:  # pymavlink raises on some malformed input even when robust
                 with self._lock:
                     self._counters["parse_errors"] += 1
                     self._last_error = f"parse: {type(e).__name__}: {e}"
+                if isinstance(e, OSError) and not isinstance(e, BlockingIOError):
+                    self._drop_connection(f"receive failed: {e}")  # a serial port that went away
+                    return
                 continue
             if msg is None:
-                if not self._conn.select(0):
+                if getattr(conn, "dead", "") or not conn.select(0):
                     return
                 continue
             try:
@@ -755,17 +798,7 @@ class MavlinkLink:
             if kind == "HEARTBEAT":
                 if src_comp != self._target[1]:
                     return
-                self._last_heartbeat = now
-                found = autopilot_name(msg.autopilot)
-                self._autopilot = found if self._autopilot_config == "auto" else self._autopilot_config
-                if self._autopilot_config != "auto" and found != self._autopilot_config:
-                    self._last_error = (
-                        f"configured autopilot {self._autopilot_config} but HEARTBEAT says {found}"
-                    )
-                self._custom_mode, self._base_mode = int(msg.custom_mode), int(msg.base_mode)
-                self._system_status = int(msg.system_status)
-                if not self._base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED:
-                    self._takeoff_done = False
+                self._handle_heartbeat(msg, now)
             elif kind == "COMMAND_ACK":
                 self._handle_ack(msg, now)
             elif kind == "STATUSTEXT":
@@ -773,7 +806,12 @@ class MavlinkLink:
                 text = text.rstrip("\x00").strip()
                 self._statustexts.append((now, int(msg.severity), text))
                 for tx in self._inflight.values():
-                    tx.reasons.append(text)
+                    if tx.collects_reasons:
+                        tx.reasons.append(text)
+                if now <= self._arming_reasons_until:
+                    self._arming_reasons.append(text)
+            elif kind == "EXTENDED_SYS_STATE":
+                self._landed_state = int(msg.landed_state)
             boot_ms = getattr(msg, "time_boot_ms", None)
             previous = self._latest.get(kind)
             if boot_ms is not None and previous is not None:
@@ -782,14 +820,70 @@ class MavlinkLink:
                     self._counters["duplicates"] += 1
                     return
                 if boot_ms < old:
-                    if old - boot_ms < _REBOOT_JUMP_MS:
+                    if old - boot_ms < REBOOT_JUMP_MS:
                         self._counters["out_of_order"] += 1
                         return
                     self._counters["time_resets"] += 1
+                    if kind == "LOCAL_POSITION_NED":
+                        self._end_control(now, "the autopilot rebooted (its clock restarted)")
             self._latest[kind] = Received(msg, now)
 
+    def _handle_heartbeat(self, msg, now: float) -> None:
+        self._last_heartbeat = now
+        found = autopilot_name(msg.autopilot)
+        self._autopilot = found if self._autopilot_config == "auto" else self._autopilot_config
+        if self._autopilot_config != "auto" and found != self._autopilot_config:
+            self._last_error = f"configured autopilot {self._autopilot_config} but HEARTBEAT says {found}"
+        self._custom_mode, self._base_mode = int(msg.custom_mode), int(msg.base_mode)
+        self._system_status = int(msg.system_status)
+        mode = mode_name(self._autopilot, self._custom_mode)
+        armed = bool(self._base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        previous_mode, previous_armed = self._heard_mode, self._heard_armed
+        self._heard_mode, self._heard_armed = mode, armed
+        if previous_mode is None:
+            self._event(now, f"vehicle in {mode}, {'armed' if armed else 'disarmed'}")
+            return
+        if mode != previous_mode:
+            self._event(now, f"mode {previous_mode} -> {mode}")
+            if mode == self._mode_request:
+                self._mode_request = None  # reached: never asked again in this engagement
+            elif self._in_control:
+                during = (
+                    " (seen after a link loss)" if self._lost_at is not None and not self._connected else ""
+                )
+                self._end_control(now, f"mode changed from {previous_mode} to {mode}{during}")
+        if armed != previous_armed:
+            self._event(now, "armed" if armed else "disarmed")
+            if armed and self._in_control:
+                self._armed_seen, self._armed_at, self._want_armed = True, now, False
+            if not armed:
+                self._takeoff_done = False
+        # Disarmed after it was armed in this engagement (by its HEARTBEAT or our accepted ack; a
+        # HEARTBEAT sent just before the ack may still say disarmed: 20 ms of grace).
+        if not armed and self._in_control and self._armed_seen and now - self._armed_at > 0.02:
+            self._end_control(now, "the vehicle was disarmed")
+
+    def _end_control(self, now: float, why: str) -> None:
+        """Pilot authority: what the vehicle did ends our control until the next engagement."""
+        if not self._in_control or self._takeover:
+            return
+        self._takeover, self._takeover_at = why, now
+        self._in_control = False
+        self._mode_request, self._want_armed, self._want_takeoff = None, False, None
+        self._stream_target = None
+        self._gimbal_target = None
+        # Nothing queued that acts on the vehicle may still go out.
+        acting = {
+            mavlink.MAV_CMD_DO_SET_MODE,
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+            mavlink.MAV_CMD_NAV_TAKEOFF,
+        }
+        self._queue = deque(tx for tx in self._queue if tx.command not in acting)
+        self._counters["takeovers"] += 1
+        self._event(now, f"control ended: {why}")
+
     def _is_vehicle_heartbeat(self, msg, src_sys: int, src_comp: int) -> bool:
-        if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID or msg.type in _NON_VEHICLE_TYPES:
+        if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID or msg.type in NON_VEHICLE_TYPES:
             return False
         if self._target[0] not in (0, src_sys):
             return False
@@ -818,16 +912,24 @@ class MavlinkLink:
 
     def _tick(self, now: float) -> None:
         with self._lock:
-            if now >= self._next_heartbeat:
+            connection_up = self._conn is not None
+            if connection_up and now >= self._next_heartbeat:
                 self._next_heartbeat = now + self._heartbeat_period
                 self._send_heartbeat()
             self._update_liveness(now)
             self._service_transactions(now)
+            while self._outbox and connection_up:
+                self._send(self._outbox.popleft())
             if self._connected:
-                self._service_mode(now)
-                self._service_arming(now)
-                self._service_takeoff(now)
-                self._service_gimbal(now)
+                if self._in_control:
+                    self._service_mode(now)
+                    self._service_arming(now)
+                    self._service_takeoff(now)
+                    self._service_stream(now)
+                # The camera may be aimed without flight control (a pilot flies, we frame), but
+                # not after a takeover: the pilot has the vehicle, gimbal included.
+                if not self._takeover:
+                    self._service_gimbal(now)
 
     def _update_liveness(self, now: float) -> None:
         alive = (
@@ -839,7 +941,9 @@ class MavlinkLink:
             self._connected = True
             if self._ever_connected:
                 self._counters["reconnects"] += 1
+                self._event(now, "link back")
             self._ever_connected = True
+            self._gimbal_configured = False
             for msg_id, hz in self._rates.items():
 
                 def done(result: CommandResult, msg_id=msg_id):
@@ -862,6 +966,9 @@ class MavlinkLink:
             self._lost_delay = now - self._last_message
             self._counters["link_lost"] += 1
             self._last_error = f"link lost: no message from the vehicle for {self._lost_delay:.2f} s"
+            if self._conn_note:
+                self._last_error += f" ({self._conn_note})"
+            self._event(now, self._last_error)
             for tx in list(self._inflight.values()):
                 self._finish(tx, None, "link lost")
 
@@ -884,32 +991,23 @@ class MavlinkLink:
                 self._inflight[tx.command] = tx
                 self._send_command(tx, now)
 
-    def _dry_note(self, what: str) -> bool:
-        """In dry run, record an intended action once and report True (do nothing else)."""
-        if not self.dry_run:
-            return False
-        if what not in self._dry_run_noted:
-            self._dry_run_noted.add(what)
-            self.would_send.append({"mavpackettype": "COMMAND_LONG", "intent": what})
-        return True
-
     def _busy(self, command: int) -> bool:
         return command in self._inflight or any(tx.command == command for tx in self._queue)
 
     def _service_mode(self, now: float) -> None:
-        want = self._want_mode
-        if want is None or self._autopilot not in OFFBOARD_MODE:
+        want = self._mode_request
+        if want is None or self._busy(mavlink.MAV_CMD_DO_SET_MODE) or now < self._mode_next_try:
             return
-        current = mode_name(self._autopilot, self._custom_mode)
-        if current == want or now < self._mode_next_try or self._busy(mavlink.MAV_CMD_DO_SET_MODE):
-            return
-        if self._dry_note(f"DO_SET_MODE {want}"):
+        if now - self._mode_requested_at > _MODE_TIMEOUT:
+            self._last_error = f"mode {want}: not shown by the vehicle within {_MODE_TIMEOUT:g} s; given up"
+            self._event(now, self._last_error)
+            self._mode_request = None
             return
         try:
             params = set_mode_params(self._autopilot, want)
         except ValueError as e:
             self._last_error = str(e)
-            self._mode_next_try = now + 5.0
+            self._mode_request = None
             return
 
         def done(result: CommandResult, want=want):
@@ -920,9 +1018,16 @@ class MavlinkLink:
             if not result.accepted and result.note != "link lost":
                 self._last_error = f"mode {want}: {result.describe()}"
 
+        self._event(now, f"asking for mode {want}")
         self._queue.append(
             _Transaction(mavlink.MAV_CMD_DO_SET_MODE, params, self._retries, self._ack_timeout, done, want)
         )
+
+    def _arming_description(self) -> str:
+        status = self._arming_status
+        if self._arming_reasons and not status.startswith("armed"):
+            status += ": " + "; ".join(dict.fromkeys(self._arming_reasons[-4:]))
+        return status
 
     def _service_arming(self, now: float) -> None:
         armed = bool(self._base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -940,27 +1045,31 @@ class MavlinkLink:
             return
         if self._busy(mavlink.MAV_CMD_COMPONENT_ARM_DISARM):
             return
-        if self._dry_note("COMPONENT_ARM_DISARM arm"):
-            return
         if self._arming_started is None:
             self._arming_started = now
         if now - self._arming_started > self._arming_timeout:
             self._arming_failed = True
-            self._arming_status = f"failed after {self._arming_attempts} attempts: {self._arming_status}"
-            self._last_error = f"arming {self._arming_status}"
+            self._arming_status = f"failed after {self._arming_attempts} attempts ({self._arming_status})"
+            self._last_error = f"arming {self._arming_description()}"
+            self._event(now, self._last_error)
             return
         self._arming_attempts += 1
         attempt = self._arming_attempts
+        self._arming_reasons, self._arming_reasons_until = [], np.inf
 
         def done(result: CommandResult):
+            self._arming_reasons_until = self._clock() + _REASON_GRACE
             if result.accepted:
-                # Wait for a HEARTBEAT to show it before asking again.
-                self._arming_next_try = self._clock() + 1.0
+                # Armed from now on in this engagement: a disarm, even before the next HEARTBEAT
+                # shows it armed, is the pilot's.
+                self._armed_seen, self._armed_at, self._want_armed = True, self._clock(), False
                 self._arming_status = f"armed (accepted on attempt {attempt})"
                 return
             backoff = min(self._arming_retry * 2 ** (attempt - 1), self._arming_max_backoff)
             self._arming_next_try = self._clock() + backoff
-            self._arming_status = f"attempt {attempt} refused, retry in {backoff:.1f} s: {result.describe()}"
+            self._arming_status = (
+                f"attempt {attempt} refused, retry in {backoff:.1f} s: {result_name(result.result)}"
+            )
             self._counters["arming_refused"] += 1
 
         self._arming_status = f"attempt {attempt} in progress"
@@ -974,9 +1083,9 @@ class MavlinkLink:
         armed = bool(self._base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         if alt is None or self._takeoff_done or not armed or self._autopilot != "ardupilot":
             return
-        if mode_name(self._autopilot, self._custom_mode) != "GUIDED" or now < self._takeoff_next_try:
+        if self._heard_mode != "GUIDED" or now < self._takeoff_next_try:
             return
-        if self._busy(mavlink.MAV_CMD_NAV_TAKEOFF) or self._dry_note(f"NAV_TAKEOFF {alt:g} m"):
+        if self._busy(mavlink.MAV_CMD_NAV_TAKEOFF):
             return
 
         def done(result: CommandResult):
@@ -986,11 +1095,37 @@ class MavlinkLink:
                 self._takeoff_next_try = self._clock() + 1.0
                 self._last_error = f"takeoff: {result.describe()}"
 
+        self._event(now, f"takeoff to {alt:g} m")
         self._queue.append(
             _Transaction(
                 mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, alt), self._retries, self._ack_timeout, done
             )
         )
+
+    def _service_stream(self, now: float) -> None:
+        target = self._stream_target
+        if target is None or now < self._next_stream:
+            return
+        # Keep the rate, not the phase: a late loop sends now and the next one a period later.
+        self._next_stream = max(self._next_stream + self._stream_period, now + 0.5 * self._stream_period)
+        p, v, a, yaw, yaw_rate, t_set = target
+        age = now - t_set
+        if age <= self._target_hold_time:
+            # The diagram's target is a state along a smooth path: follow it for the time since.
+            p = p + v * age + 0.5 * a * age * age
+            v = v + a * age
+            msg = self.position_target_message(p, v, a, yaw + yaw_rate * age, yaw_rate)
+        else:
+            # The diagram stopped producing targets: stop where the target got to.
+            h = self._target_hold_time
+            p_stop = p + v * h + 0.5 * a * h * h
+            msg = self.position_target_message(
+                p_stop, yaw_W=yaw + yaw_rate * h, type_mask=TYPE_MASK_POSITION_YAW
+            )
+            self._counters["stale_targets"] += 1
+        if self._send(msg):
+            self._counters["targets_sent"] += 1
+            self._stream_times.append(now)
 
     def _gimbal_command(self, protocol: str, yaw_W: float, pitch: float) -> tuple[int, tuple]:
         """COMMAND_LONG (command, params) pointing the gimbal at [yaw_W, pitch] with ``protocol``."""
@@ -1027,6 +1162,18 @@ class MavlinkLink:
         )
         return mavlink.MAV_CMD_DO_MOUNT_CONTROL, params
 
+    def gimbal_configure_params(self) -> tuple:
+        """MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE: we (this system and component) take primary control
+        of every gimbal of the manager; secondary control unchanged (-1)."""
+        return (self._ids[0], self._ids[1], -1, -1, 0, 0, 0)
+
+    def gimbal_commands(self, yaw_W: float, pitch: float) -> list[tuple[int, tuple]]:
+        """The first gimbal commands for [yaw_W, pitch]: the configure + pitch/yaw of protocol v2 (or
+        of the chosen protocol), for the dry run."""
+        protocol = self._gimbal_protocol if self._gimbal_protocol in ("v2", "mount") else "v2"
+        first = [(mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, self.gimbal_configure_params())]
+        return (first if protocol == "v2" else []) + [self._gimbal_command(protocol, yaw_W, pitch)]
+
     def _service_gimbal(self, now: float) -> None:
         target = self._gimbal_target
         if target is None or self._gimbal_discovering or self._gimbal_protocol == "none":
@@ -1039,22 +1186,48 @@ class MavlinkLink:
             if now - t < self._gimbal_period or (not changed and now - t < 1.0):
                 return
         if self.dry_run:
-            protocol = self._gimbal_protocol or "v2"
-            command, params = self._gimbal_command(protocol, *target)
-            self.send_control(self._conn.mav.command_long_encode(*self._target, command, 0, *params))
+            for command, params in self.gimbal_commands(*target):
+                self.would_send.append(_fields(self.command_message(command, params)))
             self._gimbal_sent = (*target, now)
+            self._gimbal_protocol = self._gimbal_protocol or "v2"
             return
         if not self._gimbal_protocol:
             self._discover_gimbal(target)
             return
+        if self._gimbal_protocol == "v2" and not self._gimbal_configured:
+            self._configure_gimbal_manager()
+            return
         command, params = self._gimbal_command(self._gimbal_protocol, *target)
         # Streamed without waiting for acks (they are counted as unmatched); discovery checked support.
-        self._send(self._conn.mav.command_long_encode(*self._target, command, 0, *params))
+        self._send(self._encoder.command_long_encode(*self._target, command, 0, *params))
         self._gimbal_sent = (*target, now)
         self._counters["gimbal_commands"] += 1
 
+    def _configure_gimbal_manager(self, then=None) -> None:
+        """Takes control of the gimbal manager (PX4 denies PITCHYAW until a GCS has)."""
+        self._gimbal_configured = True  # one attempt per connection; a refusal is only noted
+
+        def done(result: CommandResult):
+            if not result.accepted:
+                self._gimbal_note += f"; DO_GIMBAL_MANAGER_CONFIGURE {result.describe()}"
+            if then is not None:
+                then()
+
+        self._queue.append(
+            _Transaction(
+                mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE,
+                self.gimbal_configure_params(),
+                1,
+                self._ack_timeout,
+                done,
+                "gimbal configure",
+                reasons=False,
+            )
+        )
+
     def _discover_gimbal(self, target) -> None:
-        """Tries v2, then the mount protocol; the first ACCEPTED one is used from then on."""
+        """Takes control of the gimbal manager, then tries v2, then the mount protocol; the first
+        ACCEPTED one is used from then on."""
         self._gimbal_discovering = True
         order = ["v2", "mount"]
         notes = []
@@ -1068,22 +1241,23 @@ class MavlinkLink:
                 if result.accepted:
                     self._gimbal_protocol = protocol
                     self._gimbal_sent = (*target, self._clock())
+                    self._gimbal_note = "; ".join(notes)
                 elif i + 1 < len(order):
                     attempt(i + 1)
                     return
                 else:
                     self._gimbal_protocol = "none"
-                    self._last_error = "no gimbal protocol accepted: " + "; ".join(notes)
+                    self._gimbal_note = "no gimbal protocol accepted: " + "; ".join(notes)
+                    self._last_error = self._gimbal_note
                 self._gimbal_discovering = False
 
             self._queue.append(
                 _Transaction(command, params, 1, self._ack_timeout, done, f"gimbal {protocol}")
             )
 
-        attempt(0)
+        self._configure_gimbal_manager(then=lambda: attempt(0))
 
 
 def _fields(msg) -> dict:
     d = msg.to_dict()
-    d.pop("mavpackettype", None)
-    return d
+    return {"mavpackettype": d.pop("mavpackettype", msg.get_type()), **d}

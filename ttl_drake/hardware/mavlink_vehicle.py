@@ -34,7 +34,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,12 +50,14 @@ from ttl_drake.control.tracking_controller import (
     SETPOINT_YAW_RATE,
 )
 from ttl_drake.hardware import config, frames
-from ttl_drake.hardware.mavlink_link import (
+from ttl_drake.hardware.mavlink_link import LinkSnapshot, MavlinkLink
+from ttl_drake.hardware.mavlink_protocol import (
     HOLD_MODE,
+    LANDED_STATE_NAMES,
     OFFBOARD_MODE,
-    TYPE_MASK_FULL,
-    LinkSnapshot,
-    MavlinkLink,
+    command_name,
+    mavlink,
+    set_mode_params,
 )
 from ttl_drake.world.gimbal import camera_pose, camera_rotation
 
@@ -66,6 +67,9 @@ _PUBLISH_DELAY = 1e-4
 # Below this height above the local origin the vehicle is on the ground [m].
 _LANDED_HEIGHT = 0.5
 _EPS = 1e-9
+# The carrot's correction toward the request: a critically damped pair (tau_p = 4 tau_v).
+_TAU_POSITION = 0.8
+_TAU_VELOCITY = 0.2
 
 
 # --- Safety limits -------------------------------------------------------------------------------
@@ -81,6 +85,9 @@ class SafetyLimits:
     max_speed: float = 1.5
     max_acceleration: float = 2.5
     max_yaw_rate: float = math.radians(90.0)
+    max_descent_speed: float = 1.0  # [m/s] (PX4's MPC_Z_VEL_MAX_DN default)
+    # Braking deceleration for descents near the floor [m/s^2]: 1 m/s at 2 m above it, 0.5 m/s at 0.5 m.
+    descent_braking: float = 0.25
 
     @classmethod
     def FromSpec(cls, spec: config.MavlinkVehicle, center_xy) -> SafetyLimits:
@@ -98,14 +105,13 @@ class SafetyLimits:
 
 @dataclass(frozen=True, eq=False)
 class SafeTarget:
-    """A target that passed the limits (W). ``carrot_velocity`` is the target's own motion."""
+    """A target that passed the limits (W): a state of one smooth motion (see ``limit_setpoint``)."""
 
     position: np.ndarray
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
     acceleration: np.ndarray = field(default_factory=lambda: np.zeros(3))
     yaw: float = 0.0
     yaw_rate: float = 0.0
-    carrot_velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
     limited: tuple[str, ...] = ()  # which limits changed the request
 
 
@@ -170,6 +176,32 @@ def _remove_outward(v: np.ndarray, p: np.ndarray, limits: SafetyLimits, subject)
     return v
 
 
+def _finite(x) -> np.ndarray:
+    """Non-finite components as 0."""
+    return np.nan_to_num(np.asarray(x, float), nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def _inside_band_and_fence(p, limits: SafetyLimits) -> bool:
+    r = np.linalg.norm(np.asarray(p[:2]) - np.asarray(limits.center_xy, float))
+    band = limits.min_altitude - 1e-9 <= p[2] <= limits.max_altitude + 1e-9
+    return bool(band and r <= limits.geofence_radius * (1 + 1e-9))
+
+
+def _fraction_outside(p0: np.ndarray, step: np.ndarray, subject: np.ndarray, radius: float) -> float:
+    """The largest fraction of ``step`` from ``p0`` that stays outside the sphere about ``subject``
+    (1 if the whole step does, or if ``p0`` is already inside: then only moving in is blocked)."""
+    d = p0 - subject
+    if d @ d < radius * radius:
+        return 1.0
+    # |d + f step|^2 = r^2: the first root in [0, 1], if any.
+    a, b, c = step @ step, 2.0 * d @ step, d @ d - radius * radius
+    disc = b * b - 4 * a * c
+    if a < _EPS or disc < 0 or b >= 0:
+        return 1.0
+    f = (-b - math.sqrt(disc)) / (2 * a)
+    return 1.0 if f >= 1.0 else max(f - 1e-9, 0.0)
+
+
 def limit_setpoint(
     setpoint,
     previous: SafeTarget | None,
@@ -178,69 +210,118 @@ def limit_setpoint(
     limits: SafetyLimits,
     dt: float,
     subject=None,
+    current_velocity=None,
 ) -> SafeTarget:
     """The target to send for a flat ``setpoint`` [p, v, a, j, yaw, yaw_rate] (W), one step of ``dt``.
 
-    1. The requested position is projected into the safe set (``project_position``).
-    2. The target moves toward it like a carrot: at most ``max_speed``, braking so that it can stop
-       within ``max_acceleration`` (speed <= ~sqrt(2 a d)), changing its velocity by at most
-       ``max_acceleration * dt`` per step, starting from the previous target (or the vehicle).
-    3. The velocity and acceleration feedforward are the setpoint's while the carrot keeps up
-       (else the carrot's own), norm-clipped, without components through an active limit.
-    4. The yaw rate is clipped; a non-finite yaw keeps the previous one.
+    The target is a point mass (the "carrot") that follows the setpoint within the limits, so that
+    what is sent is always one smooth, consistent path (position, velocity and acceleration of the
+    same motion), whatever the request does:
 
-    A non-finite setpoint position holds the previous target (velocity zero).
+    1. The requested position is projected into the safe set (``project_position``); the request's
+       velocity and acceleration lose their components through an active limit.
+    2. The carrot's acceleration is the request's plus a critically damped correction toward it
+       (time constants ``_TAU_POSITION`` and ``_TAU_VELOCITY``), the approach speed capped so the
+       carrot can brake within half of ``max_acceleration``; then ``|a| <= max_acceleration`` and
+       ``|v| <= max_speed``. On a feasible trajectory the correction is zero and the sent velocity
+       and acceleration are the trajectory's own (a smooth feed-forward); after a jump (engagement,
+       a subject that steps closer) the carrot closes the gap at the limits, never faster.
+    3. Near the ground: the descent speed is at most ``sqrt(2 a_down h)`` for the height ``h`` of
+       the lower of the carrot and the measured vehicle above the floor (so it can always stop at
+       the floor, and slows down as the vehicle nears it), and at most ``max_descent_speed``. A
+       vehicle measured below the floor is never asked to descend.
+    4. The yaw moves toward the requested yaw at most ``max_yaw_rate``.
+
+    The first target (``previous`` None) starts from the vehicle's measured position and velocity.
+    A non-finite setpoint position holds the carrot where it is (braking to rest).
     """
     sp = np.asarray(setpoint, float)
     why: list[str] = []
+    measured = np.asarray(current_position, float)
     if previous is not None:
-        p0, u0, yaw0 = previous.position, previous.carrot_velocity, previous.yaw
+        p0, v0, yaw0 = previous.position, previous.velocity, previous.yaw
     else:
-        p0, _ = project_position(current_position, limits, subject)
-        u0, yaw0 = np.zeros(3), float(current_yaw) if np.isfinite(current_yaw) else 0.0
+        p0 = measured.copy()
+        v0 = np.zeros(3) if current_velocity is None else _finite(current_velocity)
+        v0 = _clip_norm(v0, limits.max_speed)
+        yaw0 = float(current_yaw) if np.isfinite(current_yaw) else 0.0
     dt = max(float(dt), _EPS)
-    if sp.shape != (SETPOINT_SIZE,) or not np.all(np.isfinite(sp[SETPOINT_POSITION])):
+    amax, vmax = limits.max_acceleration, limits.max_speed
+    valid = sp.shape == (SETPOINT_SIZE,) and np.all(np.isfinite(sp[SETPOINT_POSITION]))
+    if not valid:
         why.append("non-finite setpoint: hold")
-        goal, v_ff, a_ff = p0, np.zeros(3), np.zeros(3)
+        goal, v_sp, a_sp = p0, np.zeros(3), np.zeros(3)
     else:
         goal, w = project_position(sp[SETPOINT_POSITION], limits, subject, away_from=p0)
         why += w
-        v_ff = np.nan_to_num(sp[SETPOINT_VELOCITY])
-        a_ff = np.nan_to_num(sp[SETPOINT_ACCELERATION])
+        # A feed-forward beyond the limits is not the request of a feasible trajectory: clip it.
+        v_sp = _clip_norm(_finite(sp[SETPOINT_VELOCITY]), vmax)
+        a_sp = _clip_norm(_finite(sp[SETPOINT_ACCELERATION]), amax)
+        v_sp = _remove_outward(v_sp, goal, limits, subject)
+        a_sp = _remove_outward(a_sp, goal, limits, subject)
 
-    # The carrot: a speed- and acceleration-limited approach to the goal.
-    d = goal - p0
-    dist = float(np.linalg.norm(d))
-    # The fastest speed from which steps slowing by a*dt each still stop within dist: the steps
-    # cover v dt + (v - a dt) dt + ... <= v dt + v^2 / (2a) (the discrete form of sqrt(2 a d)).
-    a_dt = limits.max_acceleration * dt
-    braking = math.sqrt(a_dt * a_dt + 2 * limits.max_acceleration * dist) - a_dt
-    speed = min(limits.max_speed, braking, dist / dt)
-    u_des = d / dist * speed if dist > _EPS else np.zeros(3)
-    u = _clip_norm(u0 + _clip_norm(u_des - u0, limits.max_acceleration * dt), limits.max_speed)
-    p, w = project_position(p0 + u * dt, limits, subject, away_from=p0)
-    keeping_up = float(np.linalg.norm(goal - p)) <= limits.max_speed * dt + 1e-6
-    if not keeping_up:
+    # Where the carrot (a state at t - dt) would be at t under the request's acceleration alone;
+    # the correction toward the goal from there: linear near it, braking-limited far from it.
+    v_pred = v0 + a_sp * dt
+    e = goal - (p0 + v_pred * dt)
+    dist = float(np.linalg.norm(e))
+    approach = min(dist / _TAU_POSITION, math.sqrt(2.0 * 0.5 * amax * dist))
+    v_des = v_sp + (e / dist * approach if dist > _EPS else 0.0)
+    if np.linalg.norm(v_des) > vmax + 1e-9:
         why.append("speed")
-        v_ff, a_ff = u, (u - u0) / dt
-    why += [x for x in w if x not in why]
-    v = _remove_outward(_clip_norm(v_ff, limits.max_speed), p, limits, subject)
-    a = _remove_outward(_clip_norm(a_ff, limits.max_acceleration), p, limits, subject)
-    if (
-        np.linalg.norm(v_ff) > limits.max_speed + 1e-9
-        or np.linalg.norm(a_ff) > limits.max_acceleration + 1e-9
-    ):
-        why.append("velocity/acceleration feedforward")
+        v_des = _clip_norm(v_des, vmax)
+    a = a_sp + (v_des - v_pred) / max(_TAU_VELOCITY, 2.0 * dt)
+    if np.linalg.norm(a) > amax + 1e-9:
+        why.append("acceleration")
+        a = _clip_norm(a, amax)
+    v = _clip_norm(v0 + a * dt, vmax)
 
-    yaw = float(sp[SETPOINT_YAW]) if sp.shape == (SETPOINT_SIZE,) and np.isfinite(sp[SETPOINT_YAW]) else yaw0
+    # Near the ground: a descent the carrot can always stop from, slower as the vehicle nears it.
+    low = min(p0[2], measured[2]) if np.isfinite(measured[2]) else p0[2]
+    height = max(low - limits.min_altitude, 0.0)
+    max_descent = min(limits.max_descent_speed, math.sqrt(2.0 * limits.descent_braking * height))
+    if np.isfinite(measured[2]) and measured[2] < limits.min_altitude:
+        max_descent = 0.0
+        if "below the floor: climbing" not in why:
+            why.append("below the floor: climbing")
+    if v[2] < -max_descent:
+        v[2] = -max_descent
+        why.append("descent near the ground")
+    # Keep out of the subject: no velocity into it once at its boundary, no step into it.
+    v = _remove_outward(v, p0, limits, subject)
+    # Trapezoidal: the step is the mean velocity over it (the exact path of a constant acceleration).
+    p = p0 + 0.5 * (v0 + v) * dt
+    stopped = False
+    if _inside_band_and_fence(p0, limits):
+        # Once inside the altitude band and the fence, stay: the projection onto that convex set
+        # never lengthens the step (a stop at the fence may brake harder than max_acceleration).
+        p, w = project_position(p, limits)
+        why += [f"{x} (stop)" for x in w]
+        stopped = bool(w)
+    if subject is not None and np.all(np.isfinite(subject)) and limits.min_subject_distance > 0:
+        fraction = _fraction_outside(p0, p - p0, np.asarray(subject, float), limits.min_subject_distance)
+        if fraction < 1.0:
+            why.append("subject distance (stop)")
+            p, stopped = p0 + fraction * (p - p0), True
+    if stopped:
+        v = (p - p0) / dt
+    # The acceleration of the motion actually sent (= a unless a limit bound; never above amax).
+    a = _clip_norm((v - v0) / dt, amax)
+
+    yaw_sp = (
+        float(sp[SETPOINT_YAW]) if sp.shape == (SETPOINT_SIZE,) and np.isfinite(sp[SETPOINT_YAW]) else yaw0
+    )
     yaw_rate = float(sp[SETPOINT_YAW_RATE]) if sp.shape == (SETPOINT_SIZE,) else 0.0
     yaw_rate = 0.0 if not np.isfinite(yaw_rate) else yaw_rate
-    if abs(yaw_rate) > limits.max_yaw_rate:
+    step = float(frames.wrap_angle(yaw_sp - yaw0))
+    if abs(step) > limits.max_yaw_rate * dt + 1e-9:
+        why.append("yaw rate")
+        step = math.copysign(limits.max_yaw_rate * dt, step)
+        yaw_rate = step / dt
+    elif abs(yaw_rate) > limits.max_yaw_rate:
         why.append("yaw rate")
         yaw_rate = math.copysign(limits.max_yaw_rate, yaw_rate)
-    return SafeTarget(
-        p, v, a, float(frames.wrap_angle(yaw)), yaw_rate, (p - p0) / dt, tuple(dict.fromkeys(why))
-    )
+    return SafeTarget(p, v, a, float(frames.wrap_angle(yaw0 + step)), yaw_rate, tuple(dict.fromkeys(why)))
 
 
 # --- Telemetry and supervision -----------------------------------------------------------------
@@ -288,21 +369,35 @@ class Supervision:
 
     phase: str = "connecting"  # connecting, engaging, engaged, hold
     reason: str = "waiting for the vehicle's HEARTBEAT and telemetry"
-    took_control: bool = False  # we switched the vehicle's mode at least once
+    engagement: int = 0  # engagements so far (the link's control belongs to the current one)
+    took_control: bool = False  # we engaged at least once
     command_hold: bool = True  # in hold, ask for the autopilot's hold mode
-    hold_mode_reached: bool = False  # it was reached: do not fight a pilot who leaves it later
+    hold_mode_reached: bool = False  # it was reached (or the vehicle is not ours): leave the mode
     origin_xy: tuple[float, float] | None = None  # the geofence centre (first good position)
     engage_seen: int = 0  # RequestEngage() calls consumed
     engaging_since: float = math.nan  # wall clock
     engage_point: np.ndarray | None = None  # where engaging started (PX4 streams a hover there)
     takeoff_needed: bool = False
     target: SafeTarget | None = None  # what to send now
+    control: bool = False  # the link may command the vehicle (mode, arming, takeoff, targets)
     mode_wanted: str | None = None
     arm_wanted: bool = False
     takeoff_altitude: float | None = None
     failsafe_reason: str = ""
     failsafe_count: int = 0
+    takeover: str = ""  # the pilot's (or autopilot's) act that ended our control, if any
+    arming_failed: str = ""
     last_update: float = math.nan  # wall clock
+
+
+def on_ground(snap: LinkSnapshot, z: float) -> bool:
+    """The autopilot's landed state decides (EXTENDED_SYS_STATE); a disarmed multicopter is on the
+    ground whatever its altitude reads; the altitude decides only when neither is known."""
+    if snap.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND or not snap.armed:
+        return True
+    if snap.landed_state in (mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_LANDING):
+        return False
+    return z < _LANDED_HEIGHT
 
 
 def supervise(
@@ -320,17 +415,22 @@ def supervise(
       ``RequestEngage()``, when ``engage_on_start`` is false).
     * engaging: ask for GUIDED (ArduPilot) / OFFBOARD (PX4, after streaming hover setpoints for
       1 s, which PX4 requires), arming if disarmed (the link only arms when ``allow_arming``),
-      and ArduPilot's takeoff when on the ground. -> engaged in that mode, armed, and at 90 % of
-      the takeoff height if it took off.
+      and a takeoff when the autopilot says it is on the ground. -> engaged in that mode, armed,
+      and at 90 % of the takeoff height if it took off.
     * engaged: stream ``limit_setpoint(setpoint)``.
-    * any of those -> hold on link loss, stale or non-finite telemetry, a disarm or a mode change
-      by someone else; hold -> engaging only on a new ``RequestEngage()``.
+    * any of those -> hold on a takeover reported by the link (a mode change we did not ask for, a
+      disarm, a reboot: the pilot's or the autopilot's decision, never overridden), link loss, stale
+      or non-finite telemetry, or a failed arming; hold -> engaging only on a new ``RequestEngage()``.
+    * hold: after a link or telemetry failsafe, ask for the hold mode while the vehicle is still in
+      our mode (GUIDED/OFFBOARD); a vehicle in any other mode (the pilot's, or the autopilot's own
+      failsafe such as RTL) is left alone and reported.
     """
     now = snap.time
     period = 1.0 / spec.stream_rate_hz
     dt = period if math.isnan(sup.last_update) else min(max(now - sup.last_update, 0.0), 2 * period)
-    s = dataclasses.replace(sup, last_update=now, target=None, mode_wanted=None, arm_wanted=False)
-    s = dataclasses.replace(s, takeoff_altitude=None)
+    s = dataclasses.replace(
+        sup, last_update=now, target=None, mode_wanted=None, arm_wanted=False, takeoff_altitude=None
+    )
     if s.origin_xy is None and tele.good:
         s = dataclasses.replace(s, origin_xy=(float(tele.state[0]), float(tele.state[1])))
     ap = snap.autopilot
@@ -341,10 +441,13 @@ def supervise(
     engage_now = engage_requests > sup.engage_seen
     if sup.phase != "connecting":
         s = dataclasses.replace(s, engage_seen=engage_requests)
+    ours = snap.engagement == sup.engagement and sup.engagement > 0
 
     failsafe, command_hold = "", True
     if sup.phase in ("engaging", "engaged"):
-        if not snap.connected:
+        if ours and snap.takeover:
+            failsafe, command_hold = f"pilot took over: {snap.takeover}", False
+        elif not snap.connected:
             failsafe = "link lost" + (
                 f" ({snap.last_error})" if snap.last_error.startswith("link lost") else ""
             )
@@ -353,9 +456,11 @@ def supervise(
         elif offboard is None:
             failsafe = f"unsupported autopilot {ap!r}"
         elif sup.phase == "engaged" and not snap.armed:
-            failsafe, command_hold = "vehicle disarmed", False
+            failsafe, command_hold = "pilot took over: the vehicle was disarmed", False
         elif sup.phase == "engaged" and snap.mode != offboard:
-            failsafe, command_hold = f"mode changed to {snap.mode} by the pilot or autopilot", False
+            failsafe, command_hold = f"pilot took over: mode changed to {snap.mode}", False
+        elif ours and snap.arming_failed:
+            failsafe, command_hold = f"arming failed: {snap.arming}", False
     if failsafe:
         s = dataclasses.replace(
             s,
@@ -365,6 +470,8 @@ def supervise(
             failsafe_count=sup.failsafe_count + 1,
             command_hold=command_hold,
             hold_mode_reached=False,
+            takeover=failsafe if failsafe.startswith("pilot took over") else sup.takeover,
+            arming_failed=failsafe if failsafe.startswith("arming failed") else sup.arming_failed,
         )
     elif sup.phase == "connecting" and snap.connected and tele.good:
         if spec.engage_on_start:
@@ -373,8 +480,10 @@ def supervise(
             s = dataclasses.replace(s, phase="hold", reason="waiting for RequestEngage()", command_hold=False)
     elif sup.phase == "hold" and engage_now and snap.connected and tele.good and offboard is not None:
         s = dataclasses.replace(s, phase="engaging")
-    elif sup.phase == "hold" and sup.took_control and not snap.connected:
-        # Ask for the hold mode again once the link is back (the vehicle may have changed it).
+    elif (
+        sup.phase == "hold" and sup.took_control and not snap.connected and not sup.reason.startswith("link")
+    ):
+        # A hold for stale telemetry becomes a link loss; what to do is decided once it is back.
         s = dataclasses.replace(s, reason="link lost; hold until RequestEngage()", hold_mode_reached=False)
     elif sup.phase == "hold" and sup.reason.startswith("link lost") and snap.connected:
         s = dataclasses.replace(s, reason="link back after a loss; holding until RequestEngage()")
@@ -383,18 +492,20 @@ def supervise(
     if s.phase == "engaging" and sup.phase != "engaging":
         s = dataclasses.replace(
             s,
+            engagement=sup.engagement + 1,
             engaging_since=now,
             engage_point=np.array(tele.state[0:3]),
-            takeoff_needed=z < _LANDED_HEIGHT,
+            takeoff_needed=on_ground(snap, z),
             took_control=True,
             command_hold=True,
         )
     limits = SafetyLimits.FromSpec(spec, s.origin_xy or (0.0, 0.0))
-    current, yaw = tele.state[0:3], float(tele.state[5])
+    current, yaw, velocity = tele.state[0:3], float(tele.state[5]), tele.state[6:9]
 
     if s.phase == "engaging":
         reasons = []
         streaming = ap == "px4"
+        s = dataclasses.replace(s, control=True)
         if streaming:
             hover = np.array(s.engage_point)
             if s.takeoff_needed:
@@ -402,7 +513,7 @@ def supervise(
             sp = np.zeros(SETPOINT_SIZE)
             sp[SETPOINT_POSITION], sp[SETPOINT_YAW] = hover, yaw
             s = dataclasses.replace(
-                s, target=limit_setpoint(sp, sup.target, current, yaw, limits, dt, subject)
+                s, target=limit_setpoint(sp, sup.target, current, yaw, limits, dt, subject, velocity)
             )
         if not streaming or now - s.engaging_since >= 1.0:
             s = dataclasses.replace(s, mode_wanted=offboard)
@@ -417,7 +528,9 @@ def supervise(
             )
         if ap == "ardupilot" and s.takeoff_needed:
             s = dataclasses.replace(s, takeoff_altitude=spec.takeoff_altitude)
-        high_enough = not s.takeoff_needed or z >= 0.9 * spec.takeoff_altitude
+        high_enough = not s.takeoff_needed or (
+            z >= 0.9 * spec.takeoff_altitude and snap.landed_state != mavlink.MAV_LANDED_STATE_ON_GROUND
+        )
         if s.takeoff_needed and not high_enough:
             reasons.append(f"taking off to {spec.takeoff_altitude:g} m (at {z:.2f} m)")
         if snap.mode == offboard and snap.armed and high_enough:
@@ -426,12 +539,22 @@ def supervise(
             s = dataclasses.replace(s, reason="; ".join(reasons) or "engaging")
     if s.phase == "engaged":
         previous = sup.target if sup.phase in ("engaging", "engaged") else None
-        target = limit_setpoint(setpoint, previous, current, yaw, limits, dt, subject)
-        s = dataclasses.replace(s, target=target, mode_wanted=offboard)
-    if s.phase == "hold" and s.took_control and s.command_hold and snap.connected:
-        # Ask until the vehicle is in the hold mode, then leave the mode to the pilot.
-        reached = s.hold_mode_reached or snap.mode == hold_mode
-        s = dataclasses.replace(s, hold_mode_reached=reached, mode_wanted=None if reached else hold_mode)
+        target = limit_setpoint(setpoint, previous, current, yaw, limits, dt, subject, velocity)
+        s = dataclasses.replace(s, target=target, mode_wanted=offboard, control=True)
+    if s.phase == "hold":
+        s = dataclasses.replace(s, control=False)
+        if s.took_control and s.command_hold and snap.connected and not s.hold_mode_reached:
+            if snap.mode == offboard and not (ours and snap.takeover):
+                s = dataclasses.replace(s, mode_wanted=hold_mode, control=True)
+            elif snap.mode == hold_mode:
+                s = dataclasses.replace(s, hold_mode_reached=True)
+            else:
+                # Not ours any more (the pilot, or the autopilot's own failsafe): never override it.
+                s = dataclasses.replace(
+                    s,
+                    hold_mode_reached=True,
+                    reason=f"{s.reason}; the vehicle is in {snap.mode} (not ours): left to it",
+                )
     return s
 
 
@@ -458,6 +581,18 @@ class LinkStatus:
     limits_applied: tuple[str, ...] = ()
     counters: tuple[tuple[str, int], ...] = ()
     dry_run: bool = False
+    takeover: str = ""  # the pilot's (or autopilot's) act that ended our control ("" if none)
+    arming_failed: str = ""
+    landed_state: int = 0  # EXTENDED_SYS_STATE.landed_state (0: not reported)
+    gimbal_note: str = ""
+    engagement: int = 0
+    in_control: bool = False
+
+
+# The ``engagement`` output: [engaged (1/0), engaged_since (the diagram time it last became engaged;
+# NaN while not engaged)]. The pipeline's clocks (scripted commands, initialization manoeuvre) and
+# the planner's seed start from it; the simulated vehicle is engaged from t = 0.
+ENGAGEMENT_SIZE = 2
 
 
 class MavlinkVehicle(LeafSystem):
@@ -475,6 +610,7 @@ class MavlinkVehicle(LeafSystem):
         - gimbal_angles
         - X_WC
         - link_status
+        - engagement
 
     ``setpoint``: the flat setpoint [p(3), v(3), a(3), j(3), yaw, yaw_rate] (W, z up; jerk unused).
     ``gimbal_command`` / ``gimbal_angles``: [yaw, pitch] in W (rad); the angles are the gimbal's
@@ -482,7 +618,7 @@ class MavlinkVehicle(LeafSystem):
     when connected, targets keep ``min_subject_distance`` from it. ``vehicle_state``: 12-vector in
     QuadrotorPlant's layout from LOCAL_POSITION_NED + ATTITUDE_QUATERNION (NaN until the first
     telemetry; the last finite value after). ``X_WC``: ``gimbal.camera_pose``. ``link_status``:
-    ``LinkStatus``.
+    ``LinkStatus``. ``engagement``: see ``ENGAGEMENT_SIZE``.
 
     Side effects: constructing it opens the connection (``spec.url``) and starts the link's thread,
     which heartbeats and reads telemetry but commands nothing. Commands leave only from the periodic
@@ -506,6 +642,7 @@ class MavlinkVehicle(LeafSystem):
         self._subject = self.DeclareVectorInputPort("subject_position_W", 3)
         self._vehicle_state = self.DeclareDiscreteState(np.full(STATE_SIZE, np.nan))
         self._gimbal_angles = self.DeclareDiscreteState(np.zeros(2))
+        self._engagement = self.DeclareDiscreteState(np.array([0.0, np.nan]))
         self._status = self.DeclareAbstractState(AbstractValue.Make(LinkStatus()))
         self._supervision = self.DeclareAbstractState(AbstractValue.Make(Supervision()))
         self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
@@ -520,6 +657,7 @@ class MavlinkVehicle(LeafSystem):
             prerequisites_of_calc={self.xd_ticket()},
         )
         self.DeclareStateOutputPort("link_status", self._status)
+        self.DeclareStateOutputPort("engagement", self._engagement)
 
     @property
     def link(self) -> MavlinkLink:
@@ -539,15 +677,21 @@ class MavlinkVehicle(LeafSystem):
         )
 
     def ReleaseToHold(self, timeout: float = 3.0) -> bool:
-        """At the end of a run (or on Ctrl-C): if the vehicle is still in GUIDED/OFFBOARD, ask for the
-        hold mode and wait (wall clock) until it is in it. Call it after the last AdvanceTo, before
-        ``close()``; True if the vehicle is in hold (or was not ours)."""
-        snap = self._link.snapshot()
-        if not snap.connected or snap.mode != OFFBOARD_MODE.get(snap.autopilot):
-            return True
-        hold = self._spec.hold_mode or HOLD_MODE[snap.autopilot]
-        self._link.set_intents(mode=hold)
-        return self._link.wait_for(lambda s: s.mode == hold, timeout) is not None
+        """At the end of a run (or on Ctrl-C): if we still control the vehicle and it is in
+        GUIDED/OFFBOARD, ask for the hold mode and wait (wall clock) until it is in it; then release
+        it. A vehicle the pilot or the autopilot took over is left alone. Call it after the last
+        AdvanceTo, before ``close()``; True if the vehicle is in hold or not ours."""
+        link = self._link
+        snap = link.snapshot()
+        try:
+            if not snap.connected or not snap.in_control or snap.mode != OFFBOARD_MODE.get(snap.autopilot):
+                return True
+            hold = self._spec.hold_mode or HOLD_MODE[snap.autopilot]
+            link.clear_position_target()
+            link.set_intents(mode=hold, engagement=snap.engagement)
+            return link.wait_for(lambda s: s.mode == hold or bool(s.takeover), timeout) is not None
+        finally:
+            link.release()
 
     def close(self) -> None:
         self._link.close()
@@ -574,6 +718,10 @@ class MavlinkVehicle(LeafSystem):
             engage_requests,
         )
         state.get_mutable_abstract_state(self._supervision).set_value(new)
+        if new.phase == "engaged" and sup.phase != "engaged":
+            state.get_mutable_discrete_state(self._engagement).set_value([1.0, context.get_time()])
+        elif new.phase != "engaged":
+            state.get_mutable_discrete_state(self._engagement).set_value([0.0, np.nan])
 
         if np.all(np.isfinite(tele.state)):
             state.get_mutable_discrete_state(self._vehicle_state).set_value(tele.state)
@@ -606,18 +754,30 @@ class MavlinkVehicle(LeafSystem):
             limits_applied=new.target.limited if new.target is not None else (),
             counters=tuple(sorted(snap.counters.items())),
             dry_run=self._link.dry_run,
+            takeover=new.takeover,
+            arming_failed=new.arming_failed,
+            landed_state=snap.landed_state,
+            gimbal_note=snap.gimbal_note,
+            engagement=new.engagement,
+            in_control=snap.in_control,
         )
         state.get_mutable_abstract_state(self._status).set_value(status)
 
     def _publish(self, context):
         sup = context.get_abstract_state(self._supervision).get_value()
         link = self._link
-        link.set_intents(mode=sup.mode_wanted, arm=sup.arm_wanted, takeoff_altitude=sup.takeoff_altitude)
+        link.set_intents(
+            mode=sup.mode_wanted,
+            arm=sup.arm_wanted,
+            takeoff_altitude=sup.takeoff_altitude,
+            engagement=sup.engagement,
+            control=sup.control,
+        )
         t = sup.target
         if t is not None:
-            link.send_position_target(
-                t.position, t.velocity, t.acceleration, t.yaw, t.yaw_rate, TYPE_MASK_FULL
-            )
+            link.set_position_target(t.position, t.velocity, t.acceleration, t.yaw, t.yaw_rate)
+        else:
+            link.clear_position_target()
         command = self._vector_input(self._gimbal_command, context, 2)
         if np.all(np.isfinite(command)):
             link.set_gimbal_target(float(command[0]), float(np.clip(command[1], *self._pitch_range)))
@@ -634,7 +794,7 @@ class MavlinkVehicle(LeafSystem):
 # --- Dry run ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class DryRunReport:
-    """What ``DryRun`` saw and what the block would have sent."""
+    """What ``DryRun`` saw and what the block would have sent first."""
 
     connected: bool
     autopilot: str
@@ -643,25 +803,37 @@ class DryRunReport:
     telemetry: str  # "ok" or why not
     vehicle_state: np.ndarray
     gimbal_angles: np.ndarray | None
-    would_send: tuple[dict, ...]
+    first_commands: tuple[tuple[str, dict, str], ...]  # (what, message fields, note), in order
+    would_send: tuple[dict, ...]  # everything the link recorded instead of sending
     limits_applied: tuple[str, ...]
     statustexts: tuple[str, ...]
+    landed_state: int = 0
 
     def summary(self) -> str:
         x = self.vehicle_state
         lines = [
             f"link: {'connected' if self.connected else 'NOT connected'} to {self.autopilot or '?'} "
-            f"in {self.mode or '?'}, {'armed' if self.armed else 'disarmed'}",
+            f"in {self.mode or '?'}, {'armed' if self.armed else 'disarmed'}, "
+            f"landed state: {LANDED_STATE_NAMES.get(self.landed_state, self.landed_state)}",
             f"telemetry: {self.telemetry}; position W {np.round(x[0:3], 2)} m, "
             f"yaw {math.degrees(x[5]):.1f} deg",
         ]
         lines += [f"STATUSTEXT: {t}" for t in self.statustexts[-5:]]
-        lines.append("would send (nothing was):")
-        for m in self.would_send:
-            lines.append("  " + ", ".join(f"{k}={v}" for k, v in m.items()))
+        lines.append("would send first, in this order (nothing was sent):")
+        for i, (what, fields, note) in enumerate(self.first_commands, 1):
+            shown = {k: v for k, v in fields.items() if k not in ("target_system", "target_component")}
+            if "command" in shown:
+                shown["command"] = command_name(shown["command"])
+            lines.append(f"  {i}. {what}: {note}")
+            if shown:
+                lines.append("     " + ", ".join(f"{k}={_short(v)}" for k, v in shown.items()))
         if self.limits_applied:
-            lines.append("safety limits applied: " + ", ".join(self.limits_applied))
+            lines.append("safety limits applied to the first target: " + ", ".join(self.limits_applied))
         return "\n".join(lines)
+
+
+def _short(v):
+    return f"{v:.4g}" if isinstance(v, float) else v
 
 
 def DryRun(
@@ -674,12 +846,14 @@ def DryRun(
     timeout: float = 5.0,
     link: MavlinkLink | None = None,
 ) -> DryRunReport:
-    """Connects, reads telemetry and reports what engaging would send, without sending it.
+    """Connects, reads telemetry and reports what engaging would send first, without sending it.
 
-    Only HEARTBEAT and MAV_CMD_SET_MESSAGE_INTERVAL go out (telemetry needs them). The reported
-    messages are the ones the block builds: the engaging intents (mode, arm, takeoff) and one
-    SET_POSITION_TARGET_LOCAL_NED for ``setpoint`` (default: hover where the vehicle is), after the
-    safety limits, plus the gimbal command for ``gimbal_command``.
+    Only HEARTBEAT and MAV_CMD_SET_MESSAGE_INTERVAL go out (telemetry needs them). The report lists,
+    in order, the commands the block would send on engaging now: the mode change, arming (or why
+    not), the takeoff (when the autopilot says it is on the ground), the first
+    SET_POSITION_TARGET_LOCAL_NED for ``setpoint`` (default: hover where the vehicle is, or at the
+    takeoff height) after the safety limits, and the gimbal commands for ``gimbal_command``
+    (default: level, ahead).
     """
     spec = dataclasses.replace(spec, dry_run=True, engage_on_start=True)
     own = link is None
@@ -691,34 +865,57 @@ def DryRun(
         snap = link.snapshot()
         tele = telemetry_from_snapshot(snap, spec.stale_timeout)
         limited: tuple[str, ...] = ()
-        if snap.connected and tele.good:
-            sup = supervise(Supervision(), snap, tele, np.full(SETPOINT_SIZE, np.nan), None, spec, 0)
-            sup = supervise(sup, snap, tele, np.full(SETPOINT_SIZE, np.nan), None, spec, 0)
-            link.set_intents(
-                mode=OFFBOARD_MODE.get(snap.autopilot),
-                arm=sup.arm_wanted,
-                takeoff_altitude=sup.takeoff_altitude,
-            )
+        first: list[tuple[str, dict, str]] = []
+        ap = snap.autopilot
+        offboard = OFFBOARD_MODE.get(ap)
+        if snap.connected and tele.good and offboard is not None:
+            x = tele.state
+            takeoff = on_ground(snap, float(x[2]))
+            if snap.mode != offboard:
+                msg = link.command_message(mavlink.MAV_CMD_DO_SET_MODE, set_mode_params(ap, offboard))
+                note = f"{snap.mode} -> {offboard}" + (
+                    " (after 1 s of streamed targets)" if ap == "px4" else ""
+                )
+                first.append(("mode", _fields(msg), note))
+            if not snap.armed:
+                msg = link.command_message(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1,))
+                note = (
+                    "arm, retried with backoff until accepted or arming_timeout"
+                    if spec.allow_arming
+                    else "NOT sent: allow_arming is false (--allow-arming); arm it yourself"
+                )
+                first.append(("arm", _fields(msg), note))
+            if takeoff and ap == "ardupilot":
+                msg = link.command_message(
+                    mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, spec.takeoff_altitude)
+                )
+                first.append(
+                    ("takeoff", _fields(msg), f"to {spec.takeoff_altitude:g} m, once armed in GUIDED")
+                )
+            elif takeoff:
+                first.append(("takeoff", {}, f"climb to {spec.takeoff_altitude:g} m by the streamed targets"))
             if setpoint is None:
                 setpoint = np.zeros(SETPOINT_SIZE)
-                setpoint[SETPOINT_POSITION], setpoint[SETPOINT_YAW] = tele.state[0:3], tele.state[5]
-            limits = SafetyLimits.FromSpec(spec, tele.state[0:2])
+                hover = np.array(x[0:3])
+                if takeoff:
+                    hover[2] = max(hover[2], spec.takeoff_altitude)
+                setpoint[SETPOINT_POSITION], setpoint[SETPOINT_YAW] = hover, x[5]
+            limits = SafetyLimits.FromSpec(spec, x[0:2])
             t = limit_setpoint(
-                setpoint,
-                None,
-                tele.state[0:3],
-                tele.state[5],
-                limits,
-                1.0 / spec.stream_rate_hz,
-                subject_position_W,
+                setpoint, None, x[0:3], x[5], limits, 1.0 / spec.stream_rate_hz, subject_position_W, x[6:9]
             )
             limited = t.limited
             msg = link.position_target_message(t.position, t.velocity, t.acceleration, t.yaw, t.yaw_rate)
-            link.send_control(msg)  # dry run: recorded, not sent
-            if gimbal_command is not None:
-                link.set_gimbal_target(*gimbal_command)
-            # Let the thread record the intents' commands.
-            time.sleep(0.2)
+            goal = np.round(np.asarray(setpoint, float)[SETPOINT_POSITION], 2)
+            when = "after the takeoff" if takeoff and ap == "ardupilot" else "on engaging"
+            first.append(
+                ("first target", _fields(msg), f"{when}, toward {goal} m (W), at {spec.stream_rate_hz:g} Hz")
+            )
+            yaw_pitch = gimbal_command if gimbal_command is not None else (float(x[5]), -0.2)
+            for command, params in link.gimbal_commands(*yaw_pitch):
+                first.append(
+                    ("gimbal", _fields(link.command_message(command, params)), "gimbal protocol v2 first")
+                )
         return DryRunReport(
             connected=snap.connected,
             autopilot=snap.autopilot,
@@ -727,10 +924,18 @@ def DryRun(
             telemetry="ok" if tele.good else tele.reason,
             vehicle_state=tele.state,
             gimbal_angles=tele.gimbal_angles,
+            first_commands=tuple(first),
             would_send=tuple(link.would_send),
             limits_applied=limited,
             statustexts=tuple(t for _, _, t in snap.statustexts),
+            landed_state=snap.landed_state,
         )
     finally:
         if own:
             link.close()
+
+
+def _fields(msg) -> dict:
+    d = msg.to_dict()
+    d.pop("mavpackettype", None)
+    return d

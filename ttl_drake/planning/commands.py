@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
@@ -41,26 +42,52 @@ def command_from_script(entry: View | Track | Hold, command_id: int) -> UserComm
 
 
 class ScriptedUserCommands(LeafSystem):
-    """Plays the scenario's command script: each entry becomes the output at its time ``at``.
+    """Plays the scenario's command script: each entry becomes the output at its time ``at``,
+    counted from the vehicle's first engagement (0 in simulation; on a real vehicle, when it is
+    first ours to fly, after any takeoff). Entries fall due only while the vehicle is engaged.
 
     .. pydrake_system::
 
         name: ScriptedUserCommands
+        input_ports:
+        - engagement (optional)
         output_ports:
         - user_command
+
+    ``engagement``: [engaged, engaged_since] from the vehicle block; unconnected = engaged at 0.
     """
+
+    # How often the script is checked [s]: the scenario's times are on this grid.
+    POLL_PERIOD = 0.02
 
     def __init__(self, script: list[View | Track | Hold]):
         super().__init__()
         self._script = sorted(script, key=lambda e: e.at)
+        self._engagement = self.DeclareVectorInputPort("engagement", 2)
         self._command = self.DeclareAbstractState(AbstractValue.Make(UserCommand()))
-        for i, entry in enumerate(self._script):
-            # One timed event per entry: exact times, nothing polled.
-            self.DeclarePeriodicUnrestrictedUpdateEvent(1e9, entry.at, self._make_update(i))
+        # [entries played, time of the first engagement (NaN: not yet)].
+        self._progress = self.DeclareDiscreteState(np.array([0.0, np.nan]))
+        if self._script:
+            self.DeclarePeriodicUnrestrictedUpdateEvent(self.POLL_PERIOD, 0.0, self._update)
         self.DeclareStateOutputPort("user_command", self._command)
 
-    def _make_update(self, i):
-        def update(context, state):
+    def _update(self, context, state):
+        engaged, since = engagement_of(self._engagement, context)
+        played, first = context.get_discrete_state(self._progress).get_value()
+        if not engaged:
+            return
+        first = since if np.isnan(first) else first
+        clock = context.get_time() - first
+        i = int(played)
+        while i < len(self._script) and self._script[i].at <= clock + 1e-9:
             state.get_mutable_abstract_state(self._command).set_value(command_from_script(self._script[i], i))
+            i += 1
+        state.get_mutable_discrete_state(self._progress).set_value([i, first])
 
-        return update
+
+def engagement_of(port, context) -> tuple[bool, float]:
+    """(engaged, engaged_since) from an ``engagement`` input; unconnected: engaged since 0."""
+    if not port.HasValue(context):
+        return True, 0.0
+    engaged, since = port.Eval(context)
+    return bool(engaged > 0.5), float(since)

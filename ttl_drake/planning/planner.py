@@ -18,6 +18,7 @@ from pydrake.systems.framework import LeafSystem
 from pydrake.trajectories import PiecewisePolynomial
 
 from ttl_drake.control.tracking_controller import STATE_SIZE, TRAJECTORY_ROWS
+from ttl_drake.planning.commands import engagement_of
 from ttl_drake.planning.messages import NO_REQUEST, PlanStatus, ViewpointRequest
 from ttl_drake.planning.min_snap import BOUNDARY_ORDER, KinematicLimits, MinSnapResult, plan_min_snap
 from ttl_drake.planning.waypoints import slerp_waypoints, waypoint_count
@@ -213,8 +214,14 @@ class TrajectoryPlanner(LeafSystem):
     Every ``period`` s the request is read; a ``request_id`` not seen before is planned from the
     currently commanded setpoint (no jump in position, velocity, acceleration or jerk) via
     ``replan``; an infeasible plan keeps the old trajectory. The trajectory starts as a hover at
-    the vehicle's initial position and yaw (initialization event). ``vehicle_state`` is read only
-    then. Both outputs are state outputs (no direct feedthrough).
+    the vehicle's initial position and yaw (initialization event). Both outputs are state outputs
+    (no direct feedthrough).
+
+    Engagement (a real vehicle is ours to fly only from its engagement, after any takeoff): while
+    ``engagement`` says not engaged, the trajectory is a hover at the vehicle's *measured* state,
+    renewed every update, and requests are not planned (their status says so); at each new
+    engagement the plan starts again from the measured state. Never from a state seeded before a
+    takeoff: that once flew a real copter from 2.7 m down to the floor.
 
     .. pydrake_system::
 
@@ -222,6 +229,7 @@ class TrajectoryPlanner(LeafSystem):
         input_ports:
         - viewpoint_request
         - vehicle_state
+        - engagement (optional)
         output_ports:
         - trajectory
         - plan_status
@@ -259,6 +267,9 @@ class TrajectoryPlanner(LeafSystem):
             "viewpoint_request", AbstractValue.Make(ViewpointRequest())
         )
         self._vehicle_state_port = self.DeclareVectorInputPort("vehicle_state", STATE_SIZE)
+        self._engagement_port = self.DeclareVectorInputPort("engagement", 2)
+        # The engaged_since the trajectory was last seeded for (NaN: none yet).
+        self._seeded_for = self.DeclareDiscreteState(np.array([np.nan]))
         self._trajectory_index = self.DeclareAbstractState(
             AbstractValue.Make(hover_trajectory(np.zeros(3), 0.0, 0.0))
         )
@@ -298,18 +309,31 @@ class TrajectoryPlanner(LeafSystem):
         request = self._request_port.Eval(context)
         status = context.get_abstract_state(self._status_index).get_value()
         trajectory = context.get_abstract_state(self._trajectory_index).get_value()
-        if not np.all(np.isfinite(trajectory.value(trajectory.end_time()))):
-            # No finite vehicle state at initialization (a real vehicle's first telemetry can come
-            # later): hover where the vehicle is as soon as it reports.
-            x = self._vehicle_state_port.Eval(context)
-            if not (np.all(np.isfinite(x[0:3])) and np.isfinite(x[5])):
-                return
-            trajectory = hover_trajectory(x[0:3], float(x[5]), context.get_time())
+        t = context.get_time()
+        engaged, since = engagement_of(self._engagement_port, context)
+        x = self._vehicle_state_port.Eval(context)
+        measured = bool(np.all(np.isfinite(x[0:3])) and np.isfinite(x[5]))
+        seeded_for = context.get_discrete_state(self._seeded_for).get_value()[0]
+        fresh = not engaged or since != seeded_for
+        if (fresh or not np.all(np.isfinite(trajectory.value(trajectory.end_time())))) and measured:
+            # Not ours to fly yet, just engaged, or no finite state at initialization: hover where
+            # the vehicle is measured to be.
+            trajectory = hover_trajectory(x[0:3], float(x[5]), t)
             state.get_mutable_abstract_state(self._trajectory_index).set_value(trajectory)
+            if engaged:
+                state.get_mutable_discrete_state(self._seeded_for).set_value([since])
+        if not np.all(np.isfinite(trajectory.value(trajectory.end_time()))):
+            return
         if request.request_id == NO_REQUEST or request.request_id == status.last_request_id:
             return
+        if not engaged:
+            ignored = _rejected(
+                status.active_request_id, request, "not engaged: the vehicle is not ours to fly; ignored"
+            )
+            state.get_mutable_abstract_state(self._status_index).set_value(ignored)
+            return
         new, new_status = replan(
-            trajectory, context.get_time(), request, self._config, self._latency, status.active_request_id
+            trajectory, t, request, self._config, self._latency, status.active_request_id
         )
         state.get_mutable_abstract_state(self._trajectory_index).set_value(new)
         state.get_mutable_abstract_state(self._status_index).set_value(new_status)

@@ -2,7 +2,11 @@
 
 Modes, in order:
 
-1. INITIALIZING: from ``init_start``, once the lifter outputs valid poses, it asks for the
+Nothing is requested while the vehicle is not engaged (``engagement``: a real vehicle before its
+takeoff, or after the pilot took over); the clock of ``init_start`` starts at the engagement, and a
+new engagement during the initialization flies the manoeuvre again from where the vehicle is.
+
+1. INITIALIZING: ``init_start`` after engaging, once the lifter outputs valid poses, it asks for the
    sideways manoeuvre (an arc about a guessed
    subject position 5 m along the optical axis, at constant altitude), so the scale estimator sees
    the camera move; it waits until the subject is localized.
@@ -27,7 +31,7 @@ from ttl_drake.geometry import rotation_z
 from ttl_drake.localization.camera_pose_history import PoseHistory
 from ttl_drake.localization.localizer import LOC_POSITION, LOC_SIZE, LOC_STATUS, LocalizationStatus
 from ttl_drake.perception.messages import Skeleton3d
-from ttl_drake.planning.commands import HOLD, TRACK, UserCommand
+from ttl_drake.planning.commands import HOLD, TRACK, UserCommand, engagement_of
 from ttl_drake.planning.messages import ViewpointRequest
 from ttl_drake.planning.viewpoint import ViewpointLimits, VirtualCamera, record_in_frame, to_world
 
@@ -52,6 +56,7 @@ class MapperState:
     init_requested: bool = False
     init_time: float = float("nan")  # when the last manoeuvre was requested
     init_direction: float = 1.0  # +1 counter-clockwise about the guessed subject, -1 back
+    engaged_since: float = float("nan")  # the engagement this state has seen
     note: str = "waiting to start the initialization manoeuvre"
     adjusted: tuple[str, ...] = ()
 
@@ -72,6 +77,7 @@ class ViewpointMapper(LeafSystem):
         - localization
         - pose_3d_normalized
         - camera_pose_history
+        - engagement (optional)
         output_ports:
         - viewpoint_request
         - mapper_state
@@ -113,6 +119,7 @@ class ViewpointMapper(LeafSystem):
         self._history = self.DeclareAbstractInputPort(
             "camera_pose_history", AbstractValue.Make(PoseHistory())
         )
+        self._engagement = self.DeclareVectorInputPort("engagement", 2)
         self._state = self.DeclareAbstractState(AbstractValue.Make(MapperState()))
         self._request = self.DeclareAbstractState(AbstractValue.Make(ViewpointRequest()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._update)
@@ -135,6 +142,17 @@ class ViewpointMapper(LeafSystem):
     def _update(self, context, state):
         s: MapperState = context.get_abstract_state(self._state).get_value()
         t = context.get_time()
+        engaged, since = engagement_of(self._engagement, context)
+        if not engaged:
+            if s.note != "waiting for the vehicle to be engaged":
+                state.get_mutable_abstract_state(self._state).set_value(
+                    replace(s, note="waiting for the vehicle to be engaged")
+                )
+            return
+        if since != s.engaged_since:
+            # A new engagement: the planner starts from the measured state; fly the manoeuvre
+            # (again) from there, and re-request the tracked view.
+            s = replace(s, engaged_since=since, init_requested=False, desired_camera_W=None)
         history = self._history.Eval(context)
         if len(history.rows) == 0:
             return
@@ -150,7 +168,7 @@ class ViewpointMapper(LeafSystem):
         if s.mode == INITIALIZING:
             # Start the manoeuvre once the lifter gives poses, so the scale window sees it.
             pose_ready = self._pose.Eval(context).valid
-            if not s.init_requested and t >= self._init_start and pose_ready:
+            if not s.init_requested and t - since >= self._init_start and pose_ready:
                 new = self._initialization_request(s, t, p_cam, axis)
             elif s.init_requested and t - s.init_time > self._init_retry and pose_ready and not localized:
                 # The windows so far were rejected (paper: slide the window and restart): fly the
@@ -178,7 +196,7 @@ class ViewpointMapper(LeafSystem):
             elif new.mode == TRACKING and localized and np.isfinite(new.subject_heading):
                 new = self._track(new, t, p_WS)
 
-        if new is not s:
+        if new is not context.get_abstract_state(self._state).get_value():
             state.get_mutable_abstract_state(self._state).set_value(new)
             state.get_mutable_abstract_state(self._request).set_value(new.request)
 
