@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from mavlink_emulator import VehicleEmulator
 
-from ttl_drake.fly import fly, hardware_scenario
+from ttl_drake.fly import EXIT_FLIGHT_ENDED_BADLY, exit_code, fly, hardware_scenario
 from ttl_drake.scenario import LoadScenario, ScenarioError
 
 PHOTO = Path("/usr/share/doc/opencv-doc/examples/data/messi5.jpg")
@@ -80,6 +80,15 @@ def test_hardware_diagram_flies_the_pipeline_against_the_emulator(video, tmp_pat
     moved = np.linalg.norm(np.array(emu.state()["p"][:2]) - [0.0, 0.0])
     assert moved > 0.3, "the sideways initialization manoeuvre reached the vehicle"
     assert (tmp_path / "camera.mp4").stat().st_size > 0
+    # The run folder matches the simulation's: signals, timeline, plot; the outcome is clean.
+    signals = np.load(tmp_path / "signals.npz")
+    for key in ("vehicle_state", "setpoint", "gimbal_angles", "localization", "link_phase", "targets_sent_t"):
+        assert key in signals and len(signals[key]), key
+    assert (tmp_path / "flight.png").stat().st_size > 0 and "phase engaged" in (
+        tmp_path / "timeline.csv"
+    ).read_text()
+    assert summary["outcome"]["ok"] and exit_code(summary) == 0
+    assert summary["setpoint_interval_ms"]["p99"] <= 75, summary["setpoint_interval_ms"]
 
 
 def test_vehicle_lost_mid_flight_ends_in_a_clean_failsafe(video, tmp_path, monkeypatch):
@@ -91,6 +100,11 @@ def test_vehicle_lost_mid_flight_ends_in_a_clean_failsafe(video, tmp_path, monke
     assert summary["link_lost_count"] >= 1
     assert summary["link"]["phase"] == "hold" and not summary["link"]["connected"]
     assert summary["link"]["lost_detection_delay"] <= 1.0
+    assert summary["outcome"]["link_lost"] and not summary["outcome"]["ok"]
+    assert (
+        exit_code(summary) == EXIT_FLIGHT_ENDED_BADLY
+        and "link lost" in (tmp_path / "timeline.csv").read_text()
+    )
 
 
 def test_ground_truth_pieces_are_refused_for_a_real_vehicle():

@@ -83,7 +83,7 @@ def _localize(args) -> int:
 
 
 def _fly(args) -> int:
-    from ttl_drake.fly import dry_run, fly, hardware_scenario
+    from ttl_drake.fly import dry_run, exit_code, fly, hardware_scenario
 
     scenario = LoadScenario(args.scenario)
     if args.duration is not None:
@@ -105,15 +105,15 @@ def _fly(args) -> int:
         return dry_run(scenario, args.wait)
     out = Path(args.out) if args.out else Path("runs") / "flight"
     summary = fly(scenario, out, wait=args.wait, progress=not args.quiet)
+    keys = ("connected_at_start", "outcome", "final_mode", "released_to_hold", "setpoint_interval_ms")
     print(
-        json.dumps(
-            {
-                k: summary.get(k)
-                for k in ("connected", "localized_fraction", "height_estimate_m", "released_to_hold")
-            }
-        )
+        json.dumps({k: summary.get(k) for k in keys + ("localized_fraction", "height_estimate_m", "error")})
     )
-    return 0 if summary.get("connected") else 1
+    code = exit_code(summary)
+    if code:
+        print(f"ttl-drake fly: the flight did not end as planned (exit {code}); see {out}/summary.json",
+              file=sys.stderr)  # fmt: skip
+    return code
 
 
 def _clips(args) -> int:
@@ -162,7 +162,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--mavlink", default=None, help="connection URL, e.g. udpin:0.0.0.0:14550, tcp:127.0.0.1:5760"
     )
-    p.add_argument("--video", default=None, help="video source: a file, a device index, or an RTSP/UDP URL")
+    p.add_argument(
+        "--video",
+        default=None,
+        help="video source: a file, a device index, an RTSP/UDP URL, or 'render' (software in the loop: "
+        "Drake renders the scenario's scene from the autopilot's telemetry)",
+    )
     p.add_argument("--dry-run", action="store_true", help="connect, read telemetry, show what would be sent")
     p.add_argument("--allow-arming", action="store_true", help="allow arming and takeoff (off by default)")
     p.add_argument("--autopilot", choices=("auto", "ardupilot", "px4"), default=None)

@@ -569,7 +569,7 @@ def MakeHardwareDiagram(
     from pydrake.systems.primitives import Demultiplexer
 
     from ttl_drake.hardware.config import MavlinkVehicle
-    from ttl_drake.hardware.diagram import MakeHardwareVehicle
+    from ttl_drake.hardware.diagram import RENDERED_VIDEO, MakeHardwareVehicle
     from ttl_drake.hardware.mavlink_vehicle import LinkStatus
 
     if not isinstance(scenario.vehicle, MavlinkVehicle):
@@ -578,9 +578,35 @@ def MakeHardwareDiagram(
     budgets = ResolveBudgets(scenario.budget, scenario.camera.fps)
     times = StageTimes(budgets)
     info = camera_info(scenario.camera)
+    rendered = scenario.vehicle.video == RENDERED_VIDEO
+    scene_graph, human = None, None
+    if rendered:
+        # Software in the loop: the scenario's world (subject on its clip, ground, props), seen
+        # from where the autopilot says its camera is.
+        scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
+        AddRenderer(scene_graph, scenario.camera, scenario.scene)
+        AddGroundAndProps(scene_graph, scenario.scene, scenario.random_seed)
+        human = builder.AddNamedSystem("human_motion", HumanMotion(scenario.subject))
+        joints0 = human.joints_at(0.0)
+        mannequin = builder.AddNamedSystem(
+            "mannequin", MannequinGeometry(scene_graph, scenario.subject, joints0, human.clip.stature)
+        )
+        builder.Connect(human.GetOutputPort("joints_W"), mannequin.GetInputPort("joints_W"))
+        builder.Connect(
+            mannequin.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(mannequin.source_id)
+        )
     vehicle = builder.AddNamedSystem(
-        "vehicle", MakeHardwareVehicle(scenario.vehicle, scenario.gimbal, scenario.camera, link=link)
+        "vehicle",
+        MakeHardwareVehicle(
+            scenario.vehicle, scenario.gimbal, scenario.camera, link=link, scene_graph=scene_graph
+        ),
     )
+    if rendered:
+        geometry = vehicle.GetSubsystemByName("vehicle_geometry")
+        builder.Connect(
+            vehicle.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(geometry.source_id)
+        )
+        builder.Connect(scene_graph.get_query_output_port(), vehicle.GetInputPort("query_object"))
     # The gimbal starts level, looking ahead; GimbalAim takes over at the first detection.
     pipe = _AddPipeline(builder, scenario, budgets, times, vehicle, (0.0, -0.2), user_commands=user_commands)
     # The vehicle keeps its distance to the localized subject (safety limits): pelvis position.
@@ -598,17 +624,28 @@ def MakeHardwareDiagram(
     )
     builder.Connect(vehicle.GetOutputPort("color_image"), writer.GetInputPort("color_image"))
     builder.Connect(vehicle.GetOutputPort("X_WC"), writer.GetInputPort("X_WC"))
-    builder.Connect(no_truth.get_output_port(), writer.GetInputPort("joints_W"))
+    # Software in the loop knows the truth (the rendered subject); a real flight does not.
+    truth = human.GetOutputPort("joints_W") if rendered else no_truth.get_output_port()
+    builder.Connect(truth, writer.GetInputPort("joints_W"))
     builder.Connect(pipe.joints_2d, writer.GetInputPort("joints_2d"))
     builder.Connect(pipe.localization, writer.GetInputPort("localization"))
     period = 1.0 / scenario.output.log_rate
     loggers = {
         "vehicle_state": LogVectorOutput(vehicle.GetOutputPort("vehicle_state"), builder, period),
         "setpoint": LogVectorOutput(pipe.setpoint.GetOutputPort("setpoint"), builder, period),
+        "gimbal_command": LogVectorOutput(pipe.aim.GetOutputPort("attitude_command"), builder, period),
         "gimbal_angles": LogVectorOutput(vehicle.GetOutputPort("gimbal_angles"), builder, period),
+        "engagement": LogVectorOutput(vehicle.GetOutputPort("engagement"), builder, period),
         "scale": LogVectorOutput(pipe.scale, builder, period),
         "localization": LogVectorOutput(pipe.localization, builder, period),
     }
+    if rendered:
+        loggers["subject_position_W"] = LogVectorOutput(
+            human.GetOutputPort("subject_position_W"), builder, period
+        )
+        loggers["joints_W"] = LogVectorOutput(human.GetOutputPort("joints_W"), builder, period)
+    for name, logger in loggers.items():
+        logger.set_name(f"log_{name}")
     abstract_loggers = dict(pipe.abstract_loggers)
     abstract_loggers["link_status"] = _log_abstract(
         builder, "link_status", vehicle.GetOutputPort("link_status"), LinkStatus(), 0.1, 0.0

@@ -1,8 +1,16 @@
-"""`ttl-drake fly`: the filming pipeline on a real MAVLink drone (or the test emulator).
+"""`ttl-drake fly`: the filming pipeline on a real MAVLink drone (or an autopilot's simulator).
 
 The diagram is MakeHardwareDiagram's: the same stages as the simulation, the vehicle block swapped
-for the MAVLink vehicle and a real video source. It runs in real time; Ctrl-C or the end of the
-run leaves the vehicle in its hold mode (BRAKE / AUTO.LOITER).
+for the MAVLink vehicle and a real video source (or, with ``video: render``, Drake's renderer
+looking from the autopilot's telemetry: software in the loop). It runs in real time; Ctrl-C or the
+end of the run leaves the vehicle in its hold mode (BRAKE / AUTO.LOITER), unless the pilot or the
+autopilot took it over, which is never undone.
+
+The run folder has the simulation's layout: ``camera.mp4`` (with the detected skeleton),
+``signals.npz`` (telemetry, setpoints, targets' engagement, gimbal, localization, plans, the link's
+phase), ``timeline.csv`` (mode, armed, link, control and failsafe events), ``flight.png`` and
+``summary.json``, whose ``outcome`` says whether arming failed, the link was lost or the pilot took
+over (then the command exits non-zero).
 """
 
 from __future__ import annotations
@@ -17,6 +25,11 @@ from pydrake.systems.analysis import Simulator
 
 from ttl_drake.hardware.config import MavlinkVehicle
 from ttl_drake.scenario import Scenario, ScenarioError, ValidateScenario
+
+# `ttl-drake fly` exit codes besides 0 (and 2: an invalid scenario).
+EXIT_NO_TELEMETRY = 1
+EXIT_FLIGHT_ENDED_BADLY = 3
+_PHASES = ("connecting", "engaging", "engaged", "hold")
 
 
 def hardware_scenario(scenario: Scenario, **overrides) -> Scenario:
@@ -33,12 +46,20 @@ def dry_run(scenario: Scenario, timeout: float) -> int:
 
     report = DryRun(scenario.vehicle, scenario.gimbal, timeout=timeout)
     print(report.summary())
-    return 0 if report.connected else 1
+    return 0 if report.connected else EXIT_NO_TELEMETRY
+
+
+def exit_code(summary: dict) -> int:
+    """0 for a flight that ended as planned; why not otherwise (see the module docstring)."""
+    if not summary.get("connected_at_start"):
+        return EXIT_NO_TELEMETRY
+    return 0 if summary.get("outcome", {}).get("ok") else EXIT_FLIGHT_ENDED_BADLY
 
 
 def fly(scenario: Scenario, out: Path, *, wait: float = 10.0, progress: bool = True, link=None) -> dict:
     """Builds the hardware diagram, waits for telemetry, runs ``scenario.duration`` in real time,
-    releases the vehicle to hold and writes the run folder (video, signals, summary)."""
+    releases the vehicle to hold and writes the run folder (video, signals, timeline, plot,
+    summary)."""
     from ttl_drake.diagrams import MakeHardwareDiagram
 
     if not isinstance(scenario.vehicle, MavlinkVehicle):
@@ -47,11 +68,13 @@ def fly(scenario: Scenario, out: Path, *, wait: float = 10.0, progress: bool = T
     out.mkdir(parents=True, exist_ok=True)
     hw = MakeHardwareDiagram(scenario, video_filename=out / "camera.mp4", link=link)
     vehicle = hw.mavlink_vehicle
-    summary = {"connected": False}
+    summary: dict = {"connected_at_start": False}
+    simulator, start = None, time.monotonic()
     try:
         if not vehicle.WaitForTelemetry(wait):
             summary["error"] = f"no telemetry from {scenario.vehicle.url} within {wait} s"
             return summary
+        summary["connected_at_start"] = True
         simulator = Simulator(hw.diagram)
         simulator.set_target_realtime_rate(1.0)
         simulator.Initialize()
@@ -62,15 +85,20 @@ def fly(scenario: Scenario, out: Path, *, wait: float = 10.0, progress: bool = T
                 t = min(scenario.duration, t + 0.1)
                 simulator.AdvanceTo(t)
                 if progress and int(10 * t) % 10 == 0:
-                    loc = hw.loggers["localization"].FindLog(simulator.get_context()).data()
-                    status = ("initializing", "localized", "lost")[int(loc[4, -1])] if loc.shape[1] else "-"
-                    print(f"\rt = {t:5.1f} s  subject: {status}   ", end="", flush=True)
+                    print("\r" + _progress_line(hw, simulator.get_context(), t), end="", flush=True)
         except KeyboardInterrupt:
             summary["interrupted_at_s"] = round(t, 2)
-        context = simulator.get_context()
-        summary.update(_summary(hw, context, time.monotonic() - start))
     finally:
+        # The final hold first, then the record of it (the summary must say how it ended).
         summary["released_to_hold"] = bool(vehicle.ReleaseToHold())
+        snap = vehicle.link.snapshot()
+        if simulator is not None:
+            context = simulator.get_context()
+            signals = _signals(hw, context, snap, start)
+            np.savez_compressed(out / "signals.npz", **signals)
+            summary.update(_summary(hw, signals, snap, time.monotonic() - start, start))
+            _write_timeline(out / "timeline.csv", summary["timeline"])
+            plot_flight(signals, scenario, out / "flight.png")
         hw.video_writer.close()
         hw.Close()
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
@@ -79,27 +107,161 @@ def fly(scenario: Scenario, out: Path, *, wait: float = 10.0, progress: bool = T
     return summary
 
 
-def _summary(hw, context, wall: float) -> dict:
-    signals = {}
+def _progress_line(hw, context, t: float) -> str:
+    statuses = hw.abstract_loggers["link_status"].samples
+    status = statuses[-1][1] if statuses else None
+    loc = hw.loggers["localization"].FindLog(context).data()
+    subject = ("initializing", "localized", "lost")[int(loc[4, -1])] if loc.shape[1] else "-"
+    phase = f"{status.phase} ({status.mode})" if status else "-"
+    return f"t = {t:5.1f} s  vehicle: {phase:24s} subject: {subject}   "
+
+
+def _signals(hw, context, snap, start: float) -> dict[str, np.ndarray]:
+    from ttl_drake.simulate import _abstract_signals
+
+    signals: dict[str, np.ndarray] = {}
     for name, logger in hw.loggers.items():
         log = logger.FindLog(context)
-        signals[name] = log.data().T
-        signals[f"{name}_t"] = log.sample_times()
+        signals[name] = log.data().T.copy()
+        signals[f"{name}_t"] = log.sample_times().copy()
+    for name, logger in hw.abstract_loggers.items():
+        if name != "link_status":
+            signals.update(_abstract_signals(name, logger.samples))
     statuses = hw.abstract_loggers["link_status"].samples
-    last = statuses[-1][1] if statuses else None
+    signals["link_t"] = np.array([t for t, _ in statuses])
+    signals["link_phase"] = np.array([_PHASES.index(s.phase) for _, s in statuses], int)
+    signals["link_connected"] = np.array([s.connected for _, s in statuses], bool)
+    signals["link_armed"] = np.array([s.armed for _, s in statuses], bool)
+    signals["link_mode"] = np.array([s.mode for _, s in statuses])
+    # When each position target left (on the link's clock, seconds since the run started).
+    signals["targets_sent_t"] = hw.mavlink_vehicle.link.stream_times() - start
+    return signals
+
+
+def _summary(hw, signals, snap, wall: float, start: float) -> dict:
+    statuses = [s for _, s in hw.abstract_loggers["link_status"].samples]
+    last = statuses[-1] if statuses else None
     loc = signals["localization"]
     localized = loc[:, 4] == 1 if len(loc) else np.zeros(0, bool)
+    state = signals["vehicle_state"]
+    sent = signals["targets_sent_t"]
+    gaps = np.diff(sent) if len(sent) > 1 else np.zeros(0)
+    engaged = bool(np.any(signals["link_phase"] == _PHASES.index("engaged")))
+    takeovers = sorted({s.takeover for s in statuses if s.takeover} | ({snap.takeover} - {""}))
+    arming_failed = next((s.arming_failed for s in statuses if s.arming_failed), "")
+    outcome = {
+        "engaged": engaged,
+        "arming_failed": arming_failed,
+        "link_lost": int(snap.counters.get("link_lost", 0)),
+        "pilot_took_over": takeovers,
+        "failsafes": sorted({s.failsafe_reason for s in statuses if s.failsafe_reason}),
+    }
+    outcome["ok"] = engaged and not arming_failed and not outcome["link_lost"] and not takeovers
+    timeline = [(round(t - start, 3), text) for t, text in snap.events]
+    phase = None
+    for t, s in hw.abstract_loggers["link_status"].samples:
+        if s.phase != phase:
+            timeline.append((round(t, 3), f"phase {s.phase}" + (f": {s.reason}" if s.reason else "")))
+            phase = s.phase
+    timeline.sort(key=lambda e: e[0])
     return {
-        "connected": bool(last and last.connected),
+        "connected": bool(snap.connected),
         "wall_time_s": round(wall, 2),
+        "outcome": outcome,
         "link": dataclasses.asdict(last) if last else None,
-        "link_lost_count": int(last.link_lost_count) if last else 0,
-        "failsafe_reasons": sorted({s.failsafe_reason for _, s in statuses if s.failsafe_reason}),
+        "final_mode": snap.mode,
+        "link_lost_count": int(snap.counters.get("link_lost", 0)),
+        "failsafe_reasons": outcome["failsafes"],
+        "setpoint_interval_ms": {
+            "p50": round(1e3 * float(np.percentile(gaps, 50)), 1) if len(gaps) else None,
+            "p99": round(1e3 * float(np.percentile(gaps, 99)), 1) if len(gaps) else None,
+            "max": round(1e3 * float(gaps.max()), 1) if len(gaps) else None,
+            "targets": int(len(sent)),
+        },
+        "min_altitude_engaged_m": _engaged_min(signals, 2),
+        "max_speed_m_s": float(np.nanmax(np.linalg.norm(state[:, 6:9], axis=1))) if len(state) else None,
         "localized_fraction": float(localized.mean()) if len(localized) else 0.0,
         "height_estimate_m": float(loc[localized][-1, 3]) if localized.any() else None,
-        "distance_flown_m": float(
-            np.sum(np.linalg.norm(np.diff(signals["vehicle_state"][:, :3], axis=0), axis=1))
-        )
-        if len(signals["vehicle_state"]) > 1
+        "distance_flown_m": float(np.nansum(np.linalg.norm(np.diff(state[:, :3], axis=0), axis=1)))
+        if len(state) > 1
         else 0.0,
+        "timeline": timeline,
     }
+
+
+def _engaged_min(signals, column: int):
+    """The lowest vehicle altitude while engaged (after any takeoff)."""
+    state, t = signals["vehicle_state"], signals["vehicle_state_t"]
+    engagement = signals["engagement"]
+    engaged = np.interp(t, signals["engagement_t"], engagement[:, 0]) > 0.5 if len(engagement) else []
+    values = state[engaged, column] if np.any(engaged) else np.zeros(0)
+    return float(np.nanmin(values)) if len(values) else None
+
+
+def _write_timeline(filename: Path, timeline) -> None:
+    lines = ["t_s,event"] + [f"{t},{json.dumps(text)}" for t, text in timeline]
+    filename.write_text("\n".join(lines) + "\n")
+
+
+def plot_flight(s: dict[str, np.ndarray], scenario: Scenario, filename: Path) -> None:
+    """Top view, altitude with the floor, speed with its limit, link phase, gimbal, localization."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    spec = scenario.vehicle
+    state, setpoint, t = s["vehicle_state"], s["setpoint"], s["vehicle_state_t"]
+    fig, ax = plt.subplots(3, 2, figsize=(12, 11))
+    a = ax[0, 0]
+    a.plot(setpoint[:, 0], setpoint[:, 1], "k--", lw=1, label="planned")
+    a.plot(state[:, 0], state[:, 1], "b", label="vehicle (telemetry)")
+    loc = s["localization"]
+    localized = loc[:, 4] == 1 if len(loc) else np.zeros(0, bool)
+    if localized.any():
+        a.plot(loc[localized, 0], loc[localized, 1], "m.", ms=3, label="subject (localized)")
+    if "subject_position_W" in s:
+        a.plot(s["subject_position_W"][:, 0], s["subject_position_W"][:, 1], "r", label="subject (rendered)")
+    a.set_aspect("equal", adjustable="datalim")
+    a.set(xlabel="x east [m]", ylabel="y north [m]", title="Top view")
+    a.legend(fontsize=8)
+    a = ax[0, 1]
+    a.plot(t, state[:, 2], "b", label="altitude (telemetry)")
+    a.plot(t, setpoint[:, 2], "k--", lw=1, label="planned")
+    a.axhline(spec.min_altitude, color="r", lw=1, label="floor")
+    a.set(xlabel="t [s]", ylabel="[m]", title="Altitude")
+    a.legend(fontsize=8)
+    a = ax[1, 0]
+    a.plot(t, np.linalg.norm(state[:, 6:9], axis=1), "b", label="speed (telemetry)")
+    a.axhline(spec.max_speed, color="r", lw=1, label="max_speed")
+    a.axhline(1.1 * spec.max_speed, color="r", ls=":", lw=1, label="+10 %")
+    a.set(xlabel="t [s]", ylabel="[m/s]", title="Speed")
+    a.legend(fontsize=8)
+    a = ax[1, 1]
+    a.plot(s["link_t"], s["link_phase"], "k", drawstyle="steps-post", label="phase")
+    a.plot(s["link_t"], s["link_connected"] * 3.2, "g", drawstyle="steps-post", lw=1, label="link up")
+    a.plot(s["link_t"], s["link_armed"] * 3.4, "r", drawstyle="steps-post", lw=1, label="armed")
+    a.set_yticks(range(len(_PHASES)), _PHASES)
+    a.set(xlabel="t [s]", title="Engagement")
+    a.legend(fontsize=8)
+    a = ax[2, 0]
+    g, gc = s["gimbal_angles"], s["gimbal_command"]
+    a.plot(s["gimbal_angles_t"], np.degrees(g[:, 1]), "m", label="gimbal pitch")
+    a.plot(s["gimbal_command_t"], np.degrees(gc[:, 1]), "m--", lw=1, label="pitch command")
+    a.plot(s["gimbal_angles_t"], np.degrees(np.unwrap(g[:, 0])), "b", label="gimbal yaw")
+    a.plot(s["gimbal_command_t"], np.degrees(np.unwrap(gc[:, 0])), "b--", lw=1, label="yaw command")
+    a.set(xlabel="t [s]", ylabel="[deg]", title="Gimbal")
+    a.legend(fontsize=8)
+    a = ax[2, 1]
+    scale = s["scale"]
+    a.plot(s["scale_t"], np.where(scale[:, 2] > 0.5, scale[:, 1], np.nan), "b", label="height estimate [m]")
+    if "subject_position_W" in s and localized.any():
+        subject, t_subject = s["subject_position_W"], s["subject_position_W_t"]
+        truth = np.column_stack([np.interp(s["localization_t"], t_subject, subject[:, i]) for i in range(3)])
+        error = np.linalg.norm(loc[:, 0:3] - truth, axis=1)
+        a.plot(s["localization_t"][localized], error[localized], "m", label="localization error [m]")
+    a.set(xlabel="t [s]", title="Localization")
+    a.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(filename, dpi=80)
+    plt.close(fig)
