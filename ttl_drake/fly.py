@@ -134,7 +134,9 @@ def _signals(hw, context, snap, start: float) -> dict[str, np.ndarray]:
     signals["link_armed"] = np.array([s.armed for _, s in statuses], bool)
     signals["link_mode"] = np.array([s.mode for _, s in statuses])
     # When each position target left (on the link's clock, seconds since the run started).
-    signals["targets_sent_t"] = hw.mavlink_vehicle.link.stream_times() - start
+    sent = hw.mavlink_vehicle.link.stream_log()
+    signals["targets_sent_t"] = sent[:, 0] - start
+    signals["targets_sent"] = sent[:, 1:]  # position, velocity, acceleration (W) as sent
     return signals
 
 

@@ -360,6 +360,7 @@ class MavlinkLink:
         self._stream_target: tuple | None = None
         self._next_stream = 0.0
         self._stream_times: deque[float] = deque(maxlen=20000)
+        self._stream_log: deque[tuple] = deque(maxlen=20000)  # (time, p, v, a) sent, in W
         # Gimbal.
         self._gimbal_protocol = gimbal if gimbal in ("v2", "mount") else ""
         self._gimbal_note = f"configured: {gimbal}" if self._gimbal_protocol else ""
@@ -530,6 +531,12 @@ class MavlinkLink:
         """time.monotonic() of every position target sent (the last 20000)."""
         with self._lock:
             return np.array(self._stream_times)
+
+    def stream_log(self) -> np.ndarray:
+        """(N, 10): time.monotonic(), position, velocity, acceleration (W) of each target sent."""
+        with self._lock:
+            rows = [np.concatenate([[t], p, v, a]) for t, p, v, a in self._stream_log]
+        return np.array(rows).reshape(-1, 10)
 
     # --- commands -------------------------------------------------------------------------------
     def command_long(
@@ -1115,6 +1122,7 @@ class MavlinkLink:
             p = p + v * age + 0.5 * a * age * age
             v = v + a * age
             msg = self.position_target_message(p, v, a, yaw + yaw_rate * age, yaw_rate)
+            sent = (p, v, a)
         else:
             # The diagram stopped producing targets: stop where the target got to.
             h = self._target_hold_time
@@ -1122,10 +1130,12 @@ class MavlinkLink:
             msg = self.position_target_message(
                 p_stop, yaw_W=yaw + yaw_rate * h, type_mask=TYPE_MASK_POSITION_YAW
             )
+            sent = (p_stop, np.zeros(3), np.zeros(3))
             self._counters["stale_targets"] += 1
         if self._send(msg):
             self._counters["targets_sent"] += 1
             self._stream_times.append(now)
+            self._stream_log.append((now, *sent))
 
     def _gimbal_command(self, protocol: str, yaw_W: float, pitch: float) -> tuple[int, tuple]:
         """COMMAND_LONG (command, params) pointing the gimbal at [yaw_W, pitch] with ``protocol``."""

@@ -1,0 +1,439 @@
+"""Real-autopilot flights for tests/test_sitl.py: ArduCopter or PX4 software in the loop.
+
+Each flight boots the autopilot's own SITL build as a separate process (GPLv3 / BSD programs we
+only run, never vendor), flies the real hardware diagram (``ttl_drake.fly.fly``: the MAVLink link,
+the supervisor, the pipeline, here on Drake's rendered camera) against it, and measures what the
+autopilot itself reports on a *second* MAVLink port (an observer, as a ground station would), not
+what we sent. The observer also plays the pilot (a mode change from another ground station) and
+the failures (SITL killed; for PX4 the link cut by pausing a UDP relay while PX4 runs on).
+
+Run inside a network namespace with loopback up (test_sitl.py does ``unshare -n``); every socket
+is on 127.0.0.1. Usage::
+
+    python tests/sitl_run.py CASE AUTOPILOT OUT_DIR   # CASE: mission, pilot, kill, arming_refused
+
+``AUTOPILOT`` is ``ardupilot`` (binary in TTL_ARDUCOPTER) or ``px4`` (build folder in TTL_PX4, with
+bin/px4, etc/ and rootfs/). The report is OUT_DIR/report.json.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil  # noqa: E402
+
+from ttl_drake.hardware import frames  # noqa: E402
+from ttl_drake.hardware.mavlink_link import MavlinkLink  # noqa: E402
+from ttl_drake.hardware.mavlink_protocol import mavlink, mode_name, set_mode_params  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+SCENARIO = REPO / "diagrams" / "sitl.yaml"
+# ArduCopter with a servo gimbal (tilt on SERVO9, pan on SERVO10), as on the first SITL flights.
+ARDUPILOT_PARAMS = """MNT1_TYPE 1
+SERVO9_FUNCTION 7
+SERVO10_FUNCTION 6
+MNT1_PITCH_MIN -90
+MNT1_PITCH_MAX 20
+MNT1_YAW_MIN -180
+MNT1_YAW_MAX 180
+"""
+# Home facing east (+x in W), where the scenario's subject stands.
+ARDUPILOT_HOME = "-35.363262,149.165237,584,90"
+
+
+class Observer(threading.Thread):
+    """A second ground station on another port: records the autopilot's own LOCAL_POSITION_NED,
+    HEARTBEAT modes and STATUSTEXT (time.monotonic), and acts as the pilot."""
+
+    def __init__(self, url: str, timeout: float = 60.0):
+        super().__init__(daemon=True)
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                self.conn = mavutil.mavlink_connection(
+                    url, source_system=250, source_component=191, retries=0
+                )
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.3)
+        self.positions: list[tuple] = []  # (t, x, y, z, vx, vy, vz) NED
+        self.modes: list[tuple[float, str, bool]] = []  # (t, mode, armed)
+        self.texts: list[tuple[float, str]] = []
+        self.landed: list[tuple[float, int]] = []
+        self.autopilot = ""
+        self.target = (1, 1)
+        self._halt = threading.Event()
+        self._lock = threading.Lock()
+
+    def run(self) -> None:
+        asked = 0.0
+        while not self._halt.is_set():
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=0.1)
+            except Exception:
+                msg = None
+                time.sleep(0.05)
+            now = time.monotonic()
+            if now - asked > 2.0 and self.autopilot:
+                asked = now
+                self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                for msg_id, hz in ((32, 20.0), (245, 2.0)):
+                    self.conn.mav.command_long_send(*self.target, 511, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+            if msg is None:
+                continue
+            kind = msg.get_type()
+            with self._lock:
+                if kind == "HEARTBEAT" and msg.type != mavlink.MAV_TYPE_GCS and msg.autopilot != 8:
+                    self.autopilot = "ardupilot" if msg.autopilot == 3 else "px4"
+                    self.target = (msg.get_srcSystem(), msg.get_srcComponent())
+                    armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                    mode = mode_name(self.autopilot, msg.custom_mode)
+                    if not self.modes or self.modes[-1][1:] != (mode, armed):
+                        self.modes.append((now, mode, armed))
+                elif kind == "LOCAL_POSITION_NED":
+                    self.positions.append((now, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
+                elif kind == "STATUSTEXT":
+                    self.texts.append((now, msg.text))
+                elif kind == "EXTENDED_SYS_STATE":
+                    self.landed.append((now, msg.landed_state))
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join(timeout=2)
+        self.conn.close()
+
+    def mode(self) -> str:
+        with self._lock:
+            return self.modes[-1][1] if self.modes else ""
+
+    def pilot_set_mode(self, name: str) -> None:
+        self.conn.mav.command_long_send(
+            *self.target, mavlink.MAV_CMD_DO_SET_MODE, 0, *set_mode_params(self.autopilot, name), 0, 0, 0, 0
+        )
+
+    def set_param(self, name: str, value: float) -> None:
+        self.conn.mav.param_set_send(*self.target, name.encode(), float(value), mavlink.MAV_PARAM_TYPE_REAL32)
+
+    def wait(self, predicate, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                if predicate(self):
+                    return True
+            time.sleep(0.05)
+        return False
+
+    def table(self) -> np.ndarray:
+        with self._lock:
+            return np.array(self.positions, float).reshape(-1, 7)
+
+
+class UdpRelay(threading.Thread):
+    """Forwards UDP between the autopilot (which sends to ``listen``) and our link's port; a pause
+    drops everything both ways, as a link out of radio range."""
+
+    def __init__(self, listen: int, link_port: int):
+        super().__init__(daemon=True)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", listen))
+        self.sock.settimeout(0.05)
+        self.link = ("127.0.0.1", link_port)
+        self.vehicle = None
+        self.paused = threading.Event()
+        self._halt = threading.Event()
+
+    def run(self) -> None:
+        while not self._halt.is_set():
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            if self.paused.is_set():
+                continue
+            if addr == self.link:
+                if self.vehicle is not None:
+                    self.sock.sendto(data, self.vehicle)
+            else:
+                self.vehicle = addr
+                self.sock.sendto(data, self.link)
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join(timeout=1)
+        self.sock.close()
+
+
+class Autopilot:
+    """One SITL process, its observer, and the URL our link uses."""
+
+    def __init__(self, kind: str, workdir: Path, transport: str = "tcp"):
+        self.kind, self.workdir, self.transport = kind, workdir, transport
+        self.process: subprocess.Popen | None = None
+        self.observer: Observer | None = None
+        self.relay: UdpRelay | None = None
+        self.log = open(workdir / f"{kind}.log", "w")  # noqa: SIM115 (kept open while it runs)
+
+    def start(self) -> None:
+        if self.kind == "ardupilot":
+            self._start_ardupilot()
+        else:
+            self._start_px4()
+
+    def _start_ardupilot(self) -> None:
+        exe = Path(os.environ["TTL_ARDUCOPTER"])
+        defaults = os.environ.get(
+            "TTL_ARDUCOPTER_DEFAULTS", str(exe.parents[3] / "Tools/autotest/default_params/copter.parm")
+        )
+        extra = self.workdir / "gimbal.parm"
+        extra.write_text(ARDUPILOT_PARAMS)
+        serial0 = "tcp:0" if self.transport == "tcp" else "udpclient:127.0.0.1:14550"
+        self.url = "tcp:127.0.0.1:5760" if self.transport == "tcp" else "udpin:127.0.0.1:14550"
+        # Boot at 10x so the EKF is using GPS in seconds, then real time for the flight.
+        cmd = [
+            str(exe),
+            "--model",
+            "+",
+            "--speedup",
+            "10",
+            "--defaults",
+            f"{defaults},{extra}",
+            "-I0",
+            "-w",
+            "--home",
+            ARDUPILOT_HOME,
+            "--serial0",
+            serial0,
+            "--serial1",
+            "tcp:2",
+        ]
+        self.process = subprocess.Popen(cmd, cwd=self.workdir, stdout=self.log, stderr=subprocess.STDOUT)
+        self.observer = Observer("tcp:127.0.0.1:5762")
+        self.observer.start()
+        ready = self.observer.wait(
+            lambda o: len(o.positions) > 5 and any("using GPS" in t for _, t in o.texts), 90
+        )
+        if not ready:
+            raise RuntimeError("ArduCopter SITL never reported a position (EKF using GPS)")
+        time.sleep(2.0)  # 20 simulated seconds: the EKF settles
+        self.observer.set_param("SIM_SPEEDUP", 1)
+        time.sleep(1.0)
+
+    def _start_px4(self) -> None:
+        build = Path(os.environ["TTL_PX4"])
+        rootfs = self.workdir / "rootfs"
+        shutil.rmtree(rootfs, ignore_errors=True)
+        rootfs.mkdir(parents=True)
+        env = dict(
+            os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_PARAM_MNT_MODE_IN="4", PX4_PARAM_MNT_MODE_OUT="0"
+        )
+        self.process = subprocess.Popen(
+            [str(build / "bin/px4"), "-d", str(build / "etc")],
+            cwd=rootfs,
+            env=env,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+        )
+        # PX4 sends its offboard link to 14540: through a relay we can cut, to our link on 14541.
+        self.relay = UdpRelay(14540, 14541)
+        self.relay.start()
+        self.url = "udpin:127.0.0.1:14541"
+        self.observer = Observer("udpin:127.0.0.1:14550")
+        self.observer.start()
+        if not self.observer.wait(lambda o: len(o.positions) > 5, 60):
+            raise RuntimeError("PX4 SITL never reported a position")
+        time.sleep(2.0)
+
+    def kill(self) -> float:
+        t = time.monotonic()
+        self.process.send_signal(signal.SIGKILL)
+        self.process.wait(5)
+        return t
+
+    def stop(self) -> None:
+        if self.observer is not None:
+            self.observer.stop()
+        if self.relay is not None:
+            self.relay.stop()
+        if self.process is not None and self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(5)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+        self.log.close()
+
+
+def _scenario(autopilot: Autopilot, duration: float):
+    from ttl_drake.fly import hardware_scenario
+    from ttl_drake.scenario import LoadScenario
+
+    scenario = LoadScenario(SCENARIO)
+    scenario.duration = duration
+    return hardware_scenario(scenario, url=autopilot.url, autopilot=autopilot.kind)
+
+
+def _engaged(link: MavlinkLink, observer: Observer, takeoff: float):
+    """Whether we fly the vehicle, up at the takeoff height (from the autopilot's own altitude)."""
+    table = observer.table()
+    up = len(table) and -table[-1, 3] >= 0.9 * takeoff
+    return bool(up and link.snapshot().in_control and len(link.stream_times()))
+
+
+def fly_case(case: str, kind: str, out: Path) -> dict:
+    from ttl_drake.fly import exit_code, fly
+
+    transport = "udp" if case == "kill_udp" else "tcp"
+    autopilot = Autopilot(kind, out, transport)
+    report: dict = {"case": case, "autopilot": kind, "transport": transport}
+    try:
+        autopilot.start()
+        obs = autopilot.observer
+        if case == "arming_refused":
+            obs.set_param("BATT_ARM_VOLT", 20.0)  # above SITL's 12.6 V battery
+            time.sleep(1.0)
+        duration = {"mission": 45.0, "pilot": 30.0, "kill": 25.0, "kill_udp": 25.0, "arming_refused": 12.0}[
+            case
+        ]
+        scenario = _scenario(autopilot, duration)
+        if case == "arming_refused":
+            scenario.vehicle.arming_timeout = 6.0
+        link = MavlinkLink.FromSpec(scenario.vehicle)
+        events: dict = {}
+        actor = threading.Thread(
+            target=_act, args=(case, autopilot, link, scenario.vehicle, events), daemon=True
+        )
+        actor.start()
+        summary = fly(scenario, out / "run", wait=30.0, progress=False, link=link)
+        actor.join(timeout=5)
+        report.update(_measure(obs, link, summary, scenario, events, out / "run"))
+        report["exit_code"] = exit_code(summary)
+        report["summary_outcome"] = summary.get("outcome")
+        report["arming"] = (summary.get("link") or {}).get("arming")
+    finally:
+        autopilot.stop()
+        (out / "report.json").write_text(json.dumps(report, indent=2, default=str))
+    return report
+
+
+def _act(case: str, autopilot: Autopilot, link: MavlinkLink, spec, events: dict) -> None:
+    """The pilot and the failures, at times after engagement."""
+    obs = autopilot.observer
+    deadline = time.monotonic() + 60
+    while not _engaged(link, obs, spec.takeoff_altitude) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    events["engaged_at"] = time.monotonic()
+    if case == "pilot":
+        time.sleep(6.0)
+        mode = "LOITER" if autopilot.kind == "ardupilot" else "AUTO.LOITER"
+        events["pilot_command_at"] = time.monotonic()
+        obs.pilot_set_mode(mode)
+        obs.wait(lambda o: o.mode() == mode, 5.0)
+        events["pilot_mode_seen_at"] = time.monotonic()
+    elif case in ("kill", "kill_udp"):
+        time.sleep(5.0)
+        if autopilot.kind == "px4":
+            autopilot.relay.paused.set()  # the link goes: PX4 runs on and decides for itself
+            events["cut_at"] = time.monotonic()
+            time.sleep(6.0)
+            events["mode_while_cut"] = obs.mode()
+            autopilot.relay.paused.clear()
+            events["restored_at"] = time.monotonic()
+        else:
+            events["cut_at"] = autopilot.kill()
+
+
+def _measure(obs: Observer, link: MavlinkLink, summary: dict, scenario, events: dict, run: Path) -> dict:
+    """Figures from the autopilot's own telemetry (NED -> up), and the link's timings."""
+    spec = scenario.vehicle
+    table = obs.table()
+    t, p_ned, v_ned = table[:, 0], table[:, 1:4], table[:, 4:7]
+    up = -p_ned[:, 2]
+    speed = np.linalg.norm(v_ned, axis=1)
+    result: dict = {"events": {k: v for k, v in events.items() if isinstance(v, str)}}
+    took_off = np.nonzero(up >= 0.9 * spec.takeoff_altitude)[0]
+    if len(took_off):
+        after = slice(took_off[0], None)
+        result["min_altitude_after_takeoff_m"] = round(float(up[after].min()), 3)
+        result["max_speed_m_s"] = round(float(speed[after].max()), 3)
+    result["ground_contact"] = any("hit ground" in s.lower() or "crash" in s.lower() for _, s in obs.texts)
+    result["statustexts"] = [s for _, s in obs.texts][-30:]
+    result["modes"] = [(round(ti - t[0], 2) if len(t) else 0, m, a) for ti, m, a in obs.modes]
+    result["setpoint_interval_ms"] = summary.get("setpoint_interval_ms")
+    sent = link.stream_times()
+    if "pilot_mode_seen_at" in events:
+        seen = [
+            ti
+            for ti, m, _ in obs.modes
+            if ti >= events["pilot_command_at"] and m in ("LOITER", "AUTO.LOITER")
+        ]
+        t_mode = seen[0] if seen else events["pilot_mode_seen_at"]
+        last = sent[sent <= t_mode + 5.0].max() if len(sent) else np.nan
+        result["pilot_mode_to_last_target_s"] = round(float(last - t_mode), 3)
+        later = [m for ti, m, _ in obs.modes if ti > t_mode]
+        result["modes_after_pilot"] = later
+    if "cut_at" in events:
+        snap = link.snapshot()
+        result["link_lost_detected_after_s"] = (
+            round(float(snap.lost_at - events["cut_at"]), 3) if snap.lost_at else None
+        )
+        result["mode_while_cut"] = events.get("mode_while_cut")
+        if "restored_at" in events:
+            result["modes_after_restore"] = [m for ti, m, _ in obs.modes if ti > events["restored_at"]]
+            result["final_mode"] = obs.mode()
+    result["overshoot_m"] = _overshoot(run, obs, events.get("engaged_at"))
+    result["takeover"] = (summary.get("link") or {}).get("takeover")
+    return result
+
+
+def _overshoot(run: Path, obs: Observer, engaged_at) -> float | None:
+    """How far the vehicle went past the end of each planned move, along the move (autopilot's own
+    position; the plan's end from signals.npz)."""
+    if not (run / "signals.npz").exists() or engaged_at is None:
+        return None
+    s = np.load(run / "signals.npz")
+    sp, t_sp = s["setpoint"], s["setpoint_t"]
+    speed = np.linalg.norm(sp[:, 3:6], axis=1)
+    table = obs.table()
+    t0 = engaged_at - s["engagement_t"][np.argmax(s["engagement"][:, 0] > 0.5)] if len(s["engagement"]) else 0
+    p_obs = frames.ned_to_world(table[:, 1:4]) if len(table) else np.zeros((0, 3))
+    t_obs = table[:, 0] - t0
+    worst = 0.0
+    moving = speed > 0.05
+    for k in np.nonzero(moving[:-1] & ~moving[1:])[0]:
+        start = k
+        while start > 0 and moving[start - 1]:
+            start -= 1
+        end_p, start_p = sp[k + 1, 0:3], sp[start, 0:3]
+        direction = end_p - start_p
+        if np.linalg.norm(direction) < 0.3:
+            continue
+        direction /= np.linalg.norm(direction)
+        window = (t_obs > t_sp[k]) & (t_obs < t_sp[k] + 4.0)
+        if window.any():
+            worst = max(worst, float(((p_obs[window] - end_p) @ direction).max()))
+    return round(worst, 3)
+
+
+if __name__ == "__main__":
+    case, kind, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])
+    out.mkdir(parents=True, exist_ok=True)
+    if os.environ.get("TTL_SITL_NETNS") == "1":
+        subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
+    print(json.dumps(fly_case(case, kind, out), indent=2, default=str))
