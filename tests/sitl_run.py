@@ -27,6 +27,7 @@ import subprocess
 import sys
 import threading
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +35,6 @@ import numpy as np
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
-from ttl_drake.hardware import frames  # noqa: E402
 from ttl_drake.hardware.mavlink_link import MavlinkLink  # noqa: E402
 from ttl_drake.hardware.mavlink_protocol import mavlink, mode_name, set_mode_params  # noqa: E402
 
@@ -77,7 +77,7 @@ class Observer(threading.Thread):
         self.autopilot = ""
         self.target = (1, 1)
         self._halt = threading.Event()
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
 
     def run(self) -> None:
         asked = 0.0
@@ -182,8 +182,9 @@ class UdpRelay(threading.Thread):
 class Autopilot:
     """One SITL process, its observer, and the URL our link uses."""
 
-    def __init__(self, kind: str, workdir: Path, transport: str = "tcp"):
+    def __init__(self, kind: str, workdir: Path, transport: str = "tcp", params: dict | None = None):
         self.kind, self.workdir, self.transport = kind, workdir, transport
+        self.params = dict(params or {})  # set at boot (ArduPilot: defaults file; PX4: PX4_PARAM_*)
         self.process: subprocess.Popen | None = None
         self.observer: Observer | None = None
         self.relay: UdpRelay | None = None
@@ -201,7 +202,7 @@ class Autopilot:
             "TTL_ARDUCOPTER_DEFAULTS", str(exe.parents[3] / "Tools/autotest/default_params/copter.parm")
         )
         extra = self.workdir / "gimbal.parm"
-        extra.write_text(ARDUPILOT_PARAMS)
+        extra.write_text(ARDUPILOT_PARAMS + "".join(f"{k} {v}\n" for k, v in self.params.items()))
         serial0 = "tcp:0" if self.transport == "tcp" else "udpclient:127.0.0.1:14550"
         self.url = "tcp:127.0.0.1:5760" if self.transport == "tcp" else "udpin:127.0.0.1:14550"
         # Boot at 10x so the EKF is using GPS in seconds, then real time for the flight.
@@ -242,6 +243,7 @@ class Autopilot:
         env = dict(
             os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_PARAM_MNT_MODE_IN="4", PX4_PARAM_MNT_MODE_OUT="0"
         )
+        env.update({f"PX4_PARAM_{k}": str(v) for k, v in self.params.items()})
         self.process = subprocess.Popen(
             [str(build / "bin/px4"), "-d", str(build / "etc")],
             cwd=rootfs,
@@ -286,6 +288,7 @@ def _scenario(autopilot: Autopilot, duration: float):
 
     scenario = LoadScenario(SCENARIO)
     scenario.duration = duration
+    scenario.flight.commands = [c for c in scenario.flight.commands if c.at < duration]
     return hardware_scenario(scenario, url=autopilot.url, autopilot=autopilot.kind)
 
 
@@ -300,14 +303,14 @@ def fly_case(case: str, kind: str, out: Path) -> dict:
     from ttl_drake.fly import exit_code, fly
 
     transport = "udp" if case == "kill_udp" else "tcp"
-    autopilot = Autopilot(kind, out, transport)
+    # Arming the autopilot must refuse: ArduPilot's battery check above SITL's 12.6 V; PX4 asks
+    # for a mission it does not have.
+    refuse = {"ardupilot": {"BATT_ARM_VOLT": 20.0}, "px4": {"COM_ARM_MIS_REQ": 1}}[kind]
+    autopilot = Autopilot(kind, out, transport, refuse if case == "arming_refused" else None)
     report: dict = {"case": case, "autopilot": kind, "transport": transport}
     try:
         autopilot.start()
         obs = autopilot.observer
-        if case == "arming_refused":
-            obs.set_param("BATT_ARM_VOLT", 20.0)  # above SITL's 12.6 V battery
-            time.sleep(1.0)
         duration = {"mission": 45.0, "pilot": 30.0, "kill": 25.0, "kill_udp": 25.0, "arming_refused": 12.0}[
             case
         ]
@@ -326,6 +329,9 @@ def fly_case(case: str, kind: str, out: Path) -> dict:
         report["exit_code"] = exit_code(summary)
         report["summary_outcome"] = summary.get("outcome")
         report["arming"] = (summary.get("link") or {}).get("arming")
+    except Exception:
+        report["error"] = traceback.format_exc()
+        raise
     finally:
         autopilot.stop()
         (out / "report.json").write_text(json.dumps(report, indent=2, default=str))
@@ -386,8 +392,11 @@ def _measure(obs: Observer, link: MavlinkLink, summary: dict, scenario, events: 
         t_mode = seen[0] if seen else events["pilot_mode_seen_at"]
         last = sent[sent <= t_mode + 5.0].max() if len(sent) else np.nan
         result["pilot_mode_to_last_target_s"] = round(float(last - t_mode), 3)
+        # Mode changes after the pilot's (an arming change alone is not one: in SITL's LOITER with
+        # the throttle stick low the copter descends, lands and disarms, as the pilot asked).
+        pilot = obs.modes[[ti for ti, _, _ in obs.modes].index(t_mode)][1] if seen else ""
         later = [m for ti, m, _ in obs.modes if ti > t_mode]
-        result["modes_after_pilot"] = later
+        result["modes_after_pilot"] = [m for m in later if m != pilot]
     if "cut_at" in events:
         snap = link.snapshot()
         result["link_lost_detected_after_s"] = (
@@ -397,35 +406,39 @@ def _measure(obs: Observer, link: MavlinkLink, summary: dict, scenario, events: 
         if "restored_at" in events:
             result["modes_after_restore"] = [m for ti, m, _ in obs.modes if ti > events["restored_at"]]
             result["final_mode"] = obs.mode()
-    result["overshoot_m"] = _overshoot(run, obs, events.get("engaged_at"))
+    result["overshoot_m"] = _overshoot(run, obs, link)
     result["takeover"] = (summary.get("link") or {}).get("takeover")
     return result
 
 
-def _overshoot(run: Path, obs: Observer, engaged_at) -> float | None:
-    """How far the vehicle went past the end of each planned move, along the move (autopilot's own
-    position; the plan's end from signals.npz)."""
-    if not (run / "signals.npz").exists() or engaged_at is None:
+def _overshoot(run: Path, obs: Observer, link: MavlinkLink) -> float | None:
+    """How far the vehicle went past the end of each planned move, along the move: the vehicle's
+    position from the autopilot's own LOCAL_POSITION_NED (on the observer's port, turned into
+    x east, y north, z up by hand), the plan from signals.npz."""
+    if not (run / "signals.npz").exists():
         return None
     s = np.load(run / "signals.npz")
-    sp, t_sp = s["setpoint"], s["setpoint_t"]
-    speed = np.linalg.norm(sp[:, 3:6], axis=1)
+    sent, sent_t = link.stream_times(), s["targets_sent_t"]
     table = obs.table()
-    t0 = engaged_at - s["engagement_t"][np.argmax(s["engagement"][:, 0] > 0.5)] if len(s["engagement"]) else 0
-    p_obs = frames.ned_to_world(table[:, 1:4]) if len(table) else np.zeros((0, 3))
-    t_obs = table[:, 0] - t0
+    if not len(sent) or not len(table):
+        return None
+    start = sent[0] - sent_t[0]  # the diagram's t = 0 on the monotonic clock
+    t_obs = table[:, 0] - start
+    p_obs = np.column_stack([table[:, 2], table[:, 1], -table[:, 3]])  # NED -> east, north, up
+    sp, t_sp = s["setpoint"], s["setpoint_t"]
+    moving = np.linalg.norm(sp[:, 3:6], axis=1) > 0.05
     worst = 0.0
-    moving = speed > 0.05
     for k in np.nonzero(moving[:-1] & ~moving[1:])[0]:
-        start = k
-        while start > 0 and moving[start - 1]:
-            start -= 1
-        end_p, start_p = sp[k + 1, 0:3], sp[start, 0:3]
-        direction = end_p - start_p
+        first = k
+        while first > 0 and moving[first - 1]:
+            first -= 1
+        end_p, direction = sp[k + 1, 0:3], sp[k + 1, 0:3] - sp[first, 0:3]
         if np.linalg.norm(direction) < 0.3:
             continue
         direction /= np.linalg.norm(direction)
-        window = (t_obs > t_sp[k]) & (t_obs < t_sp[k] + 4.0)
+        later = np.nonzero(moving[k + 1 :])[0]
+        until = min(t_sp[k] + 4.0, t_sp[k + 1 + later[0]] if len(later) else np.inf)  # the next move
+        window = (t_obs > t_sp[first]) & (t_obs < until)
         if window.any():
             worst = max(worst, float(((p_obs[window] - end_p) @ direction).max()))
     return round(worst, 3)

@@ -965,3 +965,46 @@ def test_thread_count_returns_to_normal(cleanup):
     cleanup.remove(rig)
     time.sleep(0.05)
     assert threading.active_count() <= before
+
+
+# ---------------------------------------------------------------------------------------------
+# Frames against independent references: pymavlink's quaternion (the MAVLink convention), the
+# matrices between ENU/FLU and NED/FRD written out by hand here, Drake's RollPitchYaw, and the
+# bytes on the wire decoded by pymavlink.
+# ---------------------------------------------------------------------------------------------
+R_ENU_NED = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]])  # x east = y north-east-down's y, ...
+R_FRD_FLU = np.diag([1.0, -1, -1])
+
+
+def test_attitude_matches_pymavlink_quaternions_and_drake():
+    from pymavlink.quaternion import Quaternion
+
+    rng = np.random.default_rng(7)
+    cases = [(0.0, 0.0, np.pi / 2)] + [
+        tuple(rng.uniform([-1, -1.3, -np.pi], [1, 1.3, np.pi])) for _ in range(30)
+    ]
+    for roll, pitch, yaw_ned in cases:
+        q = Quaternion([roll, pitch, yaw_ned])  # MAVLink: w, x, y, z of body FRD in NED
+        d = q.dcm  # rows a, b, c of R_NED_FRD
+        R_NED_FRD = np.array([[r.x, r.y, r.z] for r in (d.a, d.b, d.c)])
+        R_WB = R_ENU_NED @ R_NED_FRD @ R_FRD_FLU
+        np.testing.assert_allclose(frames.R_WB_from_ned_quaternion(q.q), R_WB, atol=1e-9)
+        rpy = RollPitchYaw(RotationMatrix(R_WB)).vector()
+        np.testing.assert_allclose(frames.rpy_world_from_ned_quaternion(q.q), rpy, atol=1e-9)
+    # Heading 90 deg (east), level: body x along world +x, yaw 0 in W.
+    q = Quaternion([0.0, 0.0, np.pi / 2]).q
+    np.testing.assert_allclose(frames.R_WB_from_ned_quaternion(q)[:, 0], [1, 0, 0], atol=1e-12)
+    assert abs(frames.rpy_world_from_ned_quaternion(q)[2]) < 1e-12
+
+
+def test_position_target_on_the_wire_by_hand():
+    link = MavlinkLink("udpin:127.0.0.1:0", target_system=1, target_component=1)
+    # 2 m east, 1 m north, 3 m up, moving north at 0.5 m/s, facing east (0 in W = 90 deg in NED),
+    # turning counter-clockwise (seen from above) at 0.1 rad/s = clockwise -0.1 in NED.
+    msg = link.position_target_message([2, 1, 3], [0, 0.5, 0], [0, 0, 0.2], 0.0, 0.1)
+    wire = msg.pack(mavlink.MAVLink(None, srcSystem=255, srcComponent=190))
+    decoded = mavlink.MAVLink(None).decode(bytearray(wire))
+    assert (decoded.x, decoded.y, decoded.z) == (1.0, 2.0, -3.0)
+    assert (decoded.vx, decoded.vy, decoded.vz) == (0.5, 0.0, 0.0)
+    assert np.isclose(decoded.afz, -0.2) and decoded.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
+    assert np.isclose(decoded.yaw, np.pi / 2) and np.isclose(decoded.yaw_rate, -0.1)
