@@ -631,7 +631,7 @@ def test_dry_run_reads_telemetry_and_sends_no_command(cleanup):
 class Rig:
     """The hardware block with constant setpoint and gimbal command sources, in a Simulator."""
 
-    def __init__(self, cleanup, spec: MavlinkVehicle, setpoint, gimbal_command=(0.2, -0.3)):
+    def __init__(self, cleanup, spec: MavlinkVehicle, setpoint, gimbal_command=(0.2, -0.3), subject=None):
         builder = DiagramBuilder()
         self.block = builder.AddNamedSystem(
             "vehicle", MakeHardwareVehicle(spec, GimbalSpec(), CameraSpec(width=64, height=48, fps=10))
@@ -641,6 +641,9 @@ class Rig:
         self.setpoint = builder.AddSystem(ConstantVectorSource(np.asarray(setpoint, float)))
         self.gimbal = builder.AddSystem(ConstantVectorSource(np.asarray(gimbal_command, float)))
         builder.Connect(self.setpoint.get_output_port(), self.block.GetInputPort("setpoint"))
+        if subject is not None:
+            source = builder.AddSystem(ConstantVectorSource(np.asarray(subject, float)))
+            builder.Connect(source.get_output_port(), self.block.GetInputPort("subject_position_W"))
         builder.Connect(self.gimbal.get_output_port(), self.block.GetInputPort("gimbal_command"))
         self.diagram = builder.Build()
         self.simulator = Simulator(self.diagram)
@@ -1008,3 +1011,77 @@ def test_position_target_on_the_wire_by_hand():
     assert (decoded.vx, decoded.vy, decoded.vz) == (0.5, 0.0, 0.0)
     assert np.isclose(decoded.afz, -0.2) and decoded.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED
     assert np.isclose(decoded.yaw, np.pi / 2) and np.isclose(decoded.yaw_rate, -0.1)
+
+
+def test_the_autopilot_rebooting_mid_flight_ends_control(cleanup):
+    rig = Rig(cleanup, _spec(), hover_setpoint([1.0, 0.0, 3.0]))
+    emu = _emulator(cleanup, rig.port, position_ned=(0, 0, -3), armed=True, mode="GUIDED")
+    with emu._lock:
+        emu._t0 -= 100.0  # up for 100 s
+    rig.run(1.5)
+    assert rig.out("link_status").phase == "engaged"
+    with emu._lock:
+        emu._t0 = time.monotonic()  # time_boot_ms restarts from 0
+    rebooted = time.monotonic()
+    rig.run(1.0)
+    status = rig.out("link_status")
+    assert status.phase == "hold" and "rebooted" in status.takeover, status
+    assert not _targets_after(emu, rebooted + 0.15)
+
+
+def test_acks_for_another_ground_station_and_in_progress_acks(cleanup):
+    link = _link(cleanup, ack_timeout=0.2)
+    emu = _emulator(cleanup, link.local_port)
+    assert link.wait_for(_telemetry, 2.0)
+    handle = link.command_long(mavlink.MAV_CMD_DO_SET_MODE, set_mode_params("ardupilot", "GUIDED"))
+    # Before the real ack: one for system 42 (another ground station) and an IN_PROGRESS for us.
+    emu.send(
+        emu.mav.command_ack_encode(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_RESULT_DENIED, 0, 0, 42, 190)
+    )
+    result = handle.wait(2.0)
+    assert result is not None and result.accepted and link.snapshot().counters["acks_for_others"] >= 1
+    slow = link.command_long(31010, ())  # unknown to the emulator: UNSUPPORTED, unless in progress
+    emu.send(emu.mav.command_ack_encode(31010, mavlink.MAV_RESULT_IN_PROGRESS, 50, 0, 255, 190))
+    assert slow.wait(2.0).result == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def test_a_long_statustext_in_chunks_is_reassembled(cleanup):
+    link = _link(cleanup)
+    emu = _emulator(cleanup, link.local_port)
+    assert link.wait_for(_telemetry, 2.0)
+    text = "Arming denied: Resolve system health failures first, then arm again"
+    for i in range(0, len(text), 50):
+        emu.send(
+            emu.mav.statustext_encode(mavlink.MAV_SEVERITY_WARNING, text[i : i + 50].encode(), 9, i // 50)
+        )
+    s = link.wait_for(lambda s: any(t == text for _, _, t in s.statustexts), 2.0)
+    assert s is not None, link.snapshot().statustexts
+
+
+def test_the_block_keeps_its_distance_from_the_subject_within_the_speed_limit(cleanup):
+    # The plan says hover right next to the subject; the block's targets stay 2 m away, and the
+    # push out is no faster than max_speed (2 m/s in _spec).
+    subject = [2.0, 0.0, 3.0]
+    rig = Rig(cleanup, _spec(), hover_setpoint([1.5, 0.0, 3.0]), subject=subject)
+    emu = _emulator(cleanup, rig.port, position_ned=(0, 0, -3), armed=True, mode="GUIDED")
+    rig.run(4.0)
+    targets = np.array([[t["y"], t["x"], -t["z"]] for t in emu.targets])  # NED -> W by hand
+    assert len(targets) > 40
+    assert np.linalg.norm(targets[-1] - subject) >= 2.0 - 1e-3
+    assert all(np.linalg.norm(p - subject) >= 2.0 - 1e-3 for p in targets)
+    speeds = [math.dist((0, 0, 0), (t["vx"], t["vy"], t["vz"])) for t in emu.targets]
+    assert max(speeds) <= 2.0 + 1e-6
+
+
+def test_safety_limits_from_the_spec_by_hand():
+    spec = MavlinkVehicle(
+        min_subject_distance=3.5, max_yaw_rate_deg=45.0, min_altitude=0.5 + 1.0, max_speed=1.2
+    )
+    limits = SafetyLimits.FromSpec(spec, (4.0, -2.0))
+    assert limits.min_subject_distance == 3.5 and math.isclose(limits.max_yaw_rate, math.pi / 4)
+    assert limits.min_altitude == 1.5 and limits.max_speed == 1.2 and limits.center_xy == (4.0, -2.0)
+    # The project's 1 m floor holds whatever the file says (the spec's own range starts at 1 m).
+    assert SafetyLimits.FromSpec(MavlinkVehicle(), (0, 0)).min_altitude == 1.0
+    # A 170 deg yaw request turns at 45 deg/s: 2.25 deg per 50 ms step.
+    t = limit_setpoint(hover_setpoint([0, 0, 3], yaw=math.radians(170)), None, [0, 0, 3], 0.0, limits, 0.05)
+    assert math.isclose(t.yaw, math.radians(2.25)) and "yaw rate" in t.limited

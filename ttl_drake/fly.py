@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -66,6 +67,9 @@ def fly(scenario: Scenario, out: Path, *, wait: float = 10.0, progress: bool = T
         raise ScenarioError("fly needs vehicle: !MavlinkVehicle (or --mavlink URL)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    # The link's thread must get the GIL back within a millisecond or two, not Python's default 5 ms
+    # (the stream of position targets is timed by it).
+    sys.setswitchinterval(0.001)
     hw = MakeHardwareDiagram(scenario, video_filename=out / "camera.mp4", link=link)
     vehicle = hw.mavlink_vehicle
     summary: dict = {"connected_at_start": False}

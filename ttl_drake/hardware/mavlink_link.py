@@ -295,7 +295,9 @@ class MavlinkLink:
         self._arming_timeout = arming_timeout
         self._gimbal_period = 1.0 / gimbal_rate_hz
         self._heartbeat_period = heartbeat_period
-        self._stream_period = 1.0 / stream_rate_hz
+        # A tenth early: a busy Python process wakes this thread up to ~15 ms late (the GIL), and
+        # the autopilot must see at least stream_rate_hz (PX4 leaves OFFBOARD below 2 Hz).
+        self._stream_period = 0.9 / stream_rate_hz
         self._target_hold_time = target_hold_time
         self._baud = baud
         self.dry_run = bool(dry_run)
@@ -313,6 +315,7 @@ class MavlinkLink:
         self._t0 = clock()
         self._latest: dict[str, Received] = {}
         self._statustexts: deque[tuple[float, int, str]] = deque(maxlen=32)
+        self._text_chunks: dict[int, list[bytes]] = {}
         self._events: deque[tuple[float, str]] = deque(maxlen=500)
         self._counters: Counter[str] = Counter()
         self._last_error = ""
@@ -809,8 +812,9 @@ class MavlinkLink:
             elif kind == "COMMAND_ACK":
                 self._handle_ack(msg, now)
             elif kind == "STATUSTEXT":
-                text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else str(msg.text)
-                text = text.rstrip("\x00").strip()
+                text = self._statustext(msg)
+                if text is None:
+                    return  # the first chunks of a long text: wait for its end
                 self._statustexts.append((now, int(msg.severity), text))
                 for tx in self._inflight.values():
                     if tx.collects_reasons:
@@ -827,13 +831,30 @@ class MavlinkLink:
                     self._counters["duplicates"] += 1
                     return
                 if boot_ms < old:
-                    if old - boot_ms < REBOOT_JUMP_MS:
+                    # A small step back is a reordered packet; a big one, or any after a silence
+                    # (a reboot takes longer than the link timeout), is the autopilot restarting.
+                    if old - boot_ms < REBOOT_JUMP_MS and self._connected:
                         self._counters["out_of_order"] += 1
                         return
                     self._counters["time_resets"] += 1
                     if kind == "LOCAL_POSITION_NED":
                         self._end_control(now, "the autopilot rebooted (its clock restarted)")
             self._latest[kind] = Received(msg, now)
+
+    def _statustext(self, msg) -> str | None:
+        """The text of a STATUSTEXT; a long one comes in 50-character chunks with the same ``id``
+        (MAVLink 2; PX4 splits its arming denials so): None until its last, shorter chunk."""
+        raw = msg.text.encode() if isinstance(msg.text, str) else bytes(msg.text)
+        raw = raw.split(b"\x00", 1)[0]
+        text_id = int(getattr(msg, "id", 0) or 0)
+        if text_id == 0:
+            return raw.decode(errors="replace").strip()
+        chunks = self._text_chunks.setdefault(text_id, [])
+        chunks.append(raw)
+        if len(raw) == 50 and len(chunks) < 20:
+            return None
+        del self._text_chunks[text_id]
+        return b"".join(chunks).decode(errors="replace").strip()
 
     def _handle_heartbeat(self, msg, now: float) -> None:
         self._last_heartbeat = now

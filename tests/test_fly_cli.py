@@ -1,0 +1,75 @@
+"""`ttl-drake fly` from the command line: flags become the vehicle spec, the dry run prints every
+first command and sends none, and the exit code says how a flight ended (against the emulator)."""
+
+from __future__ import annotations
+
+import socket
+
+import pytest
+from mavlink_emulator import VehicleEmulator
+
+from ttl_drake import cli
+from ttl_drake.fly import EXIT_FLIGHT_ENDED_BADLY, EXIT_NO_TELEMETRY, exit_code, hardware_scenario
+from ttl_drake.hardware.mavlink_protocol import mavlink
+from ttl_drake.scenario import LoadScenario, ScenarioError
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_flags_become_the_vehicle_spec():
+    s = hardware_scenario(
+        LoadScenario(None),
+        url="tcp:127.0.0.1:5760",
+        allow_arming=True,
+        autopilot="px4",
+        takeoff_altitude=4.0,
+        geofence_radius=12.0,
+        max_altitude=8.0,
+        engage_on_start=False,
+        video="render",
+    )
+    v = s.vehicle
+    assert (v.url, v.allow_arming, v.autopilot, v.takeoff_altitude) == (
+        "tcp:127.0.0.1:5760",
+        True,
+        "px4",
+        4.0,
+    )
+    assert (v.geofence_radius, v.max_altitude, v.engage_on_start, v.video) == (12.0, 8.0, False, "render")
+    # Not given: the spec's defaults (never armed without the flag).
+    assert not hardware_scenario(LoadScenario(None), url="udpin:127.0.0.1:0").vehicle.allow_arming
+    with pytest.raises(ScenarioError, match="takeoff_altitude"):
+        hardware_scenario(
+            LoadScenario(None), url="udpin:127.0.0.1:0", takeoff_altitude=30.0, max_altitude=10.0
+        )
+
+
+def test_dry_run_from_the_command_line_prints_the_first_commands_and_sends_none(capsys):
+    port = _free_udp_port()
+    emu = VehicleEmulator(port, position_ned=(0, 0, 0)).start()
+    try:
+        code = cli.main(["fly", "--dry-run", "--mavlink", f"udpin:127.0.0.1:{port}", "--wait", "5"])
+    finally:
+        emu.stop()
+    out = capsys.readouterr().out
+    assert code == 0, out
+    for line in ("1. mode: STABILIZE -> GUIDED", "2. arm: NOT sent: allow_arming is false", "3. takeoff:",
+                 "4. first target:", "MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW"):  # fmt: skip
+        assert line in out, out
+    assert {c for c, _ in emu.commands} == {mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
+    assert not emu.targets and not emu.armed and emu.mode == "STABILIZE"
+
+
+def test_dry_run_without_a_vehicle_exits_1(capsys):
+    port = _free_udp_port()
+    assert cli.main(["fly", "--dry-run", "--mavlink", f"udpin:127.0.0.1:{port}", "--wait", "0.5"]) == 1
+
+
+def test_exit_codes_say_how_the_flight_ended():
+    assert exit_code({"connected_at_start": False}) == EXIT_NO_TELEMETRY
+    assert exit_code({"connected_at_start": True, "outcome": {"ok": True}}) == 0
+    assert exit_code({"connected_at_start": True, "outcome": {"ok": False}}) == EXIT_FLIGHT_ENDED_BADLY
