@@ -1085,3 +1085,17 @@ def test_safety_limits_from_the_spec_by_hand():
     # A 170 deg yaw request turns at 45 deg/s: 2.25 deg per 50 ms step.
     t = limit_setpoint(hover_setpoint([0, 0, 3], yaw=math.radians(170)), None, [0, 0, 3], 0.0, limits, 0.05)
     assert math.isclose(t.yaw, math.radians(2.25)) and "yaw rate" in t.limited
+
+
+def test_gimbal_v2_takes_control_of_the_gimbal_manager_first(cleanup):
+    # PX4's gimbal manager denies PITCHYAW from a ground station that has not taken control.
+    rig = Rig(cleanup, _spec(engage_on_start=False), hover_setpoint([0, 0, 3]), gimbal_command=(0.4, -0.3))
+    emu = _emulator(
+        cleanup, rig.port, position_ned=(0, 0, -3), gimbal_needs_configure=True, gimbal_mount=False
+    )
+    rig.run(1.5)
+    assert rig.out("link_status").gimbal_protocol == "v2" and emu.gimbal_controller == (255, 190)
+    commands = [c for c, _ in emu.commands]
+    first = commands.index(mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE)
+    assert first < commands.index(mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW)
+    np.testing.assert_allclose(rig.out("gimbal_angles"), [0.4, -0.3], atol=2e-3)

@@ -170,7 +170,66 @@ def test_clicks_before_localization_are_refused(ui):
     assert ui.GetOutputPort("user_command").Eval(context).command_id == -1
 
 
+def _raw(ui, request: bytes) -> tuple[int, bytes, float]:
+    """Sends ``request`` as it is over a socket to the UI; (status, body, seconds to answer)."""
+    import socket
+    import time
+
+    host, port = ui._server.server_address[:2]
+    start = time.monotonic()
+    with socket.create_connection((host, port), timeout=5) as sock:
+        sock.sendall(request)
+        reply = b""
+        while chunk := sock.recv(65536):
+            reply += chunk
+    head, _, body = reply.partition(b"\r\n\r\n")
+    return int(head.split()[1]), body, time.monotonic() - start
+
+
+def test_malformed_requests_get_a_clear_4xx_at_once_and_change_nothing(ui):
+    context = ui.CreateDefaultContext()
+    mapper = MapperState(mode=VIEWING, frame_heading=0.3, virtual=VirtualCamera(0.0, 0.2, 4.8, 0.9))
+    _fix_inputs(ui, context, mapper)
+    simulator = Simulator(ui, context)
+    # Before the first published frame: the camera view says so (503), it does not hang.
+    status, _, _ = _raw(ui, b"GET /frame.jpg HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+    assert status == 503
+    simulator.AdvanceTo(0.05)
+    post = b"POST /command HTTP/1.1\r\nHost: x\r\nConnection: close\r\n"
+    cases = [
+        (post + b"Content-Length: -1\r\n\r\n", 400),  # used to block until the client left
+        (post + b"\r\n", 411),
+        (post + b"Content-Length: 100000\r\n\r\n", 413),
+        (post + b"Content-Length: 9\r\n\r\n{action: ", 400),  # not JSON
+        (post + b"Content-Length: 6\r\n\r\n[1, 2]", 400),  # not an object
+        (post + b'Content-Length: 18\r\n\r\n{"action": "land"}', 400),  # unknown action
+        (b"POST /nowhere HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\nConnection: close\r\n\r\n{}", 404),
+        (b"GET /nowhere HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", 404),
+    ]
+    for request, code in cases:
+        status, body, seconds = _raw(ui, request)
+        assert status == code and seconds < 1.0, (request, status, body)
+    simulator.AdvanceTo(0.2)
+    assert ui.GetOutputPort("user_command").Eval(context).command_id == -1  # nothing latched
+
+
+def test_two_clicks_within_one_poll_are_two_commands_in_order(ui):
+    context = ui.CreateDefaultContext()
+    mapper = MapperState(mode=VIEWING, frame_heading=0.3, virtual=VirtualCamera(0.0, 0.2, 4.8, 0.9))
+    _fix_inputs(ui, context, mapper)
+    simulator = Simulator(ui, context)
+    simulator.AdvanceTo(0.05)
+    assert _post(ui.url, "track")["accepted"] and _post(ui.url, "stop")["accepted"]
+    simulator.AdvanceTo(0.1)
+    assert ui.GetOutputPort("user_command").Eval(context).command_id == 1
+    log = ui.command_log
+    assert [(e["mode"], e["command_id"]) for e in log] == [(TRACK, 0), (HOLD, 1)]
+    assert log[1]["sim_time"] > log[0]["sim_time"]  # one poll each
+
+
 def test_the_page_is_served_on_loopback_by_default(ui):
+    # The socket itself, not a URL string: bound to 127.0.0.1 only.
+    assert ui._server.server_address[0] == "127.0.0.1"
     assert ui.url.startswith("http://127.0.0.1:")
     with pytest.raises(urllib.error.HTTPError) as error:
         urllib.request.urlopen(

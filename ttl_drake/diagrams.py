@@ -616,7 +616,11 @@ def MakeHardwareDiagram(
     writer = builder.AddNamedSystem(
         "video_writer",
         CameraVideoWriter(
-            video_filename, scenario.camera.fps, intrinsic_matrix(info), (info.width(), info.height()), False
+            video_filename,
+            scenario.camera.fps,
+            intrinsic_matrix(info),
+            (info.width(), info.height()),
+            rendered and scenario.output.overlay_ground_truth,  # the truth exists only in SITL
         ),
     )
     no_truth = builder.AddNamedSystem(

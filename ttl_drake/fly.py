@@ -227,7 +227,9 @@ def plot_flight(s: dict[str, np.ndarray], scenario: Scenario, filename: Path) ->
     if localized.any():
         a.plot(loc[localized, 0], loc[localized, 1], "m.", ms=3, label="subject (localized)")
     if "subject_position_W" in s:
-        a.plot(s["subject_position_W"][:, 0], s["subject_position_W"][:, 1], "r", label="subject (rendered)")
+        subject = s["subject_position_W"]
+        a.plot(subject[:, 0], subject[:, 1], "r", label="subject (rendered)")
+        a.plot(subject[-1, 0], subject[-1, 1], "ro")
     a.set_aspect("equal", adjustable="datalim")
     a.set(xlabel="x east [m]", ylabel="y north [m]", title="Top view")
     a.legend(fontsize=8)

@@ -2,32 +2,36 @@
 
 Three pieces, each testable alone:
 
-* ``limit_setpoint`` (pure): every target passes the safety limits before it is sent: an altitude
-  band (never below 1 m), a geofence cylinder about the start point, a minimum distance to the
-  subject, and a speed/acceleration-shaped "carrot" so that the target itself never moves faster
-  than ``max_speed`` nor changes speed faster than ``max_acceleration``.
+* ``limit_setpoint`` (pure): every target passes the safety limits before it is sent. The target is
+  a "carrot" — one smooth motion whose position, velocity and acceleration belong together — that
+  follows the plan within ``max_speed``, ``max_acceleration`` and ``max_yaw_rate``, starting from
+  the vehicle's measured state (never a jump, also at engagement), toward a goal projected into the
+  safe set: an altitude band (never below 1 m; slower descents near the floor; only climbing when
+  the vehicle is measured below it), a geofence cylinder about the start point, a minimum distance
+  to the subject (pushed out at the speed limit, never faster, when the subject comes closer).
 * ``supervise`` (pure): the engagement state machine, ``connecting -> engaging -> engaged`` and
-  ``hold``. Link loss, stale (> ``stale_timeout``) or non-finite telemetry, a disarm or a mode change
-  by the pilot put it in ``hold``: it stops streaming targets and (unless the pilot took over)
-  asks for the autopilot's hold mode (ArduPilot BRAKE, PX4 AUTO.LOITER = HOLD) until the vehicle is
-  in it (then the mode is the pilot's again; asked again after a reconnection). It stays in hold,
-  also after the link comes back, until ``RequestEngage()``.
+  ``hold``. A takeover reported by the link (a mode change we did not ask for, a disarm, a reboot:
+  the pilot's or the autopilot's decision), link loss, stale (> ``stale_timeout``) or non-finite
+  telemetry, or a failed arming put it in ``hold``: it stops the targets and, after a link or
+  telemetry failsafe, asks for the autopilot's hold mode (ArduPilot BRAKE, PX4 AUTO.LOITER) while
+  the vehicle is still in our mode; a vehicle in any other mode is left alone. It stays in hold,
+  also after the link comes back, until ``RequestEngage()``. Its ``engagement`` output tells the
+  pipeline when the vehicle is ours to fly (the planner and the scripts start from then).
 * ``MavlinkVehicle`` (LeafSystem): latches the link's newest telemetry into its Context in a
   periodic unrestricted update (>= 20 Hz), runs ``supervise``, and in a periodic publish event just
-  after it (its only side effect) hands the result to the link: the intents (mode, arm, takeoff),
-  the SET_POSITION_TARGET_LOCAL_NED and the gimbal target.
+  after it (its only side effect) hands the result to the link: the intents (mode, arm, takeoff,
+  with the engagement they belong to), the target to stream and the gimbal target.
 
 Why this split: network I/O that waits (COMMAND_ACK retries, arming backoff, heartbeats, the
-link-loss timer, draining the socket) lives in ``MavlinkLink``'s thread, so neither a slow stage
-stalls it nor it the simulation. Values from that thread enter the diagram only through the periodic
-latch (Drake values from outside the Context must be latched in a periodic event), so every output
-is a function of the Context. Sending is non-blocking (one UDP datagram) and idempotent (a setpoint
-stream, a desired mode), so sending from a publish event is safe.
+link-loss timer, draining the socket, the target stream itself) lives in ``MavlinkLink``'s thread,
+so neither a slow stage stalls it nor it the simulation; the pilot-authority rule runs there too,
+on the HEARTBEAT that shows the pilot's act. Values from that thread enter the diagram only through
+the periodic latch (Drake values from outside the Context must be latched in a periodic event), so
+every output is a function of the Context. Handing values to the link is a copy under a lock.
 
 Run the diagram with ``Simulator.set_target_realtime_rate(1)``. The carrot's step uses the wall
 time between updates (capped at two periods), so it never outruns ``max_speed`` in real time even if
-the simulator runs faster or slower.
-"""
+the simulator runs faster or slower."""
 
 from __future__ import annotations
 

@@ -161,6 +161,9 @@ class Click:
     clicked_wall: float  # the browser's clock at the click [s] (same machine: same clock), or NaN
 
 
+_MAX_BODY = 4096  # bytes: a command is a few dozen
+
+
 class _Shared:
     """What the HTTP threads and the simulation exchange, under one lock."""
 
@@ -175,15 +178,15 @@ class _Shared:
         with self.lock:
             self.clicks.append(click)
 
-    def pop_clicks(self) -> list[Click]:
+    def pop_click(self) -> Click | None:
+        """The oldest click not yet latched (one per poll, so each becomes a command of its own)."""
         with self.lock:
-            clicks = list(self.clicks)
-            self.clicks.clear()
-        return clicks
+            return self.clicks.popleft() if self.clicks else None
 
 
 class _Handler(BaseHTTPRequestHandler):
     server_version = "ttl_drake-ui"
+    timeout = 5.0  # a client that stops sending mid-request loses its thread, not the server
 
     def log_message(self, format, *args):
         pass  # one line per polled frame would drown the terminal
@@ -224,13 +227,27 @@ class _Handler(BaseHTTPRequestHandler):
         if self.path.split("?", 1)[0] != "/command":
             self._send(HTTPStatus.NOT_FOUND, b"not found", "text/plain")
             return
+        # Read exactly the announced body, never "until the client leaves": a missing, negative or
+        # huge Content-Length is refused before anything is read.
         try:
-            length = int(self.headers.get("Content-Length", "0"))
-            body = json.loads(self.rfile.read(min(length, 4096)) or b"{}")
+            length = int(self.headers.get("Content-Length", ""))
+        except ValueError:
+            self._json({"accepted": False, "message": "Content-Length required"}, HTTPStatus.LENGTH_REQUIRED)
+            return
+        if not 0 <= length <= _MAX_BODY:
+            self._json(
+                {"accepted": False, "message": f"Content-Length {length} outside 0..{_MAX_BODY}"},
+                HTTPStatus.REQUEST_ENTITY_TOO_LARGE if length > _MAX_BODY else HTTPStatus.BAD_REQUEST,
+            )
+            return
+        try:
+            body = json.loads(self.rfile.read(length) or b"{}")
+            if not isinstance(body, dict):
+                raise TypeError(f"a JSON object is expected, got {type(body).__name__}")
             action = str(body.get("action", ""))
             clicked = float(body.get("clicked_at_ms", "nan")) / 1e3
-        except (ValueError, TypeError, AttributeError):
-            self._json({"accepted": False, "message": "bad request"}, HTTPStatus.BAD_REQUEST)
+        except (ValueError, TypeError) as e:
+            self._json({"accepted": False, "message": f"bad request: {e}"}, HTTPStatus.BAD_REQUEST)
             return
         if action not in ACTIONS:
             self._json({"accepted": False, "message": f"unknown action {action!r}"}, HTTPStatus.BAD_REQUEST)
@@ -355,7 +372,10 @@ class ThroughTheLensUI(LeafSystem):
     # --- events ---------------------------------------------------------------------------------
 
     def _update_command(self, context, state):
-        clicks = self._shared.pop_clicks()
+        # One click per poll, in order: two clicks within a poll are two commands, 10 ms apart
+        # (the mapper sees each; none is lost behind a later one).
+        click = self._shared.pop_click()
+        clicks = [click] if click is not None else []
         if not clicks:
             return EventStatus.DidNothing()
         mapper: MapperState = self._mapper.Eval(context)
