@@ -52,3 +52,52 @@ def test_broken_recording_is_named(tmp_path, capsys):
         LoadRecording(tmp_path)
     assert main(["localize", str(tmp_path), "--quiet"]) == 2
     assert "camera.json" in capsys.readouterr().err
+
+
+def _write(folder, camera=None, poses=None, ground_truth=None):
+    """A two-frame recording written by hand; each argument replaces one part with a broken one."""
+    folder.mkdir(parents=True, exist_ok=True)
+    good_camera = {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5}
+    (folder / "camera.json").write_text(json.dumps({**good_camera, **(camera or {})}))
+    header = "frame,t,x,y,z,qw,qx,qy,qz\n"
+    rows = poses or ["0,0.0,0,0,2,1,0,0,0", "1,0.1,0.1,0,2,1,0,0,0"]
+    (folder / "poses.csv").write_text(header + "\n".join(rows) + "\n")
+    if ground_truth is not None:
+        (folder / "ground_truth.csv").write_text("t,x,y,z,height\n" + "\n".join(ground_truth) + "\n")
+    return folder
+
+
+@pytest.mark.parametrize(
+    "broken, message",
+    [
+        (dict(camera={"fx": float("nan")}), "fx, fy must be positive"),
+        (dict(camera={"fy": -50.0}), "fx, fy must be positive"),
+        (dict(camera={"width": 0}), "width and height must be positive integers"),
+        (dict(camera={"height": -48}), "width and height must be positive integers"),
+        (dict(camera={"width": 64.5}), "width and height must be positive integers"),
+        (dict(poses=["0,0.0,0,0,2,1,0,0,0", "1,nan,0,0,2,1,0,0,0"]), r"row 2: time nan is not finite"),
+        (dict(poses=["0,0.0,0,0,2,1,0,0,0", "1,inf,0,0,2,1,0,0,0"]), "is not finite"),
+        (dict(poses=["0,0.2,0,0,2,1,0,0,0", "1,0.1,0,0,2,1,0,0,0"]), "row 2: times must increase"),
+        (
+            dict(poses=["-1,0.0,0,0,2,1,0,0,0", "0,0.1,0,0,2,1,0,0,0"]),
+            r"row 1: frame -1.0 must be a whole number",
+        ),
+        (dict(poses=["0,0.0,0,0,2,1,0,0,0", "1.5,0.1,0,0,2,1,0,0,0"]), "frame 1.5 must be a whole number"),
+        (dict(poses=["3,0.0,0,0,2,1,0,0,0", "3,0.1,0,0,2,1,0,0,0"]), "frame numbers must increase"),
+        (dict(poses=["0,0.0,0,0,2,1,0,0", "1,0.1,0,0,2,1,0,0,0"]), "row 1: 8 values, expected 9"),
+        (dict(poses=["0,0.0,0,0,2,1,0,0,0", "1,,0,0,2,1,0,0,0"]), r"row 2: t = '' is not a number"),
+        (
+            dict(ground_truth=["0.5,0,0,1,1.8", "0.2,0,0,1,1.8"]),
+            "ground_truth.csv row 2: times must increase",
+        ),
+        (dict(ground_truth=["0.0,0,nan,1,1.8"]), "ground_truth.csv row 1: values must be finite"),
+    ],
+)
+def test_a_broken_recording_names_the_file_the_row_and_the_problem(tmp_path, broken, message):
+    with pytest.raises(RecordingError, match=message):
+        LoadRecording(_write(tmp_path / "rec", **broken))
+
+
+def test_the_hand_written_recording_itself_loads(tmp_path):
+    rec = LoadRecording(_write(tmp_path / "rec", ground_truth=["0.0,0,0,1,1.8", "0.1,0,0,1,1.8"]))
+    assert rec.size == (64, 48) and list(rec.frames) == [0, 1] and rec.K[0, 2] == 31.5

@@ -66,23 +66,17 @@ class Recording:
 
 
 def LoadRecording(folder: str | Path) -> Recording:
+    """Reads and checks a recording folder; a ``RecordingError`` names the file, the row and the
+    problem (nothing is half-read)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise RecordingError(f"recording folder not found: {folder}")
-    try:
-        cam = json.loads((folder / "camera.json").read_text())
-        K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1.0]], float)
-        size = (int(cam["width"]), int(cam["height"]))
-    except FileNotFoundError as e:
-        raise RecordingError(f"{folder}/camera.json is missing") from e
-    except (KeyError, ValueError, TypeError) as e:
-        raise RecordingError(f"{folder}/camera.json: needs width, height, fx, fy, cx, cy ({e})") from e
+    K, size = _read_camera(folder / "camera.json")
     rows = _read_csv(folder / "poses.csv", ["frame", "t", "x", "y", "z", "qw", "qx", "qy", "qz"])
     if len(rows) < 2:
         raise RecordingError(f"{folder}/poses.csv: needs at least 2 frames")
-    frames, times = rows[:, 0].astype(int), rows[:, 1]
-    if np.any(np.diff(times) <= 0):
-        raise RecordingError(f"{folder}/poses.csv: times must increase")
+    frames, times = _check_frames(folder / "poses.csv", rows[:, 0]), rows[:, 1]
+    _check_times(folder / "poses.csv", times)
     poses = []
     for i, r in enumerate(rows):
         q = r[5:9]
@@ -90,8 +84,58 @@ def LoadRecording(folder: str | Path) -> Recording:
             raise RecordingError(f"{folder}/poses.csv row {i + 1}: not a finite pose with a unit quaternion")
         poses.append(RigidTransform(RotationMatrix(_quat_to_matrix(q)), r[2:5]))
     gt_file = folder / "ground_truth.csv"
-    gt = _read_csv(gt_file, ["t", "x", "y", "z", "height"]) if gt_file.exists() else None
+    gt = None
+    if gt_file.exists():
+        gt = _read_csv(gt_file, ["t", "x", "y", "z", "height"])
+        if not np.all(np.isfinite(gt)):
+            row = int(np.nonzero(~np.all(np.isfinite(gt), axis=1))[0][0]) + 1
+            raise RecordingError(f"{gt_file} row {row}: values must be finite")
+        _check_times(gt_file, gt[:, 0])
     return Recording(folder, K, size, frames, times, poses, gt)
+
+
+def _read_camera(path: Path) -> tuple[np.ndarray, tuple[int, int]]:
+    try:
+        cam = json.loads(path.read_text())
+        fx, fy, cx, cy = (float(cam[k]) for k in ("fx", "fy", "cx", "cy"))
+        width, height = cam["width"], cam["height"]
+    except FileNotFoundError as e:
+        raise RecordingError(f"{path} is missing") from e
+    except (KeyError, ValueError, TypeError, AttributeError) as e:
+        raise RecordingError(f"{path}: needs width, height, fx, fy, cx, cy as numbers ({e})") from e
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (width, height)):
+        raise RecordingError(f"{path}: width and height must be positive integers, got {width} x {height}")
+    if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
+        raise RecordingError(f"{path}: fx, fy must be positive and cx, cy finite, got {fx}, {fy}, {cx}, {cy}")
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), (width, height)
+
+
+def _check_frames(path: Path, ids: np.ndarray) -> np.ndarray:
+    """Frame numbers: whole, not negative (a negative one would read a frame from the video's end),
+    each once, in order."""
+    for i, f in enumerate(ids):
+        if not (np.isfinite(f) and f >= 0 and f == int(f)):
+            raise RecordingError(f"{path} row {i + 1}: frame {f} must be a whole number >= 0")
+    frames = ids.astype(int)
+    step = np.diff(frames)
+    if np.any(step <= 0):
+        row = int(np.nonzero(step <= 0)[0][0]) + 2
+        raise RecordingError(f"{path} row {row}: frame numbers must increase (duplicate or out of order)")
+    return frames
+
+
+def _check_times(path: Path, times: np.ndarray) -> None:
+    bad = ~np.isfinite(times)
+    if bad.any():
+        raise RecordingError(
+            f"{path} row {int(np.nonzero(bad)[0][0]) + 1}: time {times[bad][0]} is not finite"
+        )
+    step = np.diff(times)
+    if np.any(step <= 0):
+        row = int(np.nonzero(step <= 0)[0][0]) + 2
+        raise RecordingError(
+            f"{path} row {row}: times must increase ({times[row - 2]} then {times[row - 1]})"
+        )
 
 
 def SaveRecording(folder: Path, K, size, times, poses, images=None, ground_truth=None) -> None:
@@ -127,10 +171,30 @@ def _read_csv(path: Path, columns: list[str]) -> np.ndarray:
         header = next(reader, None)
         if header is None or [h.strip() for h in header] != columns:
             raise RecordingError(f"{path}: header must be {','.join(columns)}, got {header}")
-        try:
-            return np.array([[float(x) for x in row] for row in reader if row], float)
-        except ValueError as e:
-            raise RecordingError(f"{path}: {e}") from e
+        values = []
+        for number, row in enumerate(reader, start=1):
+            if not row:
+                continue
+            if len(row) != len(columns):
+                raise RecordingError(
+                    f"{path} row {number}: {len(row)} values, expected {len(columns)} ({','.join(columns)})"
+                )
+            try:
+                values.append([float(x) for x in row])
+            except ValueError:
+                column = next(c for c, x in zip(columns, row, strict=True) if not _is_number(x))
+                raise RecordingError(
+                    f"{path} row {number}: {column} = {row[columns.index(column)]!r} is not a number"
+                ) from None
+        return np.array(values, float).reshape(-1, len(columns))
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+        return True
+    except ValueError:
+        return False
 
 
 def _read_frames(folder: Path, frames: np.ndarray) -> list[np.ndarray]:
