@@ -1099,3 +1099,42 @@ def test_gimbal_v2_takes_control_of_the_gimbal_manager_first(cleanup):
     first = commands.index(mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE)
     assert first < commands.index(mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW)
     np.testing.assert_allclose(rig.out("gimbal_angles"), [0.4, -0.3], atol=2e-3)
+
+
+def test_the_link_alone_ends_control_on_the_pilots_mode_change(cleanup):
+    # No supervisor behind it: the I/O thread's own rule, on the HEARTBEAT that shows the change.
+    link = _link(cleanup)
+    emu = _emulator(cleanup, link.local_port, position_ned=(0, 0, -3), armed=True, mode="STABILIZE")
+    assert link.wait_for(_telemetry, 2.0)
+    link.set_intents(mode="GUIDED", engagement=1)
+    assert link.wait_for(lambda s: s.mode == "GUIDED", 2.0)
+    link.set_position_target([0, 0, 3], [0, 0, 0], [0, 0, 0], 0.0, 0.0)
+    time.sleep(0.3)
+    assert emu.targets
+    emu.pilot_mode("LOITER")
+    switched = time.monotonic()
+    s = link.wait_for(lambda s: bool(s.takeover), 1.0)
+    assert s is not None and "LOITER" in s.takeover and not s.in_control
+    assert s.takeover_at - switched < 0.05  # on that HEARTBEAT, not at a later update
+    # A caller that still says "GUIDED, control" (a stale diagram) changes nothing any more.
+    for _ in range(10):
+        link.set_intents(mode="GUIDED", engagement=1)
+        link.set_position_target([0, 0, 3], [0, 0, 0], [0, 0, 0], 0.0, 0.0)
+        time.sleep(0.05)
+    late = _targets_after(emu, switched + 0.05)
+    assert not late, late
+    assert not [c for c, _ in emu.commands_after(switched) if c == mavlink.MAV_CMD_DO_SET_MODE]
+    assert emu.mode == "LOITER"
+    # Only a new engagement gives control back.
+    link.set_intents(mode="GUIDED", engagement=2)
+    assert link.wait_for(lambda s: s.mode == "GUIDED" and s.in_control, 2.0)
+
+
+def test_a_stalled_link_thread_reads_as_a_lost_link(cleanup):
+    link = _link(cleanup)
+    _emulator(cleanup, link.local_port)
+    assert link.wait_for(_telemetry, 2.0)
+    link._stop.set()  # the I/O thread stops (as if stuck): nobody updates the liveness any more
+    link._thread.join(timeout=2.0)
+    time.sleep(1.0)
+    assert not link.snapshot().connected

@@ -1,0 +1,231 @@
+"""The safety limits' pieces and the telemetry decoding, one by one, against hand calculations and
+Drake (the mutation run of scripts/mutation_score.py showed which of their branches no test read)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pydrake.common.eigen_geometry import Quaternion
+from pydrake.math import RollPitchYaw, RotationMatrix
+
+from ttl_drake.control.tracking_controller import hover_setpoint
+from ttl_drake.hardware import frames
+from ttl_drake.hardware.config import MavlinkVehicle
+from ttl_drake.hardware.mavlink_link import LinkSnapshot, Received
+from ttl_drake.hardware.mavlink_protocol import mavlink
+from ttl_drake.hardware.mavlink_vehicle import (
+    SafetyLimits,
+    Supervision,
+    _fraction_outside,
+    _remove_outward,
+    limit_setpoint,
+    project_position,
+    supervise,
+    telemetry_from_snapshot,
+)
+
+LIMITS = SafetyLimits(center_xy=(10.0, 0.0), geofence_radius=5.0, max_altitude=8.0, min_subject_distance=2.0)
+ORIGIN = np.zeros(3)
+
+
+# --- Keep-out, fence and altitude band, by hand ----------------------------------------------------
+def test_fraction_of_a_step_that_stays_outside_the_keep_out():
+    # From 3 m out, 2 m straight in: the sphere of 2 m is reached halfway.
+    assert _fraction_outside(np.array([3.0, 0, 0]), np.array([-2.0, 0, 0]), ORIGIN, 2.0) == pytest.approx(0.5)
+    # 3-4-5: from (4, 3) toward (0, 3): |(x, 3)| = 2 never (3 > 2): the whole step.
+    assert _fraction_outside(np.array([4.0, 3, 0]), np.array([-4.0, 0, 0]), ORIGIN, 2.0) == 1.0
+    assert _fraction_outside(np.array([3.0, 0, 0]), np.array([1.0, 0, 0]), ORIGIN, 2.0) == 1.0  # moving away
+    assert _fraction_outside(np.array([3.0, 0, 0]), np.array([-0.5, 0, 0]), ORIGIN, 2.0) == 1.0  # stops short
+    assert _fraction_outside(np.array([1.0, 0, 0]), np.array([-0.5, 0, 0]), ORIGIN, 2.0) == 1.0  # already in
+    assert _fraction_outside(np.array([3.0, 0, 0]), np.zeros(3), ORIGIN, 2.0) == 1.0
+    # Offset subject: (5, 5, 1); from 4 m above it, 4 m down: reached after 2 m.
+    f = _fraction_outside(np.array([5.0, 5, 5]), np.array([0, 0, -4.0]), np.array([5.0, 5, 1]), 2.0)
+    assert f == pytest.approx(0.5) and f < 0.5
+
+
+def test_velocity_through_an_active_limit_is_removed_and_nothing_else():
+    v = np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(_remove_outward(v, np.array([10.0, 0, 4]), LIMITS, None), v)  # inside
+    np.testing.assert_allclose(
+        _remove_outward(v, np.array([10.0, 0, 8.0]), LIMITS, None), [1, 2, 0]
+    )  # ceiling
+    np.testing.assert_allclose(
+        _remove_outward(-v, np.array([10.0, 0, 1.0]), LIMITS, None), [-1, -2, 0]
+    )  # floor
+    # On the fence 5 m east of its centre (10, 0): the eastward part goes, the rest stays.
+    np.testing.assert_allclose(_remove_outward(v, np.array([15.0, 0, 4]), LIMITS, None), [0, 2, 3])
+    np.testing.assert_allclose(_remove_outward(-v, np.array([15.0, 0, 4]), LIMITS, None), -v)  # inward: kept
+    # On the keep-out sphere 2 m north of the subject at (10, 0, 1): the southward part goes.
+    p, s = np.array([10.0, 2.0, 1.0]), np.array([10.0, 0.0, 1.0])
+    np.testing.assert_allclose(_remove_outward(np.array([0.5, -1.0, 0.2]), p, LIMITS, s), [0.5, 0, 0.2])
+    np.testing.assert_allclose(_remove_outward(np.array([0.5, 1.0, 0.2]), p, LIMITS, s), [0.5, 1.0, 0.2])
+
+
+def test_projection_pushes_straight_out_of_a_subject_directly_below():
+    limits = SafetyLimits(geofence_radius=50.0, min_subject_distance=2.0)
+    # Exactly above the subject's head, 1 m up: 2 m needs sqrt(4 - 1) = 1.732 m horizontally,
+    # toward where the vehicle comes from, or +x without that.
+    p, why = project_position([3, 4, 2.5], limits, subject=[3, 4, 1.5], away_from=[3, 10, 2.5])
+    np.testing.assert_allclose(p, [3, 4 + math.sqrt(3), 2.5], atol=1e-8)
+    assert why == ["subject distance"]
+    p, _ = project_position([3, 4, 2.5], limits, subject=[3, 4, 1.5])
+    np.testing.assert_allclose(p, [3 + math.sqrt(3), 4, 2.5], atol=1e-8)
+    # 2 m above the subject is already far enough: unchanged.
+    p, why = project_position([3, 4, 3.5], limits, subject=[3, 4, 1.5])
+    np.testing.assert_allclose(p, [3, 4, 3.5]) and why == []
+    # The fence's centre is (10, 0): 20 m east is 5 m beyond; on the fence exactly is inside.
+    p, why = project_position([30, 0, 4], LIMITS)
+    np.testing.assert_allclose(p, [15, 0, 4]) and why == ["geofence"]
+    assert project_position([15, 0, 4], LIMITS)[1] == []
+    assert project_position([10, 0, 9], LIMITS) == (pytest.approx(np.array([10, 0, 8.0])), ["altitude"])
+
+
+def test_a_feedforward_beyond_the_limits_and_the_acceleration_limit_are_reported():
+    sp = hover_setpoint([10, 0, 4])
+    sp[3:6] = [100.0, 0, 0]  # 100 m/s feed-forward: not a feasible request
+    t = limit_setpoint(sp, None, [10, 0, 4], 0.0, LIMITS, 0.05)
+    assert np.linalg.norm(t.velocity) <= LIMITS.max_speed + 1e-9 and "acceleration" in t.limited
+    # Exactly at the speed and acceleration limits: not "limited".
+    calm = limit_setpoint(hover_setpoint([10, 0, 4]), None, [10, 0, 4], 0.0, LIMITS, 0.05)
+    assert calm.limited == () and np.allclose(calm.position, [10, 0, 4])
+
+
+# --- Telemetry from a snapshot ----------------------------------------------------------------------
+def _messages(t_pos, t_att, z=-3.0, gimbal_time=None, yaw_ned=0.0, nan=False):
+    pos = mavlink.MAVLink_local_position_ned_message(0, 1.0, 2.0, np.nan if nan else z, 0.5, 0.0, 0.0)
+    q = frames.ned_quaternion_from_euler(0.0, 0.0, yaw_ned)
+    att = mavlink.MAVLink_attitude_quaternion_message(0, *q, 0.0, 0.0, 0.0, [0, 0, 0, 0])
+    messages = {"LOCAL_POSITION_NED": Received(pos, t_pos), "ATTITUDE_QUATERNION": Received(att, t_att)}
+    if gimbal_time is not None:
+        flags = mavlink.GIMBAL_DEVICE_FLAGS_YAW_LOCK | mavlink.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME
+        gq = frames.ned_quaternion_from_euler(0.0, math.radians(-30), math.radians(45))
+        g = mavlink.MAVLink_gimbal_device_attitude_status_message(0, 0, 0, flags, list(gq), 0, 0, 0, 0)
+        messages["GIMBAL_DEVICE_ATTITUDE_STATUS"] = Received(g, gimbal_time)
+    return messages
+
+
+def test_telemetry_names_what_is_missing_or_stale_and_decodes_the_gimbal():
+    only_position = dict(_messages(10.0, 10.0))
+    del only_position["ATTITUDE_QUATERNION"]
+    tele = telemetry_from_snapshot(LinkSnapshot(time=10.0, messages=only_position), 0.5)
+    assert not tele.good and tele.reason == "no ATTITUDE_QUATERNION yet"
+    assert telemetry_from_snapshot(LinkSnapshot(time=10.0), 0.5).reason == (
+        "no LOCAL_POSITION_NED / ATTITUDE_QUATERNION yet"
+    )
+    # Position 0.2 s old, attitude 0.7 s old: stale, and the attitude is named with its age.
+    tele = telemetry_from_snapshot(LinkSnapshot(time=10.0, messages=_messages(9.8, 9.3)), 0.5)
+    assert not tele.good and tele.reason == "stale telemetry: ATTITUDE_QUATERNION is 0.70 s old"
+    assert tele.age == pytest.approx(0.7)
+    # Fresh: NED (1, 2, -3) is x 2 east, y 1 north, z 3 up; moving north at 0.5 m/s is +y.
+    tele = telemetry_from_snapshot(
+        LinkSnapshot(time=10.0, messages=_messages(9.9, 9.95, gimbal_time=9.9)), 0.5
+    )
+    assert tele.good and tele.age == pytest.approx(0.1)
+    np.testing.assert_allclose(tele.state[0:3], [2, 1, 3]) and np.testing.assert_allclose(
+        tele.state[6:9], [0, 0.5, 0]
+    )
+    # The gimbal at 45 deg clockwise from north (NE) and 30 deg down: W yaw 45 deg, pitch -30 deg.
+    np.testing.assert_allclose(tele.gimbal_angles, np.radians([45, -30]), atol=1e-9)
+    stale_gimbal = _messages(9.9, 9.95, gimbal_time=9.0)
+    assert telemetry_from_snapshot(LinkSnapshot(time=10.0, messages=stale_gimbal), 0.5).gimbal_angles is None
+    bad = telemetry_from_snapshot(LinkSnapshot(time=10.0, messages=_messages(9.9, 9.9, nan=True)), 0.5)
+    assert not bad.good and bad.reason == "non-finite telemetry"
+
+
+# --- The supervisor's other paths ------------------------------------------------------------------
+def _snap(t, *, mode="GUIDED", armed=True, connected=True, z=-3.0, x=1.0, autopilot="ardupilot", **kw):
+    messages = _messages(t, t, z=z)
+    pos = messages["LOCAL_POSITION_NED"].msg
+    pos.x = x
+    return LinkSnapshot(time=t, connected=connected, autopilot=autopilot, mode=mode, armed=armed,
+                        messages=messages, engagement=kw.pop("engagement", 0), **kw)  # fmt: skip
+
+
+def _step(sup, snap, spec=None, setpoint=None, requests=0):
+    spec = spec or MavlinkVehicle()
+    setpoint = hover_setpoint([2.0, 1.0, 3.0]) if setpoint is None else setpoint
+    return supervise(
+        sup, snap, telemetry_from_snapshot(snap, spec.stale_timeout), setpoint, None, spec, requests
+    )
+
+
+def test_link_loss_while_engaged_holds_and_asks_for_the_hold_mode_when_back_in_ours():
+    sup = _step(Supervision(), _snap(0.0))
+    assert sup.phase == "engaged" and sup.control and sup.engagement == 1
+    assert sup.origin_xy == (2.0, 1.0)  # the first good position (x east, y north) is the fence's centre
+    lost = _step(sup, _snap(0.05, connected=False, last_error="link lost: no message for 0.81 s"))
+    assert lost.phase == "hold" and lost.target is None and lost.command_hold and not lost.control
+    assert lost.failsafe_reason == "link lost (link lost: no message for 0.81 s)" and lost.failsafe_count == 1
+    back = _step(lost, _snap(1.0, engagement=1))
+    assert back.mode_wanted == "BRAKE" and back.control and back.reason.startswith("link back")
+    assert _step(back, _snap(1.05, mode="BRAKE", engagement=1)).hold_mode_reached
+
+
+def test_without_engage_on_start_it_waits_and_engages_only_when_asked():
+    spec = MavlinkVehicle(engage_on_start=False)
+    sup = _step(Supervision(), _snap(0.0), spec)
+    assert sup.phase == "hold" and sup.reason == "waiting for RequestEngage()" and not sup.command_hold
+    sup = _step(sup, _snap(0.05), spec)
+    assert sup.phase == "hold" and sup.mode_wanted is None and not sup.control
+    sup = _step(sup, _snap(0.1), spec, requests=1)
+    assert sup.phase == "engaged" and sup.engagement == 1
+
+
+def test_the_step_is_the_wall_time_between_updates_capped_at_two_periods():
+    spec = MavlinkVehicle(stream_rate_hz=20.0, max_speed=1.0, max_acceleration=100.0)
+    far = hover_setpoint([50.0, 1.0, 3.0])
+    sup = _step(Supervision(), _snap(0.0), spec, far)
+    x0 = sup.target.position[0]
+    # 0.05 s later at most 1 m/s * 0.05 s; 5 s later (a stall) at most 2 periods' worth: 0.1 m.
+    sup1 = _step(sup, _snap(0.05), spec, far)
+    assert sup1.target.position[0] - x0 <= 0.05 + 1e-9 and sup1.target.position[0] > x0
+    sup2 = _step(sup1, _snap(5.05), spec, far)
+    assert sup2.target.position[0] - sup1.target.position[0] <= 0.1 + 1e-9
+
+
+def test_px4_streams_a_hover_for_a_second_before_asking_for_offboard_and_climbs_to_takeoff():
+    spec = MavlinkVehicle(allow_arming=True, takeoff_altitude=2.5)
+    ground = dict(mode="AUTO.LOITER", armed=False, z=-0.3, autopilot="px4")
+    sup = _step(Supervision(), _snap(0.0, **ground), spec)
+    assert sup.phase == "engaging" and sup.takeoff_needed and sup.target is not None
+    assert (
+        sup.mode_wanted is None and sup.arm_wanted is True and sup.takeoff_altitude is None
+    )  # PX4: no NAV_TAKEOFF
+    assert sup.target.velocity[2] > 0  # toward 2.5 m: climbing
+    assert _step(sup, _snap(0.5, **ground), spec).mode_wanted is None
+    later = _step(sup, _snap(1.0, **ground), spec)
+    assert later.mode_wanted == "OFFBOARD"
+
+
+def test_an_autopilot_we_cannot_fly_is_a_failsafe():
+    sup = _step(Supervision(), _snap(0.0))
+    odd = _step(sup, _snap(0.05, autopilot="unknown", mode="MODE_3"))
+    assert odd.phase == "hold" and "unsupported autopilot" in odd.failsafe_reason
+
+
+# --- Quaternions: every branch of Shepperd's method against Drake -----------------------------------
+@pytest.mark.parametrize(
+    "axis, angle",
+    [
+        ([0, 0, 1], 0.3),
+        ([1, 0, 0], 3.1),
+        ([0, 1, 0], 3.1),
+        ([0, 0, 1], 3.1),
+        ([1, 1, 0], 2.9),
+        ([1, 2, 3], 1.0),
+        ([0, 1, 1], 3.14159),
+        ([1, 0, 1], 2.5),
+    ],
+)
+def test_quaternion_from_rotation_matches_drake_in_every_branch(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    R = RotationMatrix(Quaternion(np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis])))
+    q = frames.quaternion_from_rotation(R.matrix())
+    expected = R.ToQuaternion().wxyz()
+    expected = expected if expected[0] >= 0 else -expected
+    np.testing.assert_allclose(q, expected, atol=1e-12)
+    assert q[0] >= 0
+    np.testing.assert_allclose(frames.rotation_from_quaternion(q), R.matrix(), atol=1e-12)
+    np.testing.assert_allclose(frames.rpy_from_rotation(R.matrix()), RollPitchYaw(R).vector(), atol=1e-9)
