@@ -229,3 +229,20 @@ def test_quaternion_from_rotation_matches_drake_in_every_branch(axis, angle):
     assert q[0] >= 0
     np.testing.assert_allclose(frames.rotation_from_quaternion(q), R.matrix(), atol=1e-12)
     np.testing.assert_allclose(frames.rpy_from_rotation(R.matrix()), RollPitchYaw(R).vector(), atol=1e-9)
+
+
+def test_every_limit_that_changed_a_request_is_named():
+    # Beyond the fence (centre (10, 0), 5 m) and above the ceiling (8 m), far from where the
+    # carrot is, at 100 m/s: each limit says so, once, in the order they act.
+    sp = hover_setpoint([40.0, 0.0, 30.0])
+    sp[3:6] = [100.0, 0, 0]
+    t = limit_setpoint(sp, None, [10.0, 0, 4.0], 0.0, LIMITS, 0.05)
+    assert t.limited[:2] == ("altitude", "geofence") and "speed" in t.limited and "acceleration" in t.limited
+    assert len(set(t.limited)) == len(t.limited)
+    # An infinite feed-forward is no feed-forward (not a huge one, clipped).
+    sp = hover_setpoint([10.0, 0.0, 4.0])
+    sp[3:9] = [np.inf, 0, 0, 0, -np.inf, 0]
+    t = limit_setpoint(sp, None, [10.0, 0, 4.0], 0.0, LIMITS, 0.05)
+    np.testing.assert_allclose(t.position, [10, 0, 4]) and np.testing.assert_allclose(
+        t.velocity, 0, atol=1e-12
+    )

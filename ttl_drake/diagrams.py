@@ -426,6 +426,24 @@ def _AddPipeline(
     return Pipeline(joints_2d, pose_3d, scale_out, localization, setpoint, aim, abstract_loggers, shortcuts)
 
 
+def _AddWorld(builder, scenario: Scenario):
+    """The rendered world: SceneGraph with the renderer, ground and props, and the subject (its
+    motion and the mannequin that shows it). Returns (scene_graph, human_motion)."""
+    scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
+    AddRenderer(scene_graph, scenario.camera, scenario.scene)
+    AddGroundAndProps(scene_graph, scenario.scene, scenario.random_seed)
+    human = builder.AddNamedSystem("human_motion", HumanMotion(scenario.subject))
+    mannequin = builder.AddNamedSystem(
+        "mannequin",
+        MannequinGeometry(scene_graph, scenario.subject, human.joints_at(0.0), human.clip.stature),
+    )
+    builder.Connect(human.GetOutputPort("joints_W"), mannequin.GetInputPort("joints_W"))
+    builder.Connect(
+        mannequin.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(mannequin.source_id)
+    )
+    return scene_graph, human
+
+
 def MakeSimDiagram(
     scenario: Scenario, *, video_filename=None, meshcat=None, recording_folder=None, user_commands=None
 ) -> SimDiagram:
@@ -440,23 +458,12 @@ def MakeSimDiagram(
             named in USER_SOURCE_INPUTS is connected to that signal.
     """
     builder = DiagramBuilder()
-    scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
-    AddRenderer(scene_graph, scenario.camera, scenario.scene)
-    AddGroundAndProps(scene_graph, scenario.scene, scenario.random_seed)
+    scene_graph, human = _AddWorld(builder, scenario)
+    joints0 = human.joints_at(0.0)
     budgets = ResolveBudgets(scenario.budget, scenario.camera.fps)
     times = StageTimes(budgets)
     info = camera_info(scenario.camera)
     K = intrinsic_matrix(info)
-
-    human = builder.AddNamedSystem("human_motion", HumanMotion(scenario.subject))
-    joints0 = human.joints_at(0.0)
-    mannequin = builder.AddNamedSystem(
-        "mannequin", MannequinGeometry(scene_graph, scenario.subject, joints0, human.clip.stature)
-    )
-    builder.Connect(human.GetOutputPort("joints_W"), mannequin.GetInputPort("joints_W"))
-    builder.Connect(
-        mannequin.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(mannequin.source_id)
-    )
 
     scripted = isinstance(scenario.flight, ScriptedOrbit)
     orbit = None
@@ -583,18 +590,7 @@ def MakeHardwareDiagram(
     if rendered:
         # Software in the loop: the scenario's world (subject on its clip, ground, props), seen
         # from where the autopilot says its camera is.
-        scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
-        AddRenderer(scene_graph, scenario.camera, scenario.scene)
-        AddGroundAndProps(scene_graph, scenario.scene, scenario.random_seed)
-        human = builder.AddNamedSystem("human_motion", HumanMotion(scenario.subject))
-        joints0 = human.joints_at(0.0)
-        mannequin = builder.AddNamedSystem(
-            "mannequin", MannequinGeometry(scene_graph, scenario.subject, joints0, human.clip.stature)
-        )
-        builder.Connect(human.GetOutputPort("joints_W"), mannequin.GetInputPort("joints_W"))
-        builder.Connect(
-            mannequin.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(mannequin.source_id)
-        )
+        scene_graph, human = _AddWorld(builder, scenario)
     vehicle = builder.AddNamedSystem(
         "vehicle",
         MakeHardwareVehicle(
