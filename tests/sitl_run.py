@@ -404,8 +404,13 @@ def _measure(obs: Observer, link: MavlinkLink, summary: dict, scenario, events: 
         )
         result["mode_while_cut"] = events.get("mode_while_cut")
         if "restored_at" in events:
-            result["modes_after_restore"] = [m for ti, m, _ in obs.modes if ti > events["restored_at"]]
+            restored = events["restored_at"]
+            result["modes_after_restore"] = [(m, a) for ti, m, a in obs.modes if ti > restored]
             result["final_mode"] = obs.mode()
+            # What our link asked of the vehicle once it was back (its own event log).
+            result["our_requests_after_restore"] = [
+                text for t, text in snap.events if t > restored and text.startswith(("asking", "takeoff"))
+            ]
     result["overshoot_m"] = _overshoot(run, obs, link)
     result["takeover"] = (summary.get("link") or {}).get("takeover")
     return result

@@ -98,7 +98,7 @@ def test_vehicle_lost_mid_flight_ends_in_a_clean_failsafe(video, tmp_path, monke
     summary = fly(_scenario(video, 5.0), tmp_path, wait=5.0, progress=False)
     assert time.monotonic() - start < 20
     assert summary["link_lost_count"] >= 1
-    assert summary["link"]["phase"] == "hold" and not summary["link"]["connected"]
+    assert "hold" in summary["link"]["phase"] and not summary["link"]["connected"]
     assert summary["link"]["lost_detection_delay"] <= 1.0
     assert summary["outcome"]["link_lost"] and not summary["outcome"]["ok"]
     assert (

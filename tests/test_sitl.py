@@ -72,8 +72,14 @@ def test_link_loss_is_detected_within_a_second(autopilot, tmp_path):
     assert r["link_lost_detected_after_s"] is not None and r["link_lost_detected_after_s"] <= 1.0, r
     assert r["summary_outcome"]["link_lost"] and r["exit_code"] != 0
     if autopilot == "px4":
-        # PX4 decided for itself while the link was cut; back, nothing overrode it.
-        assert r["modes_after_restore"] == [], r["modes"]
+        # PX4 decided for itself while the link was cut (its RTL); back, we asked for nothing, and
+        # it was never in our modes again while armed (after landing and disarming, PX4 shows the
+        # user's last intended mode, OFFBOARD, by itself).
+        assert r["mode_while_cut"] not in ("OFFBOARD", "AUTO.LOITER"), r["modes"]
+        assert r["our_requests_after_restore"] == [], r
+        assert not [
+            m for m, armed in r["modes_after_restore"] if armed and m in ("OFFBOARD", "AUTO.LOITER")
+        ], r
 
 
 def test_arducopter_link_loss_over_udp_is_detected_within_a_second(tmp_path):

@@ -174,7 +174,18 @@ def _summary(hw, signals, snap, wall: float, start: float) -> dict:
         "connected": bool(snap.connected),
         "wall_time_s": round(wall, 2),
         "outcome": outcome,
-        "link": dataclasses.asdict(last) if last else None,
+        # The link as it is at the end, after the final hold (the last status logged during the
+        # run, with the vehicle's state and our control now).
+        "link": {
+            **dataclasses.asdict(last),
+            "connected": bool(snap.connected),
+            "mode": snap.mode,
+            "armed": bool(snap.armed),
+            "in_control": bool(snap.in_control),
+            "phase": last.phase if snap.in_control else f"released ({last.phase} at the end of the run)",
+        }
+        if last
+        else None,
         "final_mode": snap.mode,
         "link_lost_count": int(snap.counters.get("link_lost", 0)),
         "failsafe_reasons": outcome["failsafes"],
