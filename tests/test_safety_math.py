@@ -217,6 +217,11 @@ def test_an_autopilot_we_cannot_fly_is_a_failsafe():
         ([1, 2, 3], 1.0),
         ([0, 1, 1], 3.14159),
         ([1, 0, 1], 2.5),
+        # Near half turns about each axis with the others mixed in: each non-trace branch with
+        # non-zero off-diagonal terms.
+        ([1, 0.3, 0.2], 3.0),
+        ([0.2, 1, 0.3], 3.0),
+        ([0.3, 0.2, 1], 3.0),
     ],
 )
 def test_quaternion_from_rotation_matches_drake_in_every_branch(axis, angle):
@@ -246,3 +251,56 @@ def test_every_limit_that_changed_a_request_is_named():
     np.testing.assert_allclose(t.position, [10, 0, 4]) and np.testing.assert_allclose(
         t.velocity, 0, atol=1e-12
     )
+
+
+def test_engaged_only_in_our_mode_armed_and_up_at_the_takeoff_height():
+    spec = MavlinkVehicle(allow_arming=True, takeoff_altitude=2.5)
+    sup = _step(Supervision(), _snap(0.0, mode="STABILIZE", armed=False, z=0.0), spec)
+    assert sup.phase == "engaging" and sup.takeoff_needed and sup.takeoff_altitude == 2.5
+    climbing = _step(sup, _snap(0.05, z=-1.0, landed_state=mavlink.MAV_LANDED_STATE_IN_AIR), spec)
+    assert climbing.phase == "engaging" and climbing.target is None  # ArduPilot flies its own takeoff
+    assert "taking off to 2.5 m (at 1.00 m)" in climbing.reason
+    high_but_disarmed = _step(sup, _snap(0.05, armed=False, z=-2.4), spec)
+    assert high_but_disarmed.phase == "engaging" and high_but_disarmed.arm_wanted
+    up = _step(climbing, _snap(0.1, z=-2.3, landed_state=mavlink.MAV_LANDED_STATE_IN_AIR), spec)
+    assert up.phase == "engaged" and up.reason == "" and up.target is not None  # 2.3 >= 0.9 * 2.5
+
+
+def test_a_disarm_seen_only_by_the_supervisor_is_the_pilots_too():
+    sup = _step(Supervision(), _snap(0.0))
+    disarmed = _step(sup, _snap(0.05, armed=False))
+    assert disarmed.phase == "hold" and not disarmed.command_hold
+    assert disarmed.failsafe_reason == "pilot took over: the vehicle was disarmed"
+    assert disarmed.takeover == disarmed.failsafe_reason
+
+
+def test_the_step_grows_with_a_late_update_up_to_two_periods():
+    spec = MavlinkVehicle(stream_rate_hz=20.0, max_speed=1.0, max_acceleration=100.0)
+    far = hover_setpoint([50.0, 1.0, 3.0])
+    sup = _step(Supervision(), _snap(0.0), spec, far)
+    for k in range(1, 6):  # on time, speeding up
+        previous, sup = sup, _step(sup, _snap(0.05 * k), spec, far)
+    on_time = sup.target.position[0] - previous.target.position[0]
+    late = _step(sup, _snap(0.25 + 0.5), spec, far)  # 0.5 s late: two periods' worth at most
+    late_step = late.target.position[0] - sup.target.position[0]
+    assert 1.5 * on_time < late_step <= 1.0 * 0.1 + 1e-9
+
+
+def test_px4_engaging_targets_are_one_motion_and_engaged_ones_keep_out_of_the_subject():
+    spec = MavlinkVehicle(allow_arming=True, takeoff_altitude=2.5)
+    ground = dict(mode="AUTO.LOITER", armed=False, z=-0.3, autopilot="px4")
+    sup = _step(Supervision(), _snap(0.0, **ground), spec)
+    heights = []
+    for k in range(1, 6):  # the vehicle has not moved yet; the carrot climbs on its own
+        sup = _step(sup, _snap(0.05 * k, **ground), spec)
+        heights.append(sup.target.position[2])
+    assert np.all(np.diff(heights) > 0)
+    # Engaged 3 m from a subject, asked to fly onto it: the targets stay 2 m away from it.
+    sup = _step(Supervision(), _snap(0.0))
+    subject = np.array([2.0, 4.0, 3.0])
+    for k in range(1, 60):
+        snap = _snap(0.05 * k)
+        sup = supervise(sup, snap, telemetry_from_snapshot(snap, 0.5), hover_setpoint(subject), subject,
+                        MavlinkVehicle(), 0)  # fmt: skip
+        assert np.linalg.norm(sup.target.position - subject) >= 2.0 - 1e-6
+    assert "subject distance" in sup.target.limited
