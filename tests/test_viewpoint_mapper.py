@@ -74,3 +74,48 @@ def test_nan_navigation_issues_nothing():
     dut, context = _setup(nav_ok=False, command=UserCommand("view", azimuth_deg=90.0, command_id=0))
     request, _ = _step(dut, context, 0.25)
     assert request.request_id == -1
+
+
+def test_an_unlocalized_manoeuvre_is_flown_again_back_the_other_way():
+    dut, context = _setup(localized=False)
+    simulator = Simulator(dut, context)
+    simulator.AdvanceTo(0.05)
+    first = dut.GetOutputPort("viewpoint_request").Eval(context)
+    simulator.AdvanceTo(4.9)  # within init_retry (5 s): no second request
+    assert dut.GetOutputPort("viewpoint_request").Eval(context).request_id == first.request_id
+    simulator.AdvanceTo(5.25)
+    again = dut.GetOutputPort("viewpoint_request").Eval(context)
+    assert again.request_id == first.request_id + 1
+    # The same 1.2 m arc about the same guess, mirrored: the two targets lie on either side of the
+    # camera's line of sight (here the x axis, looking west), at the same height.
+    assert np.sign(again.camera_position_W[1]) == -np.sign(first.camera_position_W[1]) != 0
+    assert again.camera_position_W[2] == pytest.approx(first.camera_position_W[2])
+    assert np.linalg.norm(again.camera_position_W[:2] - CAMERA[:2]) == pytest.approx(1.2, rel=0.01)
+
+
+def test_a_left_right_flip_of_the_lifted_pose_is_rejected_twice_then_believed():
+    dut, context = _setup()
+    simulator = Simulator(dut, context)
+    simulator.AdvanceTo(0.15)
+    heading = dut.GetOutputPort("mapper_state").Eval(context).subject_heading
+    assert np.isfinite(heading)
+    pose = dut.GetInputPort("pose_3d_normalized").Eval(context)
+
+    # The lifter's typical mistake: the same points with left and right swapped. The body then
+    # faces the other way: a jump of 180 deg in one frame.
+    def swapped(name):
+        return name.replace("left", "@").replace("right", "left").replace("@", "right")
+
+    flipped = np.array(pose.joints)[[sk.JOINT_INDEX[swapped(n)] for n in sk.JOINT_NAMES]]
+    for k, t in enumerate([1.0, 2.0]):
+        dut.GetInputPort("pose_3d_normalized").FixValue(
+            context, Skeleton3d(joints=flipped, valid=True, time=t)
+        )
+        simulator.AdvanceTo(t + 0.15)
+        state = dut.GetOutputPort("mapper_state").Eval(context)
+        assert state.subject_heading == pytest.approx(heading) and state.heading_outliers == k + 1
+    dut.GetInputPort("pose_3d_normalized").FixValue(context, Skeleton3d(joints=flipped, valid=True, time=3.0))
+    simulator.AdvanceTo(3.15)
+    state = dut.GetOutputPort("mapper_state").Eval(context)
+    turned = abs(np.angle(np.exp(1j * (state.subject_heading - heading))))
+    assert turned > np.radians(100) and state.heading_outliers == 0
