@@ -70,6 +70,7 @@ from ttl_drake.hardware.mavlink_protocol import (
     load_signing_key,
     mavlink,
     mavutil,
+    message_fields,
     mode_name,
     result_name,
     set_mode_params,
@@ -335,7 +336,6 @@ class MavlinkLink:
         self._next_heartbeat = 0.0
         self._inflight: dict[int, _Transaction] = {}
         self._queue: deque[_Transaction] = deque()
-        self._outbox: deque = deque(maxlen=100)  # messages handed in by other threads
         self.would_send: deque[dict] = deque(maxlen=500)
         # Control (set_intents): the engagement it belongs to and what we ask of the vehicle.
         self._engagement = 0
@@ -629,10 +629,6 @@ class MavlinkLink:
             engagement = self._engagement
         self.set_intents(mode=None, engagement=engagement, control=False)
 
-    def takeoff_accepted(self) -> bool:
-        with self._lock:
-            return self._takeoff_done
-
     def set_gimbal_target(self, yaw_W: float, pitch: float) -> None:
         """The gimbal [yaw, pitch] in W to stream (non-finite values are ignored)."""
         if np.isfinite(yaw_W) and np.isfinite(pitch):
@@ -669,7 +665,7 @@ class MavlinkLink:
         target = tuple(np.array(x, float) for x in (p_W, v_W, a_W)) + (float(yaw_W), float(yaw_rate_W))
         with self._lock:
             if self.dry_run:
-                self.would_send.append(_fields(self.position_target_message(*target)))
+                self.would_send.append(message_fields(self.position_target_message(*target)))
                 self._counters["dry_run_suppressed"] += 1
                 return False
             if not self._in_control or self._takeover:
@@ -678,24 +674,10 @@ class MavlinkLink:
             self._stream_target = (*target, self._clock())
             return self._connected
 
-    # The old name: one call, the same stream.
-    send_position_target = set_position_target
-
     def clear_position_target(self) -> None:
         """Stop streaming targets."""
         with self._lock:
             self._stream_target = None
-
-    def send_control(self, msg) -> bool:
-        """Hands a message that acts on the vehicle to the thread, unless dry run (then it is
-        recorded in ``would_send``); True if it will be sent."""
-        with self._lock:
-            if self.dry_run:
-                self.would_send.append(_fields(msg))
-                self._counters["dry_run_suppressed"] += 1
-                return False
-            self._outbox.append(msg)
-            return True
 
     # --- internals: sending (the thread only) ---------------------------------------------------
     def _time_boot_ms(self) -> int:
@@ -721,7 +703,7 @@ class MavlinkLink:
         tx.attempts += 1
         tx.deadline = now + tx.ack_timeout
         if self.dry_run and tx.command not in DRY_RUN_ALLOWED_COMMANDS:
-            self.would_send.append(_fields(msg))
+            self.would_send.append(message_fields(msg))
             self._finish(tx, None, "dry run: not sent")
             return
         self._send(msg)
@@ -946,8 +928,6 @@ class MavlinkLink:
                 self._send_heartbeat()
             self._update_liveness(now)
             self._service_transactions(now)
-            while self._outbox and connection_up:
-                self._send(self._outbox.popleft())
             if self._connected:
                 if self._in_control:
                     self._service_mode(now)
@@ -1218,7 +1198,7 @@ class MavlinkLink:
                 return
         if self.dry_run:
             for command, params in self.gimbal_commands(*target):
-                self.would_send.append(_fields(self.command_message(command, params)))
+                self.would_send.append(message_fields(self.command_message(command, params)))
             self._gimbal_sent = (*target, now)
             self._gimbal_protocol = self._gimbal_protocol or "v2"
             return
@@ -1287,8 +1267,3 @@ class MavlinkLink:
             )
 
         self._configure_gimbal_manager(then=lambda: attempt(0))
-
-
-def _fields(msg) -> dict:
-    d = msg.to_dict()
-    return {"mavpackettype": d.pop("mavpackettype", msg.get_type()), **d}

@@ -209,3 +209,10 @@ def command_name(command: int) -> str:
     """'MAV_CMD_NAV_TAKEOFF' for 22 (the dialect's enum name), else the number."""
     entry = mavlink.enums["MAV_CMD"].get(int(command))
     return entry.name if entry is not None else str(command)
+
+
+def message_fields(msg, with_type: bool = True) -> dict:
+    """A message's fields as a dict (for reports and the dry run), its type first if asked."""
+    d = msg.to_dict()
+    kind = d.pop("mavpackettype", msg.get_type())
+    return {"mavpackettype": kind, **d} if with_type else d

@@ -61,6 +61,7 @@ from ttl_drake.hardware.mavlink_protocol import (
     OFFBOARD_MODE,
     command_name,
     mavlink,
+    message_fields,
     set_mode_params,
 )
 from ttl_drake.world.gimbal import camera_pose, camera_rotation
@@ -880,7 +881,7 @@ def DryRun(
                 note = f"{snap.mode} -> {offboard}" + (
                     " (after 1 s of streamed targets)" if ap == "px4" else ""
                 )
-                first.append(("mode", _fields(msg), note))
+                first.append(("mode", message_fields(msg, with_type=False), note))
             if not snap.armed:
                 msg = link.command_message(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1,))
                 note = (
@@ -888,13 +889,17 @@ def DryRun(
                     if spec.allow_arming
                     else "NOT sent: allow_arming is false (--allow-arming); arm it yourself"
                 )
-                first.append(("arm", _fields(msg), note))
+                first.append(("arm", message_fields(msg, with_type=False), note))
             if takeoff and ap == "ardupilot":
                 msg = link.command_message(
                     mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, spec.takeoff_altitude)
                 )
                 first.append(
-                    ("takeoff", _fields(msg), f"to {spec.takeoff_altitude:g} m, once armed in GUIDED")
+                    (
+                        "takeoff",
+                        message_fields(msg, with_type=False),
+                        f"to {spec.takeoff_altitude:g} m, once armed in GUIDED",
+                    )
                 )
             elif takeoff:
                 first.append(("takeoff", {}, f"climb to {spec.takeoff_altitude:g} m by the streamed targets"))
@@ -913,12 +918,20 @@ def DryRun(
             goal = np.round(np.asarray(setpoint, float)[SETPOINT_POSITION], 2)
             when = "after the takeoff" if takeoff and ap == "ardupilot" else "on engaging"
             first.append(
-                ("first target", _fields(msg), f"{when}, toward {goal} m (W), at {spec.stream_rate_hz:g} Hz")
+                (
+                    "first target",
+                    message_fields(msg, with_type=False),
+                    f"{when}, toward {goal} m (W), at {spec.stream_rate_hz:g} Hz",
+                )
             )
             yaw_pitch = gimbal_command if gimbal_command is not None else (float(x[5]), -0.2)
             for command, params in link.gimbal_commands(*yaw_pitch):
                 first.append(
-                    ("gimbal", _fields(link.command_message(command, params)), "gimbal protocol v2 first")
+                    (
+                        "gimbal",
+                        message_fields(link.command_message(command, params), with_type=False),
+                        "gimbal protocol v2 first",
+                    )
                 )
         return DryRunReport(
             connected=snap.connected,
@@ -937,9 +950,3 @@ def DryRun(
     finally:
         if own:
             link.close()
-
-
-def _fields(msg) -> dict:
-    d = msg.to_dict()
-    d.pop("mavpackettype", None)
-    return d
