@@ -1,17 +1,30 @@
-"""Evaluates the 2D-to-3D pose lifter on the held-out motion clips (paper Sec. III-A).
+"""Evaluates the 2D-to-3D pose lifter on held-out subjects and clips (paper Sec. III-A).
 
 Usage::
 
-    /work/venv/bin/python scripts/eval_lifter.py [--weights models/lifter/lifter.pt]
-        [--windows 2000] [--seed 7]
+    python scripts/eval_lifter.py [--weights models/lifter/lifter.pt] [--compare OTHER.pt]
+        [--corpus runs/mocap] [--windows 1000] [--seed 7]
 
-Prints MPJPE [mm] of the last frame of each window (the frame ``PoseLifter`` outputs) on the clips
-``train_lifter.HELD_OUT_CLIPS``, with ground-truth 2D and with noisy 2D (sigma U(1, 3) px, 3 %
-dropout filled with the previous frame), each after a least-squares scale fit to the ground truth
-and after a full Procrustes alignment; then the run time of one ``lift_window`` call on one CPU
-thread, beside the targets (45 / 60 mm) and the paper's run time (37.44 ms on a TK1-class GPU).
-The windows are synthesized exactly as in training (``train_lifter.synth_windows``) but with a
-different seed and without the training augmentations.
+Held out (``train_lifter.eval_groups``): the DeepMimic clips dance_b, kick, spin and, with
+``--corpus`` (``scripts/import_mocap.py``), every clip of CMU subjects 02, 13 and 90, on the
+held-out subjects' bodies (cmu02: subject 02's own ASF clips on its own skeleton). The windows
+are synthesized as in training (``train_lifter.synth_windows``: drone views 3-12 m, elevation
+-10 to 60 deg, field of view 40-90 deg, roll +-5 deg) with another seed and no augmentation.
+
+Printed beside the targets:
+
+* MPJPE [mm] of the last frame of each window (the one ``PoseLifter`` outputs) from exact 2D
+  and from BlazePose-like 2D (``train_lifter.EVAL_DETECTOR``), scale fitted by least squares
+  (target 45 / 60 mm);
+* the pelvis depth ratio: the lifted pose at the subject's true stature placed by the
+  localizer's own weak-perspective step (``scale_math.subject_reference``), its pelvis depth
+  over the true one, median per view direction (the subject facing the camera within 45 deg,
+  side-on, or facing away); target within +-3 %;
+* the run time of one ``lift_window`` call on one CPU thread (target 3 ms; the paper: 37.44 ms
+  on a TK1-class GPU).
+
+``--compare`` evaluates a second set of weights on the very same windows (e.g. the previous
+lifter), so the two are side by side.
 """
 
 from __future__ import annotations
@@ -20,43 +33,118 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train_lifter  # noqa: E402  (a sibling script, not a package)
 
+from ttl_drake import skeleton as sk  # noqa: E402
+from ttl_drake.localization.scale_math import subject_reference  # noqa: E402
+from ttl_drake.motion import bodies  # noqa: E402
 from ttl_drake.perception.lifter import LIFTER_WEIGHTS, load_lifter  # noqa: E402
 
 TARGET_GT_2D_MM = 45.0
 TARGET_NOISY_2D_MM = 60.0
+TARGET_DEPTH_RATIO = 0.03
+TARGET_RUNTIME_MS = 3.0
 PAPER_RUNTIME_MS = 37.44  # Huang et al. 2018, Table I: 2D-to-3D estimation on the DJI Manifold (Jetson TK1)
+VIEWS = ("front", "side", "back")
+
+
+def view_direction(p_C: np.ndarray) -> np.ndarray:
+    """(n,) "front" / "side" / "back" of camera-frame poses (n, 14, 3): the body's forward
+    (left x up, up = pelvis to neck) against the direction to the camera (-z)."""
+    up = sk.mid_shoulder(p_C) - sk.mid_hip(p_C)
+    left = sk.joint(p_C, "left_hip") - sk.joint(p_C, "right_hip")
+    forward = np.cross(left, up)
+    forward /= np.linalg.norm(forward, axis=-1, keepdims=True)
+    cos = -forward[:, 2]
+    return np.where(cos > np.sqrt(0.5), "front", np.where(cos < -np.sqrt(0.5), "back", "side"))
+
+
+def depth_ratios(model, data: dict, use_true_2d: bool) -> np.ndarray:
+    """(n,) pelvis depth of the lifted pose placed at the true stature over the true depth."""
+    pred = train_lifter.predict_last(model, data, use_true_2d)
+    uv = (data["uv_true"] if use_true_2d else data["uv"])[:, -1] - np.array(train_lifter.CENTER)
+    truth = sk.mid_hip(data["p_C"][:, -1])[:, 2]
+    out = np.full(len(pred), np.nan)
+    for i in range(len(pred)):
+        try:
+            T = subject_reference(uv[i], pred[i], data["focal"][i], data["focal"][i]) * data["stature"][i]
+            out[i] = T[2] / truth[i]
+        except ValueError:
+            pass  # no positive weak-perspective scale: counted as a failure below
+    return out
+
+
+def depth_table(model, sets: dict) -> dict:
+    """{kind: {view: (median ratio, n, failures)}} pooled over the groups."""
+    table = {}
+    for kind, key, true_2d in (("GT 2D", "clean", True), ("BlazePose-like 2D", "noisy", False)):
+        ratios, views = [], []
+        for group in sets.values():
+            ratios.append(depth_ratios(model, group[key], true_2d))
+            views.append(view_direction(group[key]["p_C"][:, -1]))
+        r, v = np.concatenate(ratios), np.concatenate(views)
+        table[kind] = {
+            view: (
+                float(np.nanmedian(r[v == view])),
+                int(np.sum(v == view)),
+                int(np.sum(np.isnan(r[v == view]))),
+            )
+            for view in VIEWS
+        }
+    return table
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--weights", type=Path, default=LIFTER_WEIGHTS)
-    parser.add_argument("--windows", type=int, default=2000, help="windows per held-out clip")
+    parser.add_argument("--compare", type=Path, help="second weights, evaluated on the same windows")
+    parser.add_argument("--corpus", type=Path, help="clips of scripts/import_mocap.py (held-out subjects)")
+    parser.add_argument("--bodies", type=Path, default=bodies.BODIES_FILE)
+    parser.add_argument("--windows", type=int, default=1000, help="windows per held-out group")
     parser.add_argument("--seed", type=int, default=7)
     args = parser.parse_args(argv)
 
     torch.set_num_threads(1)
-    model = load_lifter(args.weights)
-    results = train_lifter.evaluate(
-        model, train_lifter.make_eval_sets(model.window, args.windows, seed=args.seed)
+    _, held_people, held_names = train_lifter.split_people(args.bodies)
+    groups = train_lifter.eval_groups(args.corpus, held_people)
+    sets = train_lifter.make_eval_sets(train_lifter.DEFAULT_WINDOW, args.windows, args.seed, groups)
+    print(
+        f"held-out groups: {', '.join(groups)}; bodies: {', '.join(held_names) or 'their own'}; "
+        f"{args.windows} windows each"
     )
-    model.eval()
-    print(f"lifter {args.weights}: W = {model.window}, {model.config()}")
-    print(f"held-out clips: {', '.join(train_lifter.HELD_OUT_CLIPS)}; {args.windows} windows each\n")
-    print("MPJPE [mm], last frame of each window (scale fitted by least squares):")
-    print(train_lifter.format_results(results))
-    gt, noisy = results["all"]["gt2d"], results["all"]["noisy2d"]
-    ms = train_lifter.runtime_per_call(model)
-    print()
-    print(f"{'':28s}{'ours':>10s}{'target':>10s}")
-    print(f"{'GT 2D':28s}{gt[0]:10.1f}{TARGET_GT_2D_MM:10.0f}   (Procrustes {gt[1]:.1f})")
-    print(f"{'noisy 2D':28s}{noisy[0]:10.1f}{TARGET_NOISY_2D_MM:10.0f}   (Procrustes {noisy[1]:.1f})")
-    print(f"{'runtime per call [ms]':28s}{ms:10.2f}{3.0:10.1f}   (paper: {PAPER_RUNTIME_MS} ms on a TK1 GPU)")
-    return results, ms
+    out = {}
+    for label, path in (("weights", args.weights), ("compare", args.compare)):
+        if path is None:
+            continue
+        model = load_lifter(path)
+        results = train_lifter.evaluate(model, sets)
+        model.eval()
+        depth = depth_table(model, sets)
+        ms = train_lifter.runtime_per_call(model)
+        out[label] = (results, depth, ms)
+        print(f"\n== {path} (W = {model.window}, {model.config()})")
+        print("MPJPE [mm], last frame of each window (scale fitted by least squares):")
+        print(train_lifter.format_results(results))
+        gt, noisy = results["all"]["gt2d"], results["all"]["noisy2d"]
+        print(f"\n{'':46s}{'measured':>10s}{'target':>10s}")
+        print(f"{'MPJPE, GT 2D [mm]':46s}{gt[0]:10.1f}{TARGET_GT_2D_MM:10.0f}   (Procrustes {gt[1]:.1f})")
+        print(
+            f"{'MPJPE, BlazePose-like 2D [mm]':46s}{noisy[0]:10.1f}{TARGET_NOISY_2D_MM:10.0f}"
+            f"   (Procrustes {noisy[1]:.1f})"
+        )
+        for kind, rows in depth.items():
+            for view, (ratio, n, fails) in rows.items():
+                name = f"pelvis depth ratio, {kind}, {view}"
+                print(f"{name:46s}{ratio:10.3f}{'1 +- 0.03':>10s}   ({n} windows, {fails} without a fit)")
+        print(
+            f"{'runtime per call [ms]':46s}{ms:10.2f}{TARGET_RUNTIME_MS:10.1f}"
+            f"   (paper: {PAPER_RUNTIME_MS} ms on a TK1 GPU)"
+        )
+    return out
 
 
 if __name__ == "__main__":

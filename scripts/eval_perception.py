@@ -140,6 +140,8 @@ def evaluate(args) -> dict:
     records = {
         (d, m): {"found": [], "errors": [], "relative": [], "swaps": []} for d in DISTANCES for m in MODES
     }
+    # Crop mode, per view: offsets (F, 14, 2) in shares of the image height, observed, swapped.
+    sequences = []
     gallery = []
     start = time.perf_counter()
     for clip in args.clips:
@@ -153,6 +155,7 @@ def evaluate(args) -> dict:
                     context = dut.CreateDefaultContext()
                     simulator = Simulator(dut, context)
                     port = dut.GetInputPort("color_image")
+                    sequence = {"offsets": [], "observed": [], "swapped": []}
                     for k, (image, _, _, gt) in enumerate(frames):
                         port.FixValue(context, image)
                         simulator.AdvanceTo((k + 0.5) * args.period)
@@ -166,11 +169,53 @@ def evaluate(args) -> dict:
                             swap = swapped(skeleton.uv, gt, skeleton.observed)
                             if swap is not None:
                                 rec["swaps"].append(swap)
+                            # Offsets against the labelling that fits (a swap is counted apart).
+                            fit = skeleton.uv[MIRROR] if swap else skeleton.uv
+                            sequence["offsets"].append((fit - gt) / np.ptp(gt[:, 1]))
+                            sequence["observed"].append(
+                                skeleton.observed[MIRROR] if swap else skeleton.observed
+                            )
+                            sequence["swapped"].append(bool(swap))
+                        if mode == "crop" and k == args.frames - 1 and sequence["offsets"]:
+                            sequences.append({key: np.array(v) for key, v in sequence.items()})
                         if mode == "crop" and k == args.frames - 1 and azimuth == args.azimuths[0]:
                             gallery.append((f"{clip} {distance:.0f} m", frames[k][0], gt, skeleton))
         print(f"  {clip}: done ({time.perf_counter() - start:.0f} s)", flush=True)
     runtimes = {mode: np.array(dut.runtime_seconds) for mode, dut in detectors.items()}
-    return {"records": records, "runtimes": runtimes, "gallery": gallery}
+    return {"records": records, "runtimes": runtimes, "gallery": gallery, "sequences": sequences}
+
+
+def detector_error_model(sequences: list[dict]) -> dict:
+    """BlazePose's errors on the rendered mannequin (crop mode) as the lifter's training noise
+    (``train_lifter.NoiseModel``): per joint, the spread of the per-view mean offset (a bias that
+    holds over a window) and of the frame-to-frame residual, in shares of the subject's image
+    height; the share of frames with left and right swapped; the share of joints not observed."""
+    means = np.array(
+        [np.nanmean(np.where(s["observed"][..., None], s["offsets"], np.nan), axis=0) for s in sequences]
+    )
+    residual = np.concatenate(
+        [
+            np.where(s["observed"][..., None], s["offsets"], np.nan) - m
+            for s, m in zip(sequences, means, strict=True)
+        ]
+    )
+    # A per-joint offset common to every view (image u right, v down), e.g. BlazePose's hips
+    # sitting higher than the mannequin's hip joints; the rest of the per-view means is the bias
+    # spread (it changes with the view, so it is drawn per window).
+    common = np.nanmean(means, axis=0)  # (14, 2)
+    bias = np.sqrt(np.nanmean((means - common) ** 2, axis=(0, 2)))  # per joint, rms over views and axes
+    jitter = np.sqrt(np.nanmean(residual**2, axis=(0, 2)))
+    observed = np.concatenate([s["observed"] for s in sequences])
+    return {
+        "joints": list(sk.JOINT_NAMES),
+        "mean_share": [[round(float(v), 5) for v in row] for row in common],
+        "bias_share": [round(float(v), 5) for v in bias],
+        "jitter_share": [round(float(v), 5) for v in jitter],
+        "swap_probability": round(float(np.mean(np.concatenate([s["swapped"] for s in sequences]))), 4),
+        "dropout": round(float(1 - observed.mean()), 4),
+        "views": len(sequences),
+        "frames": int(observed.shape[0]),
+    }
 
 
 def report(results: dict, out: Path) -> dict:
@@ -305,6 +350,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/eval_perception"))
     parser.add_argument("--period", type=float, default=0.1, help="detector period [s]")
     parser.add_argument("--calibrate-crown", action="store_true")
+    parser.add_argument(
+        "--error-model", type=Path, help="also write the measured 2D error model (for train_lifter) here"
+    )
     args = parser.parse_args()
     args.start_time = 0.5
     if args.quick:
@@ -318,7 +366,16 @@ def main() -> None:
         calibrate_crown(args)
         return
     print(f"clips {args.clips}, azimuths {args.azimuths}, {args.frames} frames per view, 1280x720")
-    report(evaluate(args), args.out)
+    results = evaluate(args)
+    report(results, args.out)
+    if args.error_model:
+        model = detector_error_model(results["sequences"])
+        model["measured_by"] = (
+            f"scripts/eval_perception.py: clips {args.clips}, azimuths {args.azimuths}, "
+            f"distances {list(DISTANCES)} m"
+        )
+        args.error_model.write_text(json.dumps(model, indent=1))
+        print(f"2D error model -> {args.error_model}: {model}")
 
 
 if __name__ == "__main__":

@@ -9,6 +9,12 @@ detector); 3D poses from the trained lifter (or --lifter oracle). Runs on a proc
 table beside the targets, and writes a plot and results.json.
 
     python scripts/reproduce_fig3.py [--fig 4] [--trials 20] [--lifter oracle] [--out runs/fig3]
+        [--corpus runs/mocap]
+
+With ``--corpus`` (``scripts/import_mocap.py``) the trials cycle over the CMU clips of the lifter's
+held-out subjects (02, 13, 90: never seen in training, like the paper's test clips) and the
+DeepMimic held-out clips, on the held-out subjects' bodies; without it, over the DeepMimic clips
+below on their own body.
 """
 
 import argparse
@@ -55,6 +61,7 @@ def main():
     )
     parser.add_argument("--workers", type=int, default=os.cpu_count())
     parser.add_argument("--out", default=None)
+    parser.add_argument("--corpus", type=Path, help="CMU clips of scripts/import_mocap.py")
     args = parser.parse_args()
     from ttl_drake.localization.experiments import Trial
 
@@ -64,8 +71,20 @@ def main():
         cells = list(itertools.product((0.4, 1.2, 2.0), (0.0, 0.04, 0.08, 0.12), DISTANCES, (0.0,)))
     else:
         cells = list(itertools.product((1.2,), (0.12,), DISTANCES, (0.0, 0.3, 0.5, 1.0, 2.0)))
+    subjects = held_out_subjects(args.corpus) if args.corpus else [(c, "") for c in CLIPS]
+    print(
+        f"{len(subjects)} clips: {', '.join(Path(c).stem + (f' on {b}' if b else '') for c, b in subjects)}"
+    )
     trials = [
-        Trial(CLIPS[k % len(CLIPS)], d, disp, noise, radius, seed=hash((disp, noise, d, radius, k)) % 2**31)
+        Trial(
+            subjects[k % len(subjects)][0],
+            d,
+            disp,
+            noise,
+            radius,
+            seed=hash((disp, noise, d, radius, k)) % 2**31,
+            body=subjects[k % len(subjects)][1],
+        )
         for disp, noise, d, radius in cells
         for k in range(args.trials)
     ]
@@ -91,6 +110,23 @@ def main():
     _print(table, args.fig)
     _plot(table, args.fig, out / f"fig{args.fig}.png")
     print(f"\nwrote {out}/results.json and {out}/fig{args.fig}.png")
+
+
+def held_out_subjects(corpus: Path) -> list[tuple[str, str]]:
+    """(clip, body) of the lifter's held-out groups (``train_lifter.eval_groups``): each clip on
+    its own body (CMU ASF clips) or on the held-out bodies in turn."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import train_lifter
+
+    _, _, held_names = train_lifter.split_people(train_lifter.bodies.BODIES_FILE)
+    out = []
+    for clips, people in train_lifter.eval_groups(corpus, np.zeros((1, 15))).values():
+        for c in clips:
+            body = held_names[len(out) % len(held_names)] if people is not None and held_names else ""
+            out.append((str(c), body))
+    return out
 
 
 def _print(table, fig):

@@ -44,6 +44,8 @@ ground truth by least squares (and, second figure, after a full Procrustes simil
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import math
 import time
 from dataclasses import dataclass
@@ -53,7 +55,15 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ttl_drake.motion.clips import MOTIONS_DIR, available_clips, cycle_offset, load_clip
+from ttl_drake.motion import bodies
+from ttl_drake.motion.clips import (
+    MOTIONS_DIR,
+    MotionClip,
+    available_clips,
+    clip_info,
+    cycle_offset,
+    load_clip_file,
+)
 from ttl_drake.perception.lifter import (
     DEFAULT_WINDOW,
     LIFTER_WEIGHTS,
@@ -68,6 +78,9 @@ from ttl_drake.skeleton import JOINT_NAMES
 # Whole clips never seen in training: a dance, a kick and a spin, motions whose nearest
 # relatives (dance_a, spinkick/punch, cartwheel) stay in the training set.
 HELD_OUT_CLIPS = ("dance_b", "kick", "spin")
+# Whole CMU subjects never seen in training, motions and bodies: 02 (walk, run, jump, punch,
+# swordplay; own ASF skeleton), 13 (everyday actions, jumping jacks), 90 (cartwheels, flips).
+HELD_OUT_SUBJECTS = ("02", "13", "90")
 
 # The default camera (scenario.CameraSpec): 1280x720, fov_y 50 deg, pixel (0, 0) the centre of
 # the top-left pixel (as CameraInfo(width, height, fov_y) gives).
@@ -96,34 +109,73 @@ class NoiseModel:
     dropout: tuple[float, float] = (0.0, 0.0)  # per-window dropout rate, uniform in this range
     no_dropout_fraction: float = 1.0  # windows with no random dropout
     mirror_probability: float = 0.0
+    bias_share: float | tuple[float, ...] = 0.0  # per-window joint offset sigma (one or per joint),
+    # in shares of the subject's image height
+    jitter_share: float | tuple[float, ...] = 0.0  # per-frame joint jitter sigma, same unit
+    swap_probability: float = 0.0  # per frame, left and right labels swapped
+    share_scale: tuple[float, float] = (1.0, 1.0)  # per-window factor on bias and jitter, uniform
+    mean_share: tuple = ()  # (14, 2) offset common to all views (image u, v), same unit; () none
 
 
-TRAIN_NOISE = NoiseModel((0.5, 4.0), 0.2, (0.0, 0.08), 0.3, 0.5)
-EVAL_CLEAN = NoiseModel()
-EVAL_NOISY = NoiseModel((1.0, 3.0), 0.0, (0.03, 0.03), 0.0, 0.0)
+# BlazePose on rendered mannequin frames, measured by ``scripts/eval_perception.py
+# --error-model`` (per-joint bias and jitter in shares of the body's image height, swapped frames,
+# dropout); without that file, the round figures of its summary (1.7-2 % median error at 3-5 m).
+DETECTOR_ERRORS = LIFTER_WEIGHTS.parent / "detector_errors.json"
 
 
-# Kinematic tree over the 14 joints plus two virtual ones, pelvis (mid-hip, index 14) and neck
-# (mid-shoulder, 15): (parent, child) in an order where every parent comes before its children.
-PELVIS, NECK = 14, 15
-_J = {n: i for i, n in enumerate(JOINT_NAMES)}
-TREE = (
-    (PELVIS, _J["right_hip"]),
-    (PELVIS, _J["left_hip"]),
-    (_J["right_hip"], _J["right_knee"]),
-    (_J["right_knee"], _J["right_foot"]),
-    (_J["left_hip"], _J["left_knee"]),
-    (_J["left_knee"], _J["left_foot"]),
-    (PELVIS, NECK),
-    (NECK, _J["right_shoulder"]),
-    (NECK, _J["left_shoulder"]),
-    (_J["right_shoulder"], _J["right_elbow"]),
-    (_J["right_elbow"], _J["right_hand"]),
-    (_J["left_shoulder"], _J["left_elbow"]),
-    (_J["left_elbow"], _J["left_hand"]),
-    (NECK, _J["head"]),
-    (NECK, _J["nose"]),
+def detector_errors() -> dict:
+    """The measured error model (``DETECTOR_ERRORS``), or round figures if it is missing."""
+    if not DETECTOR_ERRORS.is_file():
+        return {"bias_share": 0.02, "jitter_share": 0.02, "swap_probability": 0.03, "dropout": 0.05}
+    m = json.loads(DETECTOR_ERRORS.read_text())
+    if m["joints"] != list(JOINT_NAMES):
+        raise ValueError(f"{DETECTOR_ERRORS}: joints {m['joints']} != {JOINT_NAMES}")
+    return m
+
+
+_M = detector_errors()
+_BIAS, _JITTER = tuple(np.atleast_1d(_M["bias_share"])), tuple(np.atleast_1d(_M["jitter_share"]))
+_MEAN = tuple(map(tuple, _M.get("mean_share", ())))
+# Training: the measured errors at 0.25-1.25x their strength per window (weaker and stronger
+# detectors), pixel noise, up to 1.5x the measured dropout, mirror augmentation.
+TRAIN_NOISE = NoiseModel(
+    (0.5, 3.0),
+    0.2,
+    (0.0, 1.5 * _M["dropout"]),
+    0.3,
+    0.5,
+    _BIAS,
+    _JITTER,
+    _M["swap_probability"],
+    (0.25, 1.25),
+    _MEAN,
 )
+EVAL_CLEAN = NoiseModel()
+# "BlazePose-like" 2D (issue 11's 60 mm target): the measured errors at their measured strength.
+EVAL_DETECTOR = NoiseModel(
+    (1.0, 2.0), 0.0, (_M["dropout"],) * 2, 0.0, 0.0, _BIAS, _JITTER, _M["swap_probability"], mean_share=_MEAN
+)
+
+
+@dataclass(frozen=True)
+class ViewModel:
+    """Where the drone's camera is (see synth_windows): distance from the subject's centre [m],
+    elevation above it [deg], vertical field of view [deg], gimbal roll U(-r, r) [deg]."""
+
+    distance: tuple[float, float] = (3.0, 12.0)
+    elevation_deg: tuple[float, float] = (-10.0, 60.0)
+    fov_y_deg: tuple[float, float] = (40.0, 90.0)
+    roll_deg: float = 5.0
+    min_camera_height: float = 0.5
+
+
+DRONE_VIEWS = ViewModel()
+STATURE_RANGE = (1.5, 2.0)
+PEOPLE_JITTER = 0.05
+
+
+PELVIS, NECK, TREE, BONE_GROUPS = bodies.PELVIS, bodies.NECK, bodies.TREE, bodies.BONE_GROUPS
+_J = {n: i for i, n in enumerate(JOINT_NAMES)}
 # Body parts that limb mixing swaps between windows (indices into TREE), each expressed in the
 # frame of the torso it hangs from (legs: pelvis frame, arms and head: shoulder frame).
 LIMBS = {
@@ -140,8 +192,6 @@ LIMB_FRAME = {
     "left_arm": "neck",
     "head": "neck",
 }
-# Bones that share a length scale in bone-length augmentation (left and right alike).
-BONE_GROUPS = ((0, 1), (2, 4), (3, 5), (6,), (7, 8), (9, 11), (10, 12), (13, 14))
 
 
 @dataclass(frozen=True)
@@ -159,13 +209,6 @@ class BodyAugmentation:
 
 TRAIN_BODY = BodyAugmentation(0.8, 0.08, 0.3, 40.0, 40.0)
 NO_BODY_AUGMENTATION = BodyAugmentation()
-
-
-def _extended(p: np.ndarray) -> np.ndarray:
-    """(..., 16, 3): the joints with pelvis and neck appended."""
-    hips = 0.5 * (p[..., _J["right_hip"], :] + p[..., _J["left_hip"], :])
-    neck = 0.5 * (p[..., _J["right_shoulder"], :] + p[..., _J["left_shoulder"], :])
-    return np.concatenate([p, hips[..., None, :], neck[..., None, :]], axis=-2)
 
 
 def _torso_frames(q: np.ndarray) -> dict[str, np.ndarray]:
@@ -209,7 +252,7 @@ def augment_bodies(p_W: np.ndarray, rng: np.random.Generator, aug: BodyAugmentat
     if aug.reverse_probability > 0:
         rev = rng.random(n) < aug.reverse_probability
         p_W = np.where(rev[:, None, None, None], p_W[:, ::-1], p_W)
-    q = _extended(p_W)
+    q = bodies.extended(p_W)
     bones = np.stack([q[..., c, :] - q[..., a, :] for a, c in TREE], axis=-2)  # (n, F, 15, 3)
     lengths = np.linalg.norm(bones, axis=-1, keepdims=True)
     if aug.limb_mix_probability > 0:
@@ -221,9 +264,9 @@ def augment_bodies(p_W: np.ndarray, rng: np.random.Generator, aug: BodyAugmentat
                 continue
             donor = rng.integers(n, size=n)
             R = frames[LIMB_FRAME[limb]]
-            local = np.einsum("nfji,nfbj->nfbi", R[donor], bones[donor][:, :, idx])
+            local = bones[donor][:, :, idx] @ R[donor]
             local /= np.linalg.norm(local, axis=-1, keepdims=True) + 1e-9
-            new = np.einsum("nfij,nfbj->nfbi", R, local) * lengths[:, :, idx]
+            new = (local @ np.swapaxes(R, -1, -2)) * lengths[:, :, idx]
             for j, b in enumerate(idx):
                 bones[take, :, b] = new[take, :, j]
     if aug.flexion_deg > 0:
@@ -255,8 +298,8 @@ def augment_bodies(p_W: np.ndarray, rng: np.random.Generator, aug: BodyAugmentat
             R_aug = _random_rotations(rng, n, np.radians(limit) * turn)
             R = frames["pelvis" if limb == "upper_body" else LIMB_FRAME[limb]]
             # v' = R_t R_aug R_t^T v, per frame; the torso frame is the one before the turn.
-            M = np.einsum("nfij,njk,nflk->nfil", R, R_aug, R)
-            bones[:, :, list(idx)] = np.einsum("nfij,nfbj->nfbi", M, bones[:, :, list(idx)])
+            M = R @ R_aug[:, None] @ np.swapaxes(R, -1, -2)
+            bones[:, :, list(idx)] = bones[:, :, list(idx)] @ np.swapaxes(M, -1, -2)
     if aug.bone_scale > 0:
         scale = np.ones((n, len(TREE)))
         for group in BONE_GROUPS:
@@ -272,19 +315,23 @@ def augment_bodies(p_W: np.ndarray, rng: np.random.Generator, aug: BodyAugmentat
 class ClipBank:
     """Clips as arrays, sampled at many times at once (vectorized ``clips.sample``).
 
-    Clips whose loop the importer closed (``loop_closed`` in the npz) wrap with their per-cycle
-    offset, like ``clips.sample(loop=True)``; the others clamp to their ends, so a window never
-    shows the pop of an open loop.
+    ``clips`` are names in ``models/motions`` or paths of clip npz files (the corpus of
+    ``scripts/import_mocap.py``). Clips whose loop the importer closed (``loop_closed``) wrap with
+    their per-cycle offset, like ``clips.sample(loop=True)``; the others clamp to their ends, so
+    a window never shows the pop of an open loop. ``rest_lengths`` (clips, 15): each clip's own
+    body (``bodies.TREE``), the source of ``bodies.repose_positions``.
     """
 
-    def __init__(self, names):
-        self.names = tuple(names)
-        self.clips = [load_clip(n) for n in self.names]
+    def __init__(self, clips):
+        paths = [Path(c) if str(c).endswith(".npz") else MOTIONS_DIR / f"{c}.npz" for c in clips]
+        self.clips: list[MotionClip] = [load_clip_file(p) for p in paths]
+        self.names = tuple(c.name for c in self.clips)
         self.closed = []
-        for n in self.names:
-            with np.load(MOTIONS_DIR / f"{n}.npz", allow_pickle=False) as d:
+        for p in paths:
+            with np.load(p, allow_pickle=False) as d:
                 self.closed.append(bool(d["loop_closed"]))
         self.offsets = [cycle_offset(c) for c in self.clips]
+        self.rest_lengths = np.array([bodies.tree_lengths(c.rest_positions) for c in self.clips])
 
     def positions(self, k: int, t: np.ndarray) -> np.ndarray:
         """(..., 14, 3) joints of clip k at times t (...), at the clip's own stature."""
@@ -318,15 +365,23 @@ def synth_windows(
     window: int,
     noise: NoiseModel,
     body: BodyAugmentation = NO_BODY_AUGMENTATION,
+    people: np.ndarray | None = None,
+    view: ViewModel = DRONE_VIEWS,
 ) -> dict:
     """n windows of W frames of random clips of ``bank`` seen from random drone viewpoints.
 
     Returns a dict of arrays: ``uv`` (n, W, 14, 2) detector pixels (noisy, gaps filled),
     ``observed`` (n, W, 14), ``uv_true`` (n, W, 14, 2), ``p_C`` (n, W, 14, 3) camera-frame
-    joints [m], ``clip`` (n,) index into bank.names, ``interval`` (n,) mean frame interval [s].
+    joints [m], ``clip`` (n,) index into bank.names, ``interval`` (n,) mean frame interval [s],
+    ``focal`` (n,) [px], ``stature`` (n,) [m].
+
+    ``people`` (B, 15): bodies (``bodies.TREE`` lengths at unit stature); each window re-poses
+    its clip onto one of them (``bodies.repose_positions``) with each bone group scaled by
+    U(1 - j, 1 + j), j = ``PEOPLE_JITTER``, at a stature U(``STATURE_RANGE``). None: the clip's
+    own body scaled to that stature.
     """
     clip_idx = rng.integers(len(bank.names), size=n)
-    height = rng.uniform(1.4, 2.2, size=n)
+    height = rng.uniform(*STATURE_RANGE, size=n)
     interval = np.exp(rng.uniform(np.log(MIN_FRAME_INTERVAL), np.log(MAX_FRAME_INTERVAL), size=n))
     # One extra frame before the window: the "previous frame" that fills the first frame's gaps.
     steps = interval[:, None] * rng.uniform(0.9, 1.1, size=(n, window))
@@ -339,17 +394,25 @@ def synth_windows(
         hi = duration if bank.closed[k] else np.maximum(duration - span[sel], 0.0)
         t0 = rng.uniform(0.0, 1.0, size=sel.size) * hi
         p_W[sel] = bank.positions(k, t0[:, None] + rel_t[sel])
-    p_W *= (height / np.array([bank.clips[k].stature for k in clip_idx]))[:, None, None, None]
+    if people is None:
+        p_W *= (height / np.array([bank.clips[k].stature for k in clip_idx]))[:, None, None, None]
+    else:
+        target = people[rng.integers(len(people), size=n)].copy()
+        for group in BONE_GROUPS:
+            target[:, list(group)] *= rng.uniform(1 - PEOPLE_JITTER, 1 + PEOPLE_JITTER, size=(n, 1))
+        target *= (height / bodies.upright_stature(target))[:, None]
+        p_W = bodies.repose_positions(p_W, bank.rest_lengths[clip_idx, None], target[:, None])
     if body != NO_BODY_AUGMENTATION:
         p_W = augment_bodies(p_W, rng, body)
 
     # Drone around the subject's centre at mid-window, drifting; gimbal re-aimed every frame.
     centre = p_W.mean(axis=2)  # (n, W+1, 3)
     mid = centre[:, window // 2]
-    dist = rng.uniform(3.0, 11.0, size=n)
-    cam_z = rng.uniform(1.0, 6.0, size=n)
-    horiz = np.sqrt(np.maximum(dist**2 - (cam_z - mid[:, 2]) ** 2, 0.25))
+    dist = rng.uniform(*view.distance, size=n)
+    elevation = np.radians(rng.uniform(*view.elevation_deg, size=n))
     bearing = rng.uniform(0.0, 2 * np.pi, size=n)
+    cam_z = np.maximum(mid[:, 2] + dist * np.sin(elevation), view.min_camera_height)
+    horiz = np.sqrt(np.maximum(dist**2 - (cam_z - mid[:, 2]) ** 2, 0.25))
     p_cam0 = np.stack([mid[:, 0] + horiz * np.cos(bearing), mid[:, 1] + horiz * np.sin(bearing), cam_z], -1)
     velocity = rng.normal(0.0, 1.0, size=(n, 3)) * np.array([0.7, 0.7, 0.2])
     dt_mid = rel_t - rel_t[:, window // 2 : window // 2 + 1]
@@ -360,10 +423,17 @@ def synth_windows(
     aim_bias = rng.normal(0.0, np.radians(2.0), size=(n, 1, 2))
     aim = aim_bias + rng.normal(0.0, np.radians(0.5), size=(n, window + 1, 2))
     R_WC = camera_rotations(yaw + aim[..., 0], pitch + aim[..., 1])
+    # Gimbal roll (a 2-axis gimbal on a banking drone): about the optical axis, per window.
+    roll = np.radians(rng.uniform(-1.0, 1.0, size=n) * view.roll_deg)
+    c, r = np.cos(roll), np.sin(roll)
+    R_roll = np.zeros((n, 3, 3))
+    R_roll[:, 0, 0], R_roll[:, 0, 1], R_roll[:, 1, 0], R_roll[:, 1, 1], R_roll[:, 2, 2] = c, -r, r, c, 1.0
+    R_WC = R_WC @ R_roll[:, None]
+    focal = (IMAGE_HEIGHT / 2) / np.tan(np.radians(rng.uniform(*view.fov_y_deg, size=n)) / 2)
     # p_C = R_WC^T (p_W - p_cam), with points as rows.
-    p_C = np.einsum("nfji,nfkj->nfki", R_WC, p_W - p_cam[:, :, None])
+    p_C = (p_W - p_cam[:, :, None]) @ R_WC
     z = p_C[..., 2:3]
-    uv_true = FOCAL * p_C[..., :2] / np.maximum(z, 1e-3) + np.array(CENTER)
+    uv_true = focal[:, None, None, None] * p_C[..., :2] / np.maximum(z, 1e-3) + np.array(CENTER)
 
     if noise.mirror_probability > 0:
         flip = rng.random(n) < noise.mirror_probability
@@ -372,6 +442,23 @@ def synth_windows(
 
     sigma = rng.uniform(*noise.sigma_px, size=n) * (rng.random(n) >= noise.clean_fraction)
     uv = uv_true + sigma[:, None, None, None] * rng.standard_normal(uv_true.shape)
+    if np.any(np.asarray(noise.bias_share) > 0) or np.any(np.asarray(noise.jitter_share) > 0):
+        # Errors that scale with the body in the image (the detector's joints are not the
+        # mannequin's): a per-window offset of each joint plus per-frame jitter, in shares of the
+        # subject's image height.
+        extent = uv_true[..., 1].max(axis=-1) - uv_true[..., 1].min(axis=-1)  # (n, W+1)
+        size = np.median(extent, axis=1) * rng.uniform(*noise.share_scale, size=n)
+        size = size[:, None, None, None]
+        bias_sigma = np.reshape(noise.bias_share, (-1, 1))  # (1 or 14, 1)
+        jitter_sigma = np.reshape(noise.jitter_share, (-1, 1))
+        bias = bias_sigma * rng.standard_normal((n, 1, 14, 2))
+        if len(noise.mean_share):
+            bias = bias + np.asarray(noise.mean_share)
+        uv = uv + size * (bias + jitter_sigma * rng.standard_normal(uv.shape))
+    if noise.swap_probability > 0:
+        # Left/right label swaps of whole frames (the detector's commonest gross error).
+        swap = rng.random((n, window + 1)) < noise.swap_probability
+        uv[swap] = uv[swap][:, MIRROR]
     rate = rng.uniform(*noise.dropout, size=n) * (rng.random(n) >= noise.no_dropout_fraction)
     inside = (uv[..., 0] >= 0) & (uv[..., 0] < IMAGE_WIDTH) & (uv[..., 1] >= 0) & (uv[..., 1] < IMAGE_HEIGHT)
     observed = (rng.random(uv.shape[:3]) >= rate[:, None, None]) & inside & (z[..., 0] > 0.1)
@@ -385,6 +472,8 @@ def synth_windows(
         "p_C": p_C[:, 1:],
         "clip": clip_idx,
         "interval": interval,
+        "focal": focal,
+        "stature": height,
     }
 
 
@@ -424,14 +513,74 @@ def procrustes_errors(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.linalg.norm(scale * p @ rot - g, axis=-1)
 
 
-def make_eval_sets(window: int, n_per_clip: int, seed: int, clips=HELD_OUT_CLIPS) -> dict:
-    """Fixed evaluation windows of each held-out clip: {clip: {"clean": data, "noisy": data}}."""
+def corpus_clips(corpus: Path | None) -> list[tuple[Path, str]]:
+    """(npz path, CMU subject) of every clip in a ``scripts/import_mocap.py`` corpus folder."""
+    if corpus is None:
+        return []
+    index = json.loads((Path(corpus) / "index.json").read_text())
+    return [(Path(corpus) / f"{r['clip']}.npz", r["subject"]) for r in index["clips"]]
+
+
+def training_clips(corpus: Path | None) -> list[str]:
+    """The clips to train on: ``models/motions`` but ``HELD_OUT_CLIPS`` and clips of held-out
+    subjects (the shipped ``cmu02_01``), then the corpus's clips of the other subjects (a clip in
+    both once)."""
+    # Shipped clips of a held-out subject (models/motions/cmu02_01, ...) are held out too.
+    clips = [
+        n
+        for n in available_clips()
+        if n not in HELD_OUT_CLIPS and clip_info(MOTIONS_DIR / f"{n}.npz")["subject"] not in HELD_OUT_SUBJECTS
+    ]
+    clips += [
+        str(p)
+        for p, subject in corpus_clips(corpus)
+        if subject not in HELD_OUT_SUBJECTS and p.stem not in clips  # shipped ones once
+    ]
+    return clips
+
+
+def split_people(bodies_file: Path | None) -> tuple[np.ndarray | None, np.ndarray | None, list[str]]:
+    """(training bodies, held-out bodies, held-out names): ``bodies.TREE`` lengths at unit stature;
+    a body is held out when it belongs to a held-out subject (its name ends in the subject)."""
+    if bodies_file is None or not Path(bodies_file).is_file():
+        return None, None, []
+    people = bodies.load_bodies(bodies_file)
+    held_names = {f"cmu{s}" for s in HELD_OUT_SUBJECTS} | {f"cmubvh{s.zfill(3)}" for s in HELD_OUT_SUBJECTS}
+    held = [n for n in people if n in held_names]
+    unit = {n: b.lengths / b.stature for n, b in people.items()}
+    train = np.array([v for n, v in unit.items() if n not in held])
+    return train, (np.array([unit[n] for n in held]) if held else None), held
+
+
+def eval_groups(corpus: Path | None, held_people: np.ndarray | None) -> dict:
+    """Held-out evaluation groups: {name: (clip list for ClipBank, people or None)}. The DeepMimic
+    held-out clips and the held-out subjects' corpus clips, on held-out bodies where the clip's own
+    body is not the subject's (DeepMimic and Jump clips); CMU ASF clips keep their own body."""
+    groups = {name: ([name], held_people) for name in HELD_OUT_CLIPS}
+    for subject in HELD_OUT_SUBJECTS:
+        clips = [p for p, s in corpus_clips(corpus) if s == subject]
+        asf = [p for p in clips if p.stem.startswith("cmu")]
+        other = [p for p in clips if not p.stem.startswith("cmu")]
+        if asf:
+            groups[f"cmu{subject}"] = (asf, None)
+        if other:
+            groups[f"jump{subject}"] = (other, held_people)
+    return groups
+
+
+def make_eval_sets(window: int, n_per_clip: int, seed: int, groups: dict | None = None) -> dict:
+    """Fixed evaluation windows per group: {name: {"clean": data, "noisy": data}}; ``groups`` as
+    ``eval_groups`` gives (default: the DeepMimic held-out clips on their own body)."""
+    if groups is None:
+        groups = {name: ([name], None) for name in HELD_OUT_CLIPS}
     sets = {}
-    for j, name in enumerate(clips):
-        bank = ClipBank([name])
+    for j, (name, (clips, people)) in enumerate(groups.items()):
+        bank = ClipBank(clips)
         sets[name] = {
-            kind: synth_windows(bank, np.random.default_rng([seed, j, i]), n_per_clip, window, noise)
-            for i, (kind, noise) in enumerate((("clean", EVAL_CLEAN), ("noisy", EVAL_NOISY)))
+            kind: synth_windows(
+                bank, np.random.default_rng([seed, j, i]), n_per_clip, window, noise, people=people
+            )
+            for i, (kind, noise) in enumerate((("clean", EVAL_CLEAN), ("noisy", EVAL_DETECTOR)))
         }
     return sets
 
@@ -515,7 +664,7 @@ def plot_curve(history: list[dict], path: Path) -> None:
 def runtime_per_call(model: Seq2SeqLifter, calls: int = 300) -> float:
     """Median wall time [ms] of one ``lift_window`` call (normalization + network), as PoseLifter
     makes it, on however many threads torch has (the scripts set one)."""
-    data = synth_windows(ClipBank(["walk"]), np.random.default_rng(0), 1, model.window, EVAL_NOISY)
+    data = synth_windows(ClipBank(["walk"]), np.random.default_rng(0), 1, model.window, EVAL_DETECTOR)
     uv, observed = data["uv"][0], data["observed"][0]
     for _ in range(20):
         lift_window(model, uv, observed)
@@ -557,12 +706,20 @@ LSTM encoder-decoder over a window of W = {args.window} frames; hidden size {arg
 {info["params"]} parameters, {size_bytes / 1e6:.2f} MB.
 
 ## Data (synthetic, on the fly; see the docstring of scripts/train_lifter.py)
-Training clips: {", ".join(train_clips)}.
-**Held-out clips (never seen in training): {", ".join(HELD_OUT_CLIPS)}.**
-Drone viewpoints: 3-11 m from the subject, camera 1-6 m high, any bearing, gimbal aimed at the
-subject's centre with ~2 deg jitter; statures 1.4-2.2 m; frame interval 1/30-1/5 s; 1280x720,
-fov_y 50 deg. Training noise: sigma U(0.5, 4) px (20 % clean), dropout up to 8 % (30 % none),
-mirror augmentation{body}.
+Training clips ({len(train_clips)}): {", ".join(Path(c).stem for c in train_clips)}.
+**Held out (never seen in training): the clips {", ".join(HELD_OUT_CLIPS)} and CMU subjects
+{", ".join(HELD_OUT_SUBJECTS)} (their motions and their bodies).**
+People: each window's motion re-posed onto one of the training bodies (`models/bodies/bodies.json`,
+bone groups jittered by {PEOPLE_JITTER:.0%}), statures {STATURE_RANGE[0]}-{STATURE_RANGE[1]} m.
+Drone viewpoints: {DRONE_VIEWS.distance[0]:g}-{DRONE_VIEWS.distance[1]:g} m from the subject, elevation
+{DRONE_VIEWS.elevation_deg[0]:g} to {DRONE_VIEWS.elevation_deg[1]:g} deg, any bearing, field of view
+{DRONE_VIEWS.fov_y_deg[0]:g}-{DRONE_VIEWS.fov_y_deg[1]:g} deg, gimbal roll +-{DRONE_VIEWS.roll_deg:g} deg,
+aimed at the subject's centre with ~2 deg jitter; frame interval 1/30-1/5 s. Training noise:
+BlazePose's measured errors (`detector_errors.json`, from `scripts/eval_perception.py
+--error-model`: per-joint offset held over a window, {min(_BIAS):.1%}-{max(_BIAS):.1%} of the body's
+image height, per-frame jitter {min(_JITTER):.1%}-{max(_JITTER):.1%}, {_M["swap_probability"]:.1%} of frames
+left/right swapped) at 0.25-1.25x per window, plus sigma U(0.5, 3) px (20 % without), dropout up
+to {1.5 * _M["dropout"]:.0%} (30 % none), mirror augmentation{body}.
 
 ## Training
 {args.steps} steps, batch {args.batch}, Adam lr {args.lr} with cosine decay, seed {args.seed},
@@ -570,17 +727,19 @@ one CPU thread, {info["minutes"]:.1f} min. Final training loss (mean of the last
 normalized units): {info["final_loss"]:.4f}.
 
 ## Accuracy on the held-out clips (MPJPE [mm], last frame of each window)
-{args.eval_windows} windows per clip; GT 2D = exact projections; noisy 2D = sigma U(1, 3) px and
-3 % dropout filled with the previous frame. Normalized prediction scaled by least squares to the
+{args.eval_windows} windows per group; GT 2D = exact projections; noisy 2D = "BlazePose-like":
+the measured errors at their measured strength, sigma U(1, 2) px, {_M["dropout"]:.1%} dropout filled
+with the previous frame. Groups: the DeepMimic held-out clips and the Jump
+clips of held-out subjects on the held-out bodies; cmuNN = that subject's own ASF clips and body.
+Normalized prediction scaled by least squares to the
 ground truth; "Procrustes" also rotates it (similarity alignment). Targets: 45 mm (GT 2D),
 60 mm (noisy 2D).
 
 {format_results(results)}
 
 For comparison, the same evaluation on fresh windows of the *training* clips gives
-{seen["gt2d"][0]:.1f} mm (GT 2D) and {seen["noisy2d"][0]:.1f} mm (noisy 2D) ({args.eval_windows // 4} windows
-per clip): the gap to the held-out figures is the novelty of the held-out motions, not noise or
-viewpoints.
+{seen["gt2d"][0]:.1f} mm (GT 2D) and {seen["noisy2d"][0]:.1f} mm (noisy 2D) ({args.eval_windows}
+windows): the gap to the held-out figures is what novelty of motion and body costs.
 
 `learning_curve.png`: training loss and the held-out MPJPE (on a smaller set) during training.
 The held-out numbers there were only watched, not used to pick the weights (the last step's
@@ -610,15 +769,26 @@ def main(argv=None):
     parser.add_argument("--eval-windows", type=int, default=1000, help="final evaluation, per held-out clip")
     parser.add_argument("--out", type=Path, default=LIFTER_WEIGHTS.parent)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--corpus", type=Path, help="clips of scripts/import_mocap.py (CMU mocap)")
+    parser.add_argument("--bodies", type=Path, default=bodies.BODIES_FILE, help="people to re-pose onto")
     args = parser.parse_args(argv)
 
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    train_clips = [n for n in available_clips() if n not in HELD_OUT_CLIPS]
+    train_clips = training_clips(args.corpus)
     bank = ClipBank(train_clips)
+    train_people, held_people, held_names = split_people(args.bodies)
+    groups = eval_groups(args.corpus, held_people)
     body = NO_BODY_AUGMENTATION if args.no_body_augmentation else TRAIN_BODY
-    watch_sets = make_eval_sets(args.window, max(16, args.eval_windows // 4), seed=args.seed + 1000)
+    if train_people is not None and body != NO_BODY_AUGMENTATION:
+        body = dataclasses.replace(body, bone_scale=0.0)  # the people's own variety instead
+    watch_sets = make_eval_sets(args.window, max(16, args.eval_windows // 4), args.seed + 1000, groups)
+    print(
+        f"{len(bank.names)} training clips, "
+        f"{0 if train_people is None else len(train_people)} training bodies; "
+        f"held out: {', '.join(groups)} on {', '.join(held_names) or 'their own bodies'}"
+    )
 
     model = Seq2SeqLifter(
         window=args.window,
@@ -636,7 +806,8 @@ def main(argv=None):
     start = time.perf_counter()
     bar = tqdm(range(1, args.steps + 1), disable=args.quiet, desc="train lifter", mininterval=2.0)
     for step in bar:
-        x, m, y = batch_tensors(synth_windows(bank, rng, args.batch, args.window, TRAIN_NOISE, body))
+        data = synth_windows(bank, rng, args.batch, args.window, TRAIN_NOISE, body, train_people)
+        x, m, y = batch_tensors(data)
         loss = lifter_loss(model(x, m), y)
         opt.zero_grad()
         loss.backward()
@@ -658,10 +829,9 @@ def main(argv=None):
     minutes = (time.perf_counter() - start) / 60
 
     model.eval()
-    results = evaluate(model, make_eval_sets(args.window, args.eval_windows, seed=args.seed + 2000))
-    train_results = evaluate(
-        model, make_eval_sets(args.window, max(8, args.eval_windows // 4), args.seed + 3000, train_clips)
-    )
+    results = evaluate(model, make_eval_sets(args.window, args.eval_windows, args.seed + 2000, groups))
+    seen = {"training clips": (train_clips, train_people)}
+    train_results = evaluate(model, make_eval_sets(args.window, args.eval_windows, args.seed + 3000, seen))
     runtime_ms = runtime_per_call(model)
     args.out.mkdir(parents=True, exist_ok=True)
     info = {
@@ -677,8 +847,10 @@ def main(argv=None):
         "seed": args.seed,
         "minutes": round(minutes, 2),
         "final_loss": info["final_loss"],
-        "train_clips": list(train_clips),
+        "train_clips": [Path(c).stem for c in train_clips],
         "held_out_clips": list(HELD_OUT_CLIPS),
+        "held_out_subjects": list(HELD_OUT_SUBJECTS),
+        "held_out_bodies": held_names,
         "mpjpe_mm_all": {k: list(v) for k, v in results["all"].items()},
         "mpjpe_mm_training_clips": {k: list(v) for k, v in train_results["all"].items()},
     }

@@ -262,6 +262,43 @@ def test_altitude_dip_and_subject_keep_out_are_infeasible():
     assert not through.feasible and "subject distance" in through.reason
 
 
+def test_a_plan_that_starts_below_the_floor_may_climb_but_never_sink_lower():
+    """The rule for a start below the 1 m floor (e.g. just after takeoff at 0.5 m): the plan is
+    feasible if it never goes lower than its start, and its waypoints are raised to the floor."""
+    climb = plan_min_snap(np.array([[0.0, 0.0, 0.5, 0.0], [2.0, 0.0, 0.3, 0.0]]), np.zeros((1, 4)))
+    assert climb.feasible, climb.reason
+    end = climb.trajectory.value(climb.trajectory.end_time())[:3, 0]
+    assert end[2] == pytest.approx(1.001)  # the 0.3 m waypoint raised to the floor (+1 mm)
+    z = sample_kinematics(climb.trajectory, 0.01).position[:, 2]
+    assert z.min() >= 0.5 - 1e-6
+    # Descending at 1 m/s from 0.5 m: any trajectory goes below its start first (z' < 0 at t0).
+    sink = plan_min_snap(
+        np.array([[0.0, 0.0, 0.5, 0.0], [2.0, 0.0, 1.5, 0.0]]), np.array([[0.0, 0.0, -1.0, 0.0]])
+    )
+    assert not sink.feasible and "altitude" in sink.reason and "< 0.500 m" in sink.reason
+
+
+def test_a_plan_that_starts_inside_the_keep_out_may_leave_but_never_come_closer():
+    """Starting 1.0 m from the subject with a 2 m keep-out: moving away is feasible; starting with
+    a velocity toward the subject comes closer than 1.0 m (the distance falls at t0) and is not."""
+    subject = [0.0, 0.0, 2.0]
+    hover = np.zeros((1, 4))
+    leave = plan_min_snap(
+        np.array([[1.0, 0.0, 2.0, 0.0], [4.0, 0.0, 2.0, 0.0]]),
+        hover,
+        keep_out_center=subject,
+        keep_out_radius=2.0,
+    )
+    assert leave.feasible, leave.reason
+    approach = plan_min_snap(
+        np.array([[1.0, 0.0, 2.0, 0.0], [4.0, 0.0, 2.0, 0.0]]),
+        np.array([[-1.0, 0.0, 0.0, 0.0]]),
+        keep_out_center=subject,
+        keep_out_radius=2.0,
+    )
+    assert not approach.feasible and "subject distance" in approach.reason and "< 1.000 m" in approach.reason
+
+
 def test_waypoints_below_min_altitude_are_raised():
     result = plan_min_snap(np.array([[0.0, 0.0, 2.0, 0.0], [1.0, 0.0, 0.2, 0.0]]))
     # Raised to the 1 m floor plus the planner's 1 mm margin against solver round-off.

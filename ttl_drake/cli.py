@@ -117,11 +117,28 @@ def _fly(args) -> int:
 
 
 def _clips(args) -> int:
-    from ttl_drake.motion.clips import available_clips, load_clip
+    from ttl_drake.motion.bodies import load_bodies
+    from ttl_drake.motion.clips import MOTIONS_DIR, clip_info, load_clip_file
 
-    for name in available_clips():
-        clip = load_clip(name)
-        print(f"{name:16s} {clip.duration:6.2f} s  {clip.fps:5.1f} fps  stature {clip.stature:.3f} m")
+    if args.bodies:
+        for body in load_bodies().values():
+            print(f"{body.name:12s} stature {body.stature:.3f} m  {body.source}")
+        return 0
+    folder = args.corpus or MOTIONS_DIR
+    paths = sorted(Path(folder).glob("*.npz"))
+    if not paths:
+        print(f"no clips in {folder}", file=sys.stderr)
+        return 2
+    for path in paths:
+        clip, info = load_clip_file(path), clip_info(path)
+        licence = (
+            info["licence"] or "zlib (pybullet 3.2.7 wheel; DeepMimic MIT), see models/motions/SOURCE.md"
+        )
+        print(f"{clip.name:18s} {clip.duration:6.2f} s  {clip.fps:5.1f} fps  stature {clip.stature:.3f} m")
+        print(f"{'':18s} source: {info['source']}")
+        print(
+            f"{'':18s} licence: {licence}" + (f"; CMU subject {info['subject']}" if info["subject"] else "")
+        )
     return 0
 
 
@@ -182,7 +199,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wait", type=float, default=10.0, help="seconds to wait for telemetry")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_fly)
-    p = sub.add_parser("clips", help="list the motion clips in models/motions")
+    p = sub.add_parser("clips", help="list the motion clips (models/motions) with source and licence")
+    p.add_argument("--corpus", type=Path, help="a folder of clips made by scripts/import_mocap.py instead")
+    p.add_argument("--bodies", action="store_true", help="list the bodies of models/bodies/bodies.json")
     p.set_defaults(func=_clips)
     args = parser.parse_args(argv)
     try:

@@ -118,6 +118,9 @@ class WalkPath:
 class SubjectSpec:
     # Motion clip in models/motions/ (see `ttl-drake clips`).
     clip: str = "dance_b"
+    # Whose proportions: a body of models/bodies/bodies.json (`ttl-drake clips --bodies`), e.g.
+    # "cmu02"; the clip is re-posed onto it. Empty: the clip's own body.
+    body: str = ""
     # Stature of the subject [m]; the paper's search range is 1.4-2.2 m.
     height: float = _bounded(1.75, 1.4, 2.2)
     # Playback speed factor of the clip.
@@ -368,6 +371,13 @@ def _check_rules(s: Scenario):
         yield f"camera.render_backend = {s.camera.render_backend!r} must be 'EGL' or 'GLX'"
     if s.output.video_codec not in ("mp4v", "vp09"):
         yield f"output.video_codec = {s.output.video_codec!r} must be 'mp4v' or 'vp09'"
+    if s.subject.body:
+        from ttl_drake.motion.bodies import load_bodies
+
+        known = load_bodies()
+        if s.subject.body not in known:
+            examples = ", ".join(list(known)[:4])
+            yield f"subject.body = {s.subject.body!r} is not in models/bodies/bodies.json (e.g. {examples})"
     path = s.subject.path
     if isinstance(path, WalkPath):
         if len(path.waypoints) < 2:

@@ -30,6 +30,9 @@ JOINT_NAMES: tuple[str, ...] = (
     "left_foot",
 )
 NUM_JOINTS = len(JOINT_NAMES)
+# Ankle height as a fraction of stature (Drillis & Contini's anthropometric table: 0.039 H): the
+# 14-joint chain ends at the ankles, the stature at the soles.
+ANKLE_HEIGHT_FRACTION = 0.039
 JOINT_INDEX: dict[str, int] = {name: i for i, name in enumerate(JOINT_NAMES)}
 
 # Rigid segments of the body: their lengths are constant over a motion clip.

@@ -1,6 +1,7 @@
 """The paper's localization experiments (Sec. III-D, Fig. 3 and Fig. 4) as plain functions.
 
-One trial: a subject (a motion clip played in place at 1.8 m, the paper's model height) stands
+One trial: a subject (a motion clip, optionally re-posed onto another body, played in place at
+1.8 m, the paper's model height) stands
 at the origin, or moves on a straight line within a disc of ``moving_radius``; the camera slides
 sideways by ``displacement`` at ``distance`` from it, capturing 15 frames in 2 s (7.5 Hz), aiming
 at it. The 2D joints are the projections plus detector-like noise; the 3D poses come from the
@@ -22,7 +23,8 @@ from ttl_drake.localization.scale_math import (
     subject_position,
     subject_reference,
 )
-from ttl_drake.motion.clips import in_place, load_clip, retarget_height, sample
+from ttl_drake.motion.bodies import load_body, repose
+from ttl_drake.motion.clips import in_place, load_clip, load_clip_file, retarget_height, sample
 from ttl_drake.world.gimbal import camera_rotation, look_angles
 
 # The paper's camera for these experiments is unspecified; ours (1280x720, 50 deg vertical FOV).
@@ -41,12 +43,16 @@ class Trial:
     pixel_noise_fraction: float = 0.01  # of the subject's image height (BlazePose on the mannequin: ~1.7 %)
     height: float = 1.8
     seed: int = 0
+    body: str = ""  # a body of models/bodies/bodies.json to re-pose the clip onto ("" = its own)
 
 
 def run_trial(trial: Trial, lifter=None) -> dict:
     """Errors of one trial for every scale method: {method: (position error, height error)}."""
     rng = np.random.default_rng(trial.seed)
-    clip = in_place(retarget_height(load_clip(trial.clip), trial.height))
+    clip = load_clip_file(trial.clip) if trial.clip.endswith(".npz") else load_clip(trial.clip)
+    if trial.body:
+        clip = repose(clip, load_body(trial.body))
+    clip = in_place(retarget_height(clip, trial.height))
     window = lifter.window if lifter is not None else 1
     n = FRAMES + window - 1
     dt = WINDOW_SECONDS / (FRAMES - 1)

@@ -20,10 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ttl_drake import skeleton as sk
+from ttl_drake.motion.bodies import tree_lengths, upright_stature
 
-# Ankle height as a fraction of stature (Drillis & Contini's anthropometric table: 0.039 H): the
-# 14-joint chain ends at the ankles, the stature at the soles.
-ANKLE_HEIGHT_FRACTION = 0.039
+ANKLE_HEIGHT_FRACTION = sk.ANKLE_HEIGHT_FRACTION
 # The paper's plausible stature range for an adult [m].
 HEIGHT_RANGE = (1.4, 2.2)
 # The paper's threshold on the variance of the per-step scale ratios (Eq. 5), in the paper's
@@ -184,20 +183,11 @@ def scale_with_smoothness(
 
 
 def normalized_stature(P_hat: np.ndarray) -> float:
-    """Stature of a (normalized) 3D pose in its own units: the joint chain ankle-knee-hip, hip
-    centre to shoulder centre, shoulder centre to crown, plus the ankle's height (anthropometric).
-
-    Bone lengths do not change with posture, so this works for a bending or dancing subject.
-    """
-    P = np.asarray(P_hat, float)
-    leg = [
-        np.linalg.norm(sk.joint(P, f"{s}_hip") - sk.joint(P, f"{s}_knee"))
-        + np.linalg.norm(sk.joint(P, f"{s}_knee") - sk.joint(P, f"{s}_foot"))
-        for s in ("left", "right")
-    ]
-    spine = np.linalg.norm(sk.mid_shoulder(P) - sk.mid_hip(P))
-    neck_head = np.linalg.norm(sk.joint(P, "head") - sk.mid_shoulder(P))
-    return float((np.mean(leg) + spine + neck_head) / (1.0 - ANKLE_HEIGHT_FRACTION))
+    """Stature of a (normalized) 3D pose in its own units (``bodies.upright_stature``: the
+    ankle-knee-hip chain, hip centre to shoulder centre, shoulder centre to crown, plus the
+    ankle's height). Bone lengths do not change with posture, so this works for a bending or
+    dancing subject."""
+    return float(upright_stature(tree_lengths(np.asarray(P_hat, float))))
 
 
 def estimate_scale(

@@ -4,9 +4,12 @@ The clips are ``models/motions/<name>.npz``, made by ``scripts/import_motions.py
 DeepMimic clips shipped with pybullet (see ``models/motions/SOURCE.md``). Their frame: metres,
 Z up, ground at z = 0; in frame 0 the subject faces +x and its pelvis (mid-hip) is at x = y = 0.
 
-``rest_positions`` is the same skeleton with all joint rotations identity: upright, facing +x,
-pelvis at x = y = 0 and the soles (bottoms of the feet, ``sole_below_ankle`` below the ankles)
-at z = 0, so ``stature`` (crown height above the sole) equals ``rest_positions[head, 2]``.
+``rest_positions`` is the same skeleton with all joint rotations identity: for the DeepMimic clips
+upright, facing +x, pelvis at x = y = 0 and the soles (bottoms of the feet, ``sole_below_ankle``
+below the ankles) at z = 0, so ``stature`` (crown height above the sole) equals
+``rest_positions[head, 2]``. Clips converted from motion capture (``scripts/import_mocap.py``)
+keep their source's rest pose (CMU's spreads the legs by 20 deg), so their ``stature`` is the
+crown height standing straight, from the bone lengths (``bodies.upright_stature``).
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ class MotionClip:
             frame i is at time i / fps.
         fps: Frames per second.
         rest_positions: (14, 3) the skeleton in its rest pose, soles at z = 0.
-        stature: Crown height above the soles in the rest pose (m).
+        stature: Crown height above the soles standing straight (m).
         loop: Whether the source clip is meant to loop ("Loop": "wrap").
     Arrays are copied to read-only float64.
     """
@@ -108,18 +111,31 @@ def load_clip(name: str) -> MotionClip:
     if not path.is_file():
         available = ", ".join(available_clips()) or "none"
         raise FileNotFoundError(f"no motion clip {name!r} (looked for {path}); available clips: {available}")
+    return load_clip_file(path)
+
+
+def load_clip_file(path: Path) -> MotionClip:
+    """Loads a clip npz from anywhere (e.g. the corpus of ``scripts/import_mocap.py``); its name is
+    the file's stem. Raises ValueError if the arrays have the wrong shapes or joint names."""
+    path = Path(path)
     with np.load(path, allow_pickle=False) as data:
         names = tuple(str(s) for s in data["joint_names"])
         if names != skeleton.JOINT_NAMES:
             raise ValueError(f"{path}: joint_names {names} != skeleton.JOINT_NAMES {skeleton.JOINT_NAMES}")
         return MotionClip(
-            name=name,
+            name=path.stem,
             positions=data["positions"],
             fps=float(data["fps"]),
             rest_positions=data["rest_positions"],
             stature=float(data["stature"]),
             loop=str(data["loop"]) == "wrap",
         )
+
+
+def clip_info(path: Path) -> dict[str, str]:
+    """Source, subject and licence stored in a clip npz (empty strings where absent)."""
+    with np.load(path, allow_pickle=False) as data:
+        return {k: str(data[k]) if k in data else "" for k in ("source", "subject", "licence")}
 
 
 def retarget_height(clip: MotionClip, height: float) -> MotionClip:

@@ -7,6 +7,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ttl_drake import skeleton as sk
 from ttl_drake.geometry import rotation_z
+from ttl_drake.motion.bodies import load_body, repose
 from ttl_drake.motion.clips import MotionClip, in_place, load_clip, retarget_height, root_speed, sample
 from ttl_drake.scenario import Native, Standing, SubjectSpec, Turning, WalkPath
 
@@ -43,8 +44,12 @@ class RootPath:
 
 
 def make_subject_clip(subject: SubjectSpec) -> MotionClip:
-    """The scenario's clip at the subject's height, in place unless the path keeps its root motion."""
-    clip = retarget_height(load_clip(subject.clip), subject.height)
+    """The scenario's clip on the subject's body at its height, in place unless the path keeps its
+    root motion."""
+    clip = load_clip(subject.clip)
+    if subject.body:
+        clip = repose(clip, load_body(subject.body))
+    clip = retarget_height(clip, subject.height)
     return clip if isinstance(subject.path, Native) else in_place(clip)
 
 
