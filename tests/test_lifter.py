@@ -36,10 +36,14 @@ REPO = Path(__file__).resolve().parents[1]
 TRAIN_SCRIPT = REPO / "scripts" / "train_lifter.py"
 K = intrinsic_matrix(CameraInfo(1280, 720, np.radians(50.0)))
 
-# Loose accuracy bounds for the shipped weights on held-out clips from exact 2D, about 1.2-1.3x
-# what they measure (models/lifter/README.md; the target is 45 mm). kick is the hardest held-out
-# motion (a high kick, far from every training clip) and gets a looser bound.
-HELD_OUT_BOUNDS_M = {"dance_b": 0.080, "spin": 0.080, "kick": 0.110}
+# Held-out motions (never trained on): the DeepMimic clips and CMU subject 02's walk on its own
+# skeleton. Bounds from references worked out apart from the weights: the lifted pose must remove
+# at least 40 % of the error of a lift that knows nothing about depth (``flat_baseline``), and
+# stay within 0.12 m per joint (a sanity bound, 2.7x the paper-level 45 mm target; the accuracy
+# itself is measured by scripts/eval_lifter.py, a benchmark, not a test).
+HELD_OUT_CLIPS = ("dance_b", "spin", "kick", "cmu02_01")
+MAX_HELD_OUT_MPJPE_M = 0.12
+MAX_SHARE_OF_FLAT_BASELINE = 0.6
 
 
 def _train_lifter_module():
@@ -158,7 +162,7 @@ def test_training_geometry_matches_project_camera():
     assert not set(tl.HELD_OUT_CLIPS) & {n for n in tl.available_clips() if n not in tl.HELD_OUT_CLIPS}
 
 
-@pytest.mark.parametrize("clip_name", sorted(HELD_OUT_BOUNDS_M))
+@pytest.mark.parametrize("clip_name", HELD_OUT_CLIPS)
 def test_shipped_weights_accuracy_on_held_out_clip(shipped, clip_name):
     """Held-out motion, exact 2D, a few drone viewpoints: MPJPE of the lifted last frame."""
     errors, baseline = [], []
@@ -178,9 +182,8 @@ def test_shipped_weights_accuracy_on_held_out_clip(shipped, clip_name):
             errors.append(scaled_mpjpe(pred, p_C[end - 1]))
             baseline.append(scaled_mpjpe(flat_baseline(uv[end - 1]), p_C[end - 1]))
     mpjpe = float(np.mean(errors))
-    assert mpjpe < HELD_OUT_BOUNDS_M[clip_name]
-    # And well below a lift that knows nothing about depth.
-    assert mpjpe < 0.7 * float(np.mean(baseline))
+    assert mpjpe < MAX_HELD_OUT_MPJPE_M
+    assert mpjpe < MAX_SHARE_OF_FLAT_BASELINE * float(np.mean(baseline))
 
 
 def _detections(uv, rate, t0=0.0):
