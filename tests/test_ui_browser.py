@@ -121,6 +121,26 @@ def _wait_status(sim, predicate, timeout, what):
     raise AssertionError(f"timed out waiting for {what}; last status: {s}")
 
 
+def _wait_sim_time(sim, target, what, stall=20.0, cap=300.0):
+    """Waits until the simulation reaches ``target`` seconds. On a loaded machine the real-time
+    loop falls behind wall time, so this fails only when the simulated time stops advancing for
+    ``stall`` wall seconds (or after ``cap``), not after a fixed wall time."""
+    start = last_change = time.monotonic()
+    last = _status(sim)["sim_time"]
+    while True:
+        s = _status(sim)
+        if s["sim_time"] >= target:
+            return s
+        now = time.monotonic()
+        if s["sim_time"] > last:
+            last, last_change = s["sim_time"], now
+        if now - last_change > stall or now - start > cap:
+            raise AssertionError(
+                f"timed out waiting for {what} (sim time {s['sim_time']} < {target}); last status: {s}"
+            )
+        time.sleep(0.05)
+
+
 def _preview_camera(frame) -> np.ndarray:
     """The three.js camera's world position in the preview, in Drake's frame (frame o)."""
     p = frame.evaluate(
@@ -216,13 +236,13 @@ def test_fly_to_view_and_track_in_a_real_browser():
             assert view["elevation_deg"] == pytest.approx(el1, abs=0.2)
             assert view["distance"] == pytest.approx(d1, rel=1e-3)
 
-            _wait_status(sim, lambda s: s["sim_time"] >= view["sim_time"] + VIEW_SETTLE, 30, "the flight")
+            _wait_sim_time(sim, view["sim_time"] + VIEW_SETTLE, "the flight")
             page.click("#track")
             s = _wait_status(sim, lambda s: len(s["commands"]) >= 2, 5, "the track command")
             track = s["commands"][1]
             assert track["mode"] == "track"
             _wait_status(sim, lambda s: s["mode"] == "tracking", 5, "tracking mode")
-            _wait_status(sim, lambda s: s["sim_time"] >= track["sim_time"] + 3.0, 20, "tracking")
+            _wait_sim_time(sim, track["sim_time"] + 3.0, "tracking")
             ARTIFACTS.mkdir(parents=True, exist_ok=True)
             screenshot = ARTIFACTS / "ui.png"
             page.screenshot(path=str(screenshot))
