@@ -91,13 +91,14 @@ def import_cmu_asfamc(root: Path, out: Path, body_rows: list) -> list:
     rows = []
     subjects = sorted((root / "data" / "CMU" / "asfamc" / "subjects").iterdir())
     files = [(s, amc) for s in subjects for amc in sorted(s.glob("*.amc"))]
+    first = {s: min(s.glob("*.amc")) for s in subjects}  # each subject's body from its first clip
     for s, amc in tqdm(files, desc="CMU ASF/AMC"):
         asf = s / f"{s.name}.asf"
         clip = mocap.import_asf_amc(asf, amc)
         name = f"cmu{amc.stem}"
         src = f"github:cyun9601/CMU-MOCAP-Data {amc.relative_to(root)} ({asf.name})"
         rows.append(save_clip(out, name, clip, src, s.name.zfill(2), CMU_TERMS))
-        if amc == sorted(s.glob("*.amc"))[0]:
+        if amc == first[s]:
             body_rows.append(
                 (f"cmu{s.name.zfill(2)}", clip.rest, f"CMU subject {s.name}: {asf.relative_to(root)}")
             )

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from ttl_drake import skeleton
+from ttl_drake.geometry import rotation_z
 from ttl_drake.motion.bodies import tree_lengths, upright_stature
 
 TARGET_FPS = 30.0
@@ -400,6 +401,11 @@ class JointMap:
     up_axis: int  # source axis pointing up in the rest pose (1 = y)
     crown_above_head_bone: float = 0.0
 
+    @property
+    def source_points(self) -> set[str]:
+        """Every source point or joint this map reads."""
+        return set(self.points.values()) | {self.head_bone} | ({self.crown} if self.crown else set())
+
 
 # The CMU ASF skeleton: a bone's point is its end.
 CMU_ASF_MAP = JointMap(
@@ -472,11 +478,11 @@ def _to_z_up(p: np.ndarray, up_axis: int) -> np.ndarray:
     return np.stack([p[..., 0], -p[..., 2], p[..., 1]], axis=-1)
 
 
-def _facing(joints: np.ndarray) -> np.ndarray:
-    """Horizontal unit facing (Z up): (left_hip - right_hip) x z."""
-    lr = skeleton.joint(joints, "left_hip") - skeleton.joint(joints, "right_hip")
-    f = np.array([lr[1], -lr[0], 0.0])
-    return f / np.linalg.norm(f)
+def _turned_to_face_x(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """``points`` turned about z so that the pose ``reference`` (14, 3) faces +x: its facing is
+    (left_hip - right_hip) x z, perpendicular to the hip line."""
+    lr = skeleton.joint(reference, "left_hip") - skeleton.joint(reference, "right_hip")
+    return points @ rotation_z(-np.arctan2(-lr[0], lr[1])).T
 
 
 def joints14(
@@ -543,13 +549,8 @@ def to_clip_frame(
     # Ground: the lowest ankle over the clip, one sole below it.
     positions = positions - np.array([0.0, 0.0, positions[:, feet, 2].min() - sole])
     rest = rest - np.array([0.0, 0.0, rest[feet, 2].min() - sole])
-    f0 = _facing(positions[0])
-    c, s = f0[0], -f0[1]
-    yaw = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    positions = positions @ yaw.T
-    f_rest = _facing(rest)
-    c, s = f_rest[0], -f_rest[1]
-    rest = rest @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
+    positions = _turned_to_face_x(positions, positions[0])
+    rest = _turned_to_face_x(rest, rest)
     pelvis0 = skeleton.mid_hip(positions[0])
     positions[..., :2] -= pelvis0[:2]
     rest[..., :2] -= skeleton.mid_hip(rest)[:2]
@@ -584,9 +585,7 @@ def import_bvh(path: Path, jmap: JointMap, unit_m: float, fps: float | None = No
         frame_time = 1.0 / fps
     p, R = bvh_world(h, motion)
     rest_p = bvh_rest(h)
-    names = set(jmap.points.values()) | {jmap.head_bone} | ({jmap.crown} if jmap.crown else set())
-    for n in names:
-        h.index(n)
+    names = jmap.source_points
     pts = {n: p[:, h.index(n)] for n in names}
     rest_pts = {n: rest_p[h.index(n)] for n in names}
     pos, rest = joints14(pts, R[:, h.index(jmap.head_bone)], rest_pts, np.eye(3), jmap)
@@ -602,7 +601,7 @@ def import_asf_amc(asf_path: Path, amc_path: Path, source_fps: float = 120.0) ->
     _, end, R = asf_world(asf, motion)
     _, rest_end, rest_R = asf_world(asf, None)
     jmap = CMU_ASF_MAP
-    used = set(jmap.points.values()) | {jmap.head_bone, jmap.crown}
+    used = jmap.source_points
     pts = {n: end[:, names.index(n)] for n in used}
     rest_pts = {n: rest_end[0, names.index(n)] for n in used}
     head = names.index(jmap.head_bone)
@@ -617,9 +616,8 @@ def rest_joints_of_bvh_header(text: str, jmap: JointMap, unit_m: float, source: 
     text = text.split("MOTION")[0] + "\nMOTION\nFrames: 0\nFrame Time: 0.0333\n"
     h, _, _ = parse_bvh(text, source)
     rest_p = bvh_rest(h)
-    names = set(jmap.points.values()) | {jmap.head_bone} | ({jmap.crown} if jmap.crown else set())
-    pts = {n: rest_p[h.index(n)][None] for n in names}
-    rest_pts = {n: rest_p[h.index(n)] for n in names}
+    rest_pts = {n: rest_p[h.index(n)] for n in jmap.source_points}
+    pts = {n: p[None] for n, p in rest_pts.items()}
     _, rest = joints14(pts, np.eye(3)[None], rest_pts, np.eye(3), jmap)
     _, rest, _ = to_clip_frame(rest[None].repeat(2, 0), rest, 30.0, unit_m)
     return rest
