@@ -5,7 +5,9 @@ Two parts, both run before calling a safety change done (not in CI: tens of minu
 1. ``mutmut`` over the pure safety code (``[tool.mutmut]`` in pyproject.toml: the limits, the
    supervisor, the frames), each mutant against the fast tests that check them by hand and
    against independent references. Prints killed / survived / no tests per module and the score
-   ``killed / (killed + survived)`` beside the target (>= 90 %), then the surviving mutants.
+   ``killed / (killed + survived)`` beside the target (>= 90 %), then the surviving mutants; each
+   one left is explained (equivalent or accepted) in ``scripts/mutation_survivors.md``, and the
+   score over the non-equivalent mutants is there too.
 2. Behaviour mutations: one hand-written break at a time of what the review found untested —
    pilot authority in the link's thread, link liveness, TCP, arming reasons, the gimbal manager,
    engagement sequencing of the pipeline, exit codes — each applied to a copy of the package and
@@ -125,6 +127,13 @@ BEHAVIOURS = [
     Behaviour("min_subject_distance from the spec dropped", VEHICLE,
               "            min_subject_distance=spec.min_subject_distance,\n", "",
               (T + "test_safety_limits_from_the_spec_by_hand",)),
+    Behaviour("a second link loss after the link came back goes unreported", VEHICLE,
+              '        and not sup.reason.startswith("link lost")\n', '        and not sup.reason.startswith("link")\n',
+              ("tests/test_safety_edges.py::test_a_stale_hold_becomes_a_link_loss_and_the_link_coming_back_is_said",)),
+    Behaviour("an engage request made while the link is down engages when it is back", VEHICLE,
+              '    if sup.phase != "connecting":\n        s = dataclasses.replace(s, engage_seen=engage_requests)',
+              '    if sup.phase != "connecting" and snap.connected:\n        s = dataclasses.replace(s, engage_seen=engage_requests)',
+              ("tests/test_safety_math.py::test_an_engage_request_while_the_link_is_down_does_not_engage_when_it_comes_back",)),
     Behaviour("the planner keeps its pre-takeoff seed", "ttl_drake/planning/planner.py",
               "        fresh = not engaged or since != seeded_for", "        fresh = False",
               ("tests/test_engagement.py",)),

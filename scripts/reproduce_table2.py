@@ -1,18 +1,29 @@
-"""Reproduces the paper's Table II: subject-oriented tracking on a slow, a medium and a fast motion.
+"""Reproduces the paper's Table II: subject-oriented tracking at the paper's three motion speeds.
 
 Paper setup: model height 1.8 m, vmax 1.5 m/s, amax 1.0 m/s^2, viewpoint 3.5 m in front of the
 subject. Each run launches the drone 3.5 m in front of the subject, initializes (sideways
 manoeuvre), switches to tracking, and films for the rest of the run. ASDV is the average speed of
 the desired viewpoint; the tracking error is the distance between the camera and the desired
 viewpoint (both as the paper defines them), averaged over the tracking phase after it settles.
-Our clips stand in for the paper's CMU clips (walk, Tai Chi, dance): a slow walk along a path,
-a slow dance turning in place (the slow upper-body motion of Tai Chi), and a dance turning fast.
 
-    python scripts/reproduce_table2.py [--duration 40] [--detector projected|blazepose] [--out runs/table2]
+On the paper's terms: the paper's CMU motions (walking, Tai Chi, dancing) had ASDVs of 0.11 /
+0.47 / 1.04 m/s. Our motions are CMU clips (subject 02's walk, held out from the lifter's
+training; a salsa of the ACRNN set for both the slow and the fast dance: no Tai Chi clip is
+shipped), and each one's speed factor is chosen *before* any simulation so that the speed of
+its *true* desired viewpoint (3.5 m in front of the true pelvis, facing the true body heading
+filtered as the mapper does) is within 3 % of the paper's ASDV (``true_asdv``, bisection on the
+factor). The table prints that true ASDV, the ASDV of the viewpoints the system actually asked
+for (which localization noise inflates), the tracking error, and what a viewer sees: the
+subject's offset from the image centre (% of the image height) and its apparent size against the
+size when tracking started.
+
+    python scripts/reproduce_table2.py [--duration 40] [--detector projected|blazepose]
+        [--raw-fixes] [--out runs/table2]
 """
 
 import argparse
 import json
+import math
 import os
 import tempfile
 from multiprocessing import Pool
@@ -20,21 +31,70 @@ from pathlib import Path
 
 import numpy as np
 
-PAPER = {"walk": (0.11, 0.12), "medium (Tai Chi stand-in)": (0.47, 0.39), "dance": (1.04, 0.53)}
-TARGET = {"walk": 0.08, "medium (Tai Chi stand-in)": 0.26, "dance": 0.35}
-MOTIONS = {
-    "walk": (
-        "clip: walk\n  speed: 0.14\n"
-        "  path: !WalkPath {waypoints: [[0, 0], [6, 0], [6, 6], [0, 6]], speed: 0.15, closed: true}"
-    ),
-    "medium (Tai Chi stand-in)": "clip: dance_b\n  speed: 0.4\n  path: !Turning {yaw_rate_deg: 6}",
-    "dance": "clip: dance_a\n  path: !Turning {yaw_rate_deg: 12}",
-}
+PAPER = {"walk": (0.11, 0.12), "slow dance (Tai Chi stand-in)": (0.47, 0.39), "dance": (1.04, 0.53)}
+TARGET = {"walk": 0.08, "slow dance (Tai Chi stand-in)": 0.26, "dance": 0.35}
+# Each motion as a function of its speed factor k: the clip's playback and the path scale together
+# (a walk's cadence with its ground speed, a dance's steps with its turning).
+WALK_CLIP_SPEED = 1.179  # m/s: cmu02_01's own pelvis speed (clips.root_speed)
+
+
+def motion_text(motion: str, k: float) -> str:
+    if motion == "walk":
+        return (
+            f"clip: cmu02_01\n  speed: {max(k / WALK_CLIP_SPEED, 0.05):.4f}\n"
+            f"  path: !WalkPath {{waypoints: [[0, 0], [40, 0]], speed: {k:.4f}}}"
+        )
+    if motion == "slow dance (Tai Chi stand-in)":
+        return (
+            f"clip: acrnn_salsa_01\n  speed: {0.5 * k:.4f}\n  path: !Turning {{yaw_rate_deg: {4.0 * k:.4f}}}"
+        )
+    playback, turning = min(1.0 * k, 5.0), 9.0 * k
+    return f"clip: acrnn_salsa_01\n  speed: {playback:.4f}\n  path: !Turning {{yaw_rate_deg: {turning:.4f}}}"
+
+
 TRACK_AT = 8.0
 SETTLE = 4.0
+VIEW_DISTANCE = 3.5
 
 
-def scenario_text(motion: str, duration: float, detector: str) -> str:
+def true_asdv(motion: str, k: float, duration: float, heading_time_constant: float = 1.2) -> float:
+    """Average speed of the true desired viewpoint over the tracking phase: 3.5 m in front of the
+    true pelvis, facing the true body heading low-passed as the mapper's heading filter."""
+    from ttl_drake import skeleton as sk
+    from ttl_drake.motion.human_motion import HumanMotion
+    from ttl_drake.scenario import LoadScenario
+
+    subject = LoadScenario(data=scenario_text(motion, k, duration, "projected")).subject
+    human = HumanMotion(subject)
+    dt = 1.0 / 30.0
+    times = np.arange(TRACK_AT + SETTLE, duration, dt)
+    heading, views = None, []
+    for t in times:
+        joints = human.joints_at(t)
+        h = sk.body_facing_heading(joints)
+        if heading is None:
+            heading = h
+        heading += (1 - math.exp(-dt / heading_time_constant)) * math.remainder(h - heading, 2 * math.pi)
+        views.append(
+            sk.mid_hip(joints) + VIEW_DISTANCE * np.array([math.cos(heading), math.sin(heading), 0.0])
+        )
+    return float(np.linalg.norm(np.diff(views, axis=0), axis=1).sum() / (times[-1] - times[0]))
+
+
+def speed_factor(motion: str, duration: float, tolerance: float = 0.03) -> tuple[float, float]:
+    """The factor k whose true ASDV is within ``tolerance`` of the paper's (bisection in log k)."""
+    goal = PAPER[motion][0]
+    lo, hi = 0.05, 5.0
+    for _ in range(30):
+        k = math.sqrt(lo * hi)
+        asdv = true_asdv(motion, k, duration)
+        if abs(asdv / goal - 1) <= tolerance:
+            break
+        lo, hi = (k, hi) if asdv < goal else (lo, k)
+    return k, asdv
+
+
+def scenario_text(motion: str, k: float, duration: float, detector: str, subject_filter: bool = True) -> str:
     det = (
         "!ProjectedDetector {noise_px: 1.0}" if detector == "projected" else "!BlazePoseDetector {mode: crop}"
     )
@@ -44,9 +104,9 @@ duration: {duration}
 camera: {res}
 subject:
   height: 1.8
-  {MOTIONS[motion]}
+  {motion_text(motion, k)}
 perception: {{detector: {det}}}
-localization: {{nav_noise_std: 0.02}}
+localization: {{nav_noise_std: 0.02, subject_filter: {str(subject_filter).lower()}}}
 budget: {{preset: paper}}
 flight: !ThroughTheLens
   start_distance: 3.5
@@ -59,7 +119,7 @@ output: {{video: false}}
 
 
 def run(args):
-    motion, duration, detector = args
+    motion, k, duration, detector, subject_filter = args
     import torch
 
     torch.set_num_threads(1)
@@ -68,7 +128,9 @@ def run(args):
 
     with tempfile.TemporaryDirectory() as out:
         summary = run_simulation(
-            LoadScenario(data=scenario_text(motion, duration, detector)), out, progress=False
+            LoadScenario(data=scenario_text(motion, k, duration, detector, subject_filter)),
+            out,
+            progress=False,
         )
         s = dict(np.load(Path(out) / "signals.npz"))
     # Desired viewpoint (the mapper's, as requested) at each log time, and the camera position.
@@ -87,11 +149,25 @@ def run(args):
     )
     pelvis = s["subject_position_W"][idx]
     distance = np.linalg.norm(camera - pelvis, axis=1)
+    # What a viewer sees: the true skeleton's centre in the image, and its apparent size (inverse
+    # distance) against the size in the first second of tracking, when the user framed the shot.
+    frames = s["frame_t"] >= track_start + SETTLE
+    uv = s["ground_truth_pixels"][frames]
+    centre_offset = np.linalg.norm(uv.mean(axis=1) - [320.0, 180.0], axis=1) / 360.0
+    framed = (t >= track_start) & (t < track_start + 1.0)
+    d_all = np.linalg.norm(state[:, 0:3] - s["subject_position_W"], axis=1)
+    d0 = float(np.median(d_all[framed])) if framed.any() else float("nan")
+    size_error = np.abs(d0 / distance - 1.0)
     return motion, {
+        "speed_factor": k,
         "asdv_mps": float(asdv),
         "tracking_error_m": float(np.mean(error)) if len(error) else float("nan"),
         "tracking_error_median_m": float(np.median(error)) if len(error) else float("nan"),
         "camera_subject_distance_m": float(np.mean(distance)) if len(distance) else float("nan"),
+        "image_centre_offset_median_pct": 100 * float(np.median(centre_offset)) if len(uv) else float("nan"),
+        "apparent_size_error_median_pct": 100 * float(np.median(size_error))
+        if len(size_error)
+        else float("nan"),
         "localization_error_median_m": (summary["localization"].get("position_error_m") or {}).get("median"),
         "height_estimate_m": summary["localization"].get("height_estimate_m"),
         "requests": summary["planning"]["requests"],
@@ -106,25 +182,48 @@ def main():
     parser.add_argument("--duration", type=float, default=40.0)
     parser.add_argument("--detector", choices=("projected", "blazepose"), default="projected")
     parser.add_argument("--out", default="runs/table2")
+    parser.add_argument(
+        "--raw-fixes",
+        action="store_true",
+        help="use the localizer's raw fixes (no subject filter), as the paper",
+    )
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(m, args.duration, args.detector) for m in MOTIONS]
+    print("choosing each motion's speed so its true ASDV is the paper's ...", flush=True)
+    factors = {}
+    for motion in PAPER:
+        factors[motion] = speed_factor(motion, args.duration)
+        print(f"  {motion}: speed factor {factors[motion][0]:.3f}, true ASDV {factors[motion][1]:.3f} m/s")
+    jobs = [(m, factors[m][0], args.duration, args.detector, not args.raw_fixes) for m in PAPER]
     print(f"running {len(jobs)} simulations of {args.duration:g} s on {os.cpu_count()} cores ...", flush=True)
     with Pool(min(len(jobs), os.cpu_count())) as pool:
         results = dict(pool.imap_unordered(run, jobs))
-    print("\nTable II: subject-oriented tracking (3.5 m frontal view, vmax 1.5 m/s, amax 1.0 m/s^2, 1.8 m)")
+    for motion, (_, asdv) in factors.items():
+        results[motion]["true_asdv_mps"] = asdv
+    filtered = "raw fixes (paper)" if args.raw_fixes else "subject filter"
     print(
-        f"{'motion':28s} {'ASDV':>6s} {'error':>7s} {'target':>7s} | {'paper ASDV':>10s} {'paper error':>11s}"
+        f"\nTable II: subject-oriented tracking (3.5 m frontal view, vmax 1.5 m/s, amax 1.0 m/s^2, 1.8 m; "
+        f"{args.detector} detector, {filtered})"
     )
-    for motion in MOTIONS:
+    print(
+        f"{'motion':30s} {'ASDV true':>9s} {'asked':>6s} {'error':>6s} {'target':>6s} {'paper':>6s} |"
+        f" {'centre off':>10s} {'size err':>8s}"
+    )
+    for motion in PAPER:
         r = results[motion]
         paper_asdv, paper_error = PAPER[motion]
         print(
-            f"{motion:28s} {r['asdv_mps']:6.2f} {r['tracking_error_m']:7.3f} {TARGET[motion]:7.2f} | "
-            f"{paper_asdv:10.2f} {paper_error:11.2f}"
+            f"{motion:30s} {r['true_asdv_mps']:9.2f} {r['asdv_mps']:6.2f} {r['tracking_error_m']:6.2f} "
+            f"{TARGET[motion]:6.2f} {paper_error:6.2f} | {r['image_centre_offset_median_pct']:9.1f}% "
+            f"{r['apparent_size_error_median_pct']:7.1f}%"
         )
-    (out / "table2.json").write_text(json.dumps({"detector": args.detector, "results": results}, indent=2))
+    print("(paper ASDV: " + ", ".join(f"{m} {a:.2f}" for m, (a, _) in PAPER.items()) + " m/s)")
+    (out / "table2.json").write_text(
+        json.dumps(
+            {"detector": args.detector, "subject_filter": not args.raw_fixes, "results": results}, indent=2
+        )
+    )
     print(f"\n(details: {out}/table2.json)")
 
 

@@ -73,7 +73,7 @@ from ttl_drake.perception.lifter import (
     normalize_poses,
     save_lifter,
 )
-from ttl_drake.skeleton import JOINT_NAMES
+from ttl_drake.skeleton import JOINT_NAMES, mid_hip, mid_shoulder
 
 # Whole clips never seen in training: a dance, a kick and a spin, motions whose nearest
 # relatives (dance_a, spinkick/punch, cartwheel) stay in the training set.
@@ -148,7 +148,7 @@ TRAIN_NOISE = NoiseModel(
     _JITTER,
     _M["swap_probability"],
     (0.25, 1.25),
-    _MEAN,
+    (),  # no view-independent offset: training with it lifted worse (issue 11, run 2)
 )
 EVAL_CLEAN = NoiseModel()
 # "BlazePose-like" 2D (issue 11's 60 mm target): the measured errors at their measured strength.
@@ -616,11 +616,23 @@ def evaluate(model: Seq2SeqLifter, eval_sets: dict) -> dict:
     return results
 
 
-def lifter_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def bone_lengths(p: torch.Tensor) -> torch.Tensor:
+    """(..., 15) lengths of ``bodies.TREE``'s bones of (..., 14, 3) poses (differentiable)."""
+    q = torch.cat([p, mid_hip(p)[..., None, :], mid_shoulder(p)[..., None, :]], dim=-2)
+    parents, children = [a for a, _ in bodies.TREE], [c for _, c in bodies.TREE]
+    return (q[..., children, :] - q[..., parents, :]).pow(2).sum(-1).add(1e-9).sqrt()
+
+
+def lifter_loss(pred: torch.Tensor, target: torch.Tensor, bone_weight: float = 0.0) -> torch.Tensor:
     """Mean per-joint distance over all frames plus the same for the last frame alone (the
-    frame PoseLifter outputs counts twice)."""
+    frame PoseLifter outputs counts twice), plus ``bone_weight`` times the mean error of the bone
+    lengths: the height comes from the lifted pose's bone lengths (``bodies.upright_stature``),
+    and a pose that is close joint by joint can still have every limb a little short."""
     err = (pred - target).pow(2).sum(-1).add(1e-9).sqrt()
-    return err.mean() + err[:, -1].mean()
+    loss = err.mean() + err[:, -1].mean()
+    if bone_weight:
+        loss = loss + bone_weight * (bone_lengths(pred) - bone_lengths(target)).abs().mean()
+    return loss
 
 
 def format_results(results: dict) -> str:
@@ -723,6 +735,7 @@ to {1.5 * _M["dropout"]:.0%} (30 % none), mirror augmentation{body}.
 
 ## Training
 {args.steps} steps, batch {args.batch}, Adam lr {args.lr} with cosine decay, seed {args.seed},
+bone-length loss weight {args.bone_weight},
 one CPU thread, {info["minutes"]:.1f} min. Final training loss (mean of the last 200 steps,
 normalized units): {info["final_loss"]:.4f}.
 
@@ -765,6 +778,7 @@ def main(argv=None):
     parser.add_argument("--no-decoder-2d", action="store_true", help="decoder sees only its last output")
     parser.add_argument("--no-body-augmentation", action="store_true", help="no limb mixing etc.")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--bone-weight", type=float, default=1.0, help="weight of the bone-length loss")
     parser.add_argument("--eval-every", type=int, default=1000)
     parser.add_argument("--eval-windows", type=int, default=1000, help="final evaluation, per held-out clip")
     parser.add_argument("--out", type=Path, default=LIFTER_WEIGHTS.parent)
@@ -808,7 +822,7 @@ def main(argv=None):
     for step in bar:
         data = synth_windows(bank, rng, args.batch, args.window, TRAIN_NOISE, body, train_people)
         x, m, y = batch_tensors(data)
-        loss = lifter_loss(model(x, m), y)
+        loss = lifter_loss(model(x, m), y, args.bone_weight)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

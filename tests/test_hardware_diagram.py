@@ -77,8 +77,10 @@ def test_hardware_diagram_flies_the_pipeline_against_the_emulator(video, tmp_pat
     # The pipeline streamed position targets (the initialization manoeuvre), all above the floor.
     assert len(emu.targets) > 40 and emu.rejected_targets == 0
     assert all(t["z"] <= -1.0 + 1e-6 for t in emu.targets)
+    # The sideways manoeuvre is a 1.2 m arc about a guess 5 m ahead (ViewpointMapper): its chord
+    # is 2 * 5 sin(1.2 / 10) = 1.197 m; the airframe is 10 cm behind the camera and turns 14 deg.
     moved = np.linalg.norm(np.array(emu.state()["p"][:2]) - [0.0, 0.0])
-    assert moved > 0.3, "the sideways initialization manoeuvre reached the vehicle"
+    assert abs(moved - 2 * 5.0 * np.sin(1.2 / 10.0)) < 0.1, moved
     assert (tmp_path / "camera.mp4").stat().st_size > 0
     # The run folder matches the simulation's: signals, timeline, plot; the outcome is clean.
     signals = np.load(tmp_path / "signals.npz")

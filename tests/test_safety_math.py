@@ -74,10 +74,12 @@ def test_projection_pushes_straight_out_of_a_subject_directly_below():
     np.testing.assert_allclose(p, [3 + math.sqrt(3), 4, 2.5], atol=1e-8)
     # 2 m above the subject is already far enough: unchanged.
     p, why = project_position([3, 4, 3.5], limits, subject=[3, 4, 1.5])
-    np.testing.assert_allclose(p, [3, 4, 3.5]) and why == []
+    np.testing.assert_allclose(p, [3, 4, 3.5])
+    assert why == []
     # The fence's centre is (10, 0): 20 m east is 5 m beyond; on the fence exactly is inside.
     p, why = project_position([30, 0, 4], LIMITS)
-    np.testing.assert_allclose(p, [15, 0, 4]) and why == ["geofence"]
+    np.testing.assert_allclose(p, [15, 0, 4])
+    assert why == ["geofence"]
     assert project_position([15, 0, 4], LIMITS)[1] == []
     assert project_position([10, 0, 9], LIMITS) == (pytest.approx(np.array([10, 0, 8.0])), ["altitude"])
 
@@ -123,9 +125,8 @@ def test_telemetry_names_what_is_missing_or_stale_and_decodes_the_gimbal():
         LinkSnapshot(time=10.0, messages=_messages(9.9, 9.95, gimbal_time=9.9)), 0.5
     )
     assert tele.good and tele.age == pytest.approx(0.1)
-    np.testing.assert_allclose(tele.state[0:3], [2, 1, 3]) and np.testing.assert_allclose(
-        tele.state[6:9], [0, 0.5, 0]
-    )
+    np.testing.assert_allclose(tele.state[0:3], [2, 1, 3])
+    np.testing.assert_allclose(tele.state[6:9], [0, 0.5, 0])
     # The gimbal at 45 deg clockwise from north (NE) and 30 deg down: W yaw 45 deg, pitch -30 deg.
     np.testing.assert_allclose(tele.gimbal_angles, np.radians([45, -30]), atol=1e-9)
     stale_gimbal = _messages(9.9, 9.95, gimbal_time=9.0)
@@ -161,6 +162,20 @@ def test_link_loss_while_engaged_holds_and_asks_for_the_hold_mode_when_back_in_o
     back = _step(lost, _snap(1.0, engagement=1))
     assert back.mode_wanted == "BRAKE" and back.control and back.reason.startswith("link back")
     assert _step(back, _snap(1.05, mode="BRAKE", engagement=1)).hold_mode_reached
+
+
+def test_an_engage_request_while_the_link_is_down_does_not_engage_when_it_comes_back():
+    """The operator pressed engage during the outage, not knowing the vehicle's state when the
+    link returns: it must hold until a request made with the link up."""
+    sup = _step(Supervision(), _snap(0.0))
+    lost = _step(sup, _snap(0.05, connected=False), requests=0)
+    down = _step(lost, _snap(0.1, connected=False), requests=1)  # pressed while the link is down
+    assert down.phase == "hold" and not down.control
+    back = _step(down, _snap(1.0, engagement=1), requests=1)
+    back = _step(back, _snap(1.05, mode="BRAKE", engagement=1), requests=1)
+    assert back.phase == "hold" and back.reason.startswith("link back")
+    again = _step(back, _snap(1.1, mode="BRAKE", engagement=1), requests=2)  # asked with the link up
+    assert again.phase in ("engaging", "engaged") and again.engagement == 2
 
 
 def test_without_engage_on_start_it_waits_and_engages_only_when_asked():
@@ -248,9 +263,8 @@ def test_every_limit_that_changed_a_request_is_named():
     sp = hover_setpoint([10.0, 0.0, 4.0])
     sp[3:9] = [np.inf, 0, 0, 0, -np.inf, 0]
     t = limit_setpoint(sp, None, [10.0, 0, 4.0], 0.0, LIMITS, 0.05)
-    np.testing.assert_allclose(t.position, [10, 0, 4]) and np.testing.assert_allclose(
-        t.velocity, 0, atol=1e-12
-    )
+    np.testing.assert_allclose(t.position, [10, 0, 4])
+    np.testing.assert_allclose(t.velocity, 0, atol=1e-12)
 
 
 def test_engaged_only_in_our_mode_armed_and_up_at_the_takeoff_height():

@@ -119,3 +119,50 @@ def test_a_left_right_flip_of_the_lifted_pose_is_rejected_twice_then_believed():
     state = dut.GetOutputPort("mapper_state").Eval(context)
     turned = abs(np.angle(np.exp(1j * (state.subject_heading - heading))))
     assert turned > np.radians(100) and state.heading_outliers == 0
+
+
+def test_a_command_while_the_subject_is_not_localized_is_refused_and_nothing_is_requested():
+    dut, context = _setup()
+    simulator = Simulator(dut, context)
+    simulator.AdvanceTo(0.15)
+    assert dut.GetOutputPort("mapper_state").Eval(context).mode == "view"
+    before = dut.GetOutputPort("viewpoint_request").Eval(context).request_id  # the manoeuvre's
+    dut.GetInputPort("localization").FixValue(context, [*SUBJECT, 1.8, LocalizationStatus.LOST, 0.0])
+    dut.GetInputPort("user_command").FixValue(context, UserCommand("view", azimuth_deg=90.0, command_id=0))
+    simulator.AdvanceTo(0.35)
+    state = dut.GetOutputPort("mapper_state").Eval(context)
+    assert state.note == "command ignored: the subject is not localized"
+    assert dut.GetOutputPort("viewpoint_request").Eval(context).request_id == before
+    # Tracking refuses as well, and hold still works (it needs no subject).
+    dut.GetInputPort("user_command").FixValue(context, UserCommand("track", command_id=1))
+    simulator.AdvanceTo(0.55)
+    assert dut.GetOutputPort("mapper_state").Eval(context).mode == "view"
+    dut.GetInputPort("user_command").FixValue(context, UserCommand("hold", command_id=2))
+    simulator.AdvanceTo(0.75)
+    assert dut.GetOutputPort("mapper_state").Eval(context).mode == "hold"
+
+
+def test_tracking_moves_the_view_with_the_subject():
+    """Eq. 8-9: the view recorded in the subject frame moves with the subject. The subject steps
+    1 m north without turning (same pose): once it has stopped, the requested camera is the old
+    one moved by the same 1 m (to within the replan distance), facing the same way."""
+    dut, context = _setup(command=UserCommand("track", command_id=0))
+    simulator = Simulator(dut, context)
+    simulator.AdvanceTo(0.35)
+    state = dut.GetOutputPort("mapper_state").Eval(context)
+    assert state.mode == "tracking"
+    # The view recorded is the one last asked for (here the initialization manoeuvre's).
+    first = dut.GetOutputPort("viewpoint_request").Eval(context)
+    step = np.array([0.0, 1.0, 0.0])
+    for k in range(1, 11):  # walks 1 m north in 1 s, then stands
+        p = SUBJECT + step * k / 10
+        dut.GetInputPort("localization").FixValue(
+            context, [*p, 1.8, LocalizationStatus.LOCALIZED, 0.35 + 0.1 * k]
+        )
+        simulator.AdvanceTo(0.35 + 0.1 * k)
+    simulator.AdvanceTo(8.0)
+    last = dut.GetOutputPort("viewpoint_request").Eval(context)
+    assert last.request_id > first.request_id
+    assert np.linalg.norm(last.camera_position_W - (first.camera_position_W + step)) <= 0.15 + 1e-6
+    assert np.cos(last.camera_yaw - first.camera_yaw) == pytest.approx(1.0)
+    np.testing.assert_allclose(last.subject_position_W, SUBJECT + step)

@@ -44,6 +44,7 @@ from ttl_drake.control.tracking_controller import TrackingController, Trajectory
 from ttl_drake.geometry import rotation_z
 from ttl_drake.localization.camera_pose_history import CameraPoseHistory
 from ttl_drake.localization.localizer import LOC_SIZE, SCALE_SIZE, ScaleEstimator, SubjectLocalizer
+from ttl_drake.localization.subject_filter import SubjectStateEstimator
 from ttl_drake.motion.human_motion import HumanMotion
 from ttl_drake.perception.detector import ProjectedKeypointDetector, SkeletonDetector2D
 from ttl_drake.perception.lifter import PoseLifter
@@ -192,7 +193,9 @@ class Pipeline:
     joints_2d: object
     pose_3d: object
     scale: object
-    localization: object
+    localization: object  # the localizer's raw per-frame fixes
+    subject: object  # what the flight uses: the filtered fixes predicted to now, or the raw ones
+    subject_state: object | None  # the filter's full state (None without the filter)
     setpoint: object  # the TrajectorySetpoint system
     aim: object  # the gimbal aim system
     abstract_loggers: dict
@@ -311,6 +314,21 @@ def _AddPipeline(
         times["localization"][1],
         size=LOC_SIZE,
     )
+    subject, subject_state = localization, None
+    if loc_spec.subject_filter:
+        # Runs between the localization's release and the viewpoint stage (negligible compute).
+        estimator = builder.AddNamedSystem(
+            "subject_state_estimator",
+            SubjectStateEstimator(
+                budgets.localization.period,
+                lost_timeout=loc_spec.lost_timeout,
+                offset=times["localization"][1] + 0.5 * _EPSILON,
+            ),
+        )
+        builder.Connect(localization, estimator.GetInputPort("localization"))
+        builder.Connect(history.get_output_port(), estimator.GetInputPort("camera_pose_history"))
+        subject = estimator.GetOutputPort("localization")
+        subject_state = estimator.GetOutputPort("subject_state")
 
     # --- Flight: scripted ground-truth orbit, or the through-the-lens loop (Sec. IV) ---------
     setpoint = builder.AddNamedSystem("trajectory_setpoint", TrajectorySetpoint())
@@ -349,7 +367,7 @@ def _AddPipeline(
         builder.Connect(engagement, mapper.GetInputPort("engagement"))
         if commands.HasInputPort("engagement"):
             builder.Connect(engagement, commands.GetInputPort("engagement"))
-        builder.Connect(localization, mapper.GetInputPort("localization"))
+        builder.Connect(subject, mapper.GetInputPort("localization"))
         builder.Connect(pose_3d, mapper.GetInputPort("pose_3d_normalized"))
         builder.Connect(history.get_output_port(), mapper.GetInputPort("camera_pose_history"))
         request = _release(
@@ -381,7 +399,7 @@ def _AddPipeline(
         )
         builder.Connect(joints_2d, aim.GetInputPort("joints_2d"))
         builder.Connect(history.get_output_port(), aim.GetInputPort("camera_pose_history"))
-        builder.Connect(localization, aim.GetInputPort("localization"))
+        builder.Connect(subject, aim.GetInputPort("localization"))
         abstract_loggers["plan_status"] = _log_abstract(
             builder,
             "plan_status",
@@ -405,7 +423,7 @@ def _AddPipeline(
             "joints_2d": joints_2d,
             "pose_3d_normalized": pose_3d,
             "scale": scale_out,
-            "localization": localization,
+            "localization": subject,  # the UI shows what the flight uses
             "mapper_state": mapper.GetOutputPort("mapper_state"),
             "plan_status": planner.GetOutputPort("plan_status"),
         }
@@ -423,7 +441,18 @@ def _AddPipeline(
             "2D joints projected from the true joints (perception.detector: !ProjectedDetector)"
         )
 
-    return Pipeline(joints_2d, pose_3d, scale_out, localization, setpoint, aim, abstract_loggers, shortcuts)
+    return Pipeline(
+        joints_2d,
+        pose_3d,
+        scale_out,
+        localization,
+        subject,
+        subject_state,
+        setpoint,
+        aim,
+        abstract_loggers,
+        shortcuts,
+    )
 
 
 def _AddWorld(builder, scenario: Scenario):
@@ -509,7 +538,7 @@ def MakeSimDiagram(
     builder.Connect(vehicle.GetOutputPort("X_WC"), writer.GetInputPort("X_WC"))
     builder.Connect(human.GetOutputPort("joints_W"), writer.GetInputPort("joints_W"))
     builder.Connect(joints_2d, writer.GetInputPort("joints_2d"))
-    builder.Connect(localization, writer.GetInputPort("localization"))
+    builder.Connect(pipe.subject, writer.GetInputPort("localization"))
 
     period = 1.0 / scenario.output.log_rate
     loggers = {
@@ -523,6 +552,8 @@ def MakeSimDiagram(
         "scale": LogVectorOutput(scale_out, builder, period),
         "localization": LogVectorOutput(localization, builder, period),
     }
+    if pipe.subject_state is not None:
+        loggers["subject_state"] = LogVectorOutput(pipe.subject_state, builder, period)
     for name, logger in loggers.items():
         logger.set_name(f"log_{name}")
     # The perception results, once per frame, just after their release.
@@ -607,7 +638,7 @@ def MakeHardwareDiagram(
     pipe = _AddPipeline(builder, scenario, budgets, times, vehicle, (0.0, -0.2), user_commands=user_commands)
     # The vehicle keeps its distance to the localized subject (safety limits): pelvis position.
     demux = builder.AddNamedSystem("localization_position", Demultiplexer([3, LOC_SIZE - 3]))
-    builder.Connect(pipe.localization, demux.get_input_port())
+    builder.Connect(pipe.subject, demux.get_input_port())
     builder.Connect(demux.get_output_port(0), vehicle.GetInputPort("subject_position_W"))
     writer = builder.AddNamedSystem(
         "video_writer",
@@ -628,7 +659,7 @@ def MakeHardwareDiagram(
     truth = human.GetOutputPort("joints_W") if rendered else no_truth.get_output_port()
     builder.Connect(truth, writer.GetInputPort("joints_W"))
     builder.Connect(pipe.joints_2d, writer.GetInputPort("joints_2d"))
-    builder.Connect(pipe.localization, writer.GetInputPort("localization"))
+    builder.Connect(pipe.subject, writer.GetInputPort("localization"))
     period = 1.0 / scenario.output.log_rate
     loggers = {
         "vehicle_state": LogVectorOutput(vehicle.GetOutputPort("vehicle_state"), builder, period),
@@ -639,6 +670,8 @@ def MakeHardwareDiagram(
         "scale": LogVectorOutput(pipe.scale, builder, period),
         "localization": LogVectorOutput(pipe.localization, builder, period),
     }
+    if pipe.subject_state is not None:
+        loggers["subject_state"] = LogVectorOutput(pipe.subject_state, builder, period)
     if rendered:
         loggers["subject_position_W"] = LogVectorOutput(
             human.GetOutputPort("subject_position_W"), builder, period

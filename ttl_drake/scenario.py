@@ -243,6 +243,10 @@ class LocalizationSpec:
     nav_period: float = _bounded(0.02, 0.001, 1.0)
     # No usable detection for this long: status LOST [s].
     lost_timeout: float = _bounded(1.0, 0.05, 60.0)
+    # Filter the per-frame fixes into a position and velocity predicted to now (a constant-velocity
+    # Kalman filter with outlier gating: ttl_drake/localization/subject_filter.py); false uses each
+    # fix raw, as the paper does.
+    subject_filter: bool = True
 
 
 @dataclass(kw_only=True)

@@ -15,6 +15,12 @@ from tqdm import tqdm
 
 from ttl_drake import skeleton as sk
 from ttl_drake.diagrams import MakeSimDiagram, SimDiagram
+from ttl_drake.localization.subject_filter import (
+    STATE_ACCEPTED,
+    STATE_POSITION_STD,
+    STATE_REJECTED,
+    STATE_STATUS,
+)
 from ttl_drake.scenario import Scenario
 
 
@@ -143,6 +149,25 @@ def _abstract_signals(name: str, samples) -> dict[str, np.ndarray]:
     return out
 
 
+def _estimate_errors(estimate: np.ndarray, truth: np.ndarray) -> dict | None:
+    """Error of a localization-layout log against the true pelvis, and its jitter: how much the
+    estimate's step between two updates differs from the subject's true step (zero for a
+    perfect estimate, whatever the subject does)."""
+    localized = estimate[:, 4] == 1
+    if not localized.any():
+        return None
+    error = np.linalg.norm(estimate[localized, 0:3] - truth[localized], axis=1)
+    # The samples where the estimate changed (one per update), compared update to update.
+    changed = np.flatnonzero(np.any(np.diff(estimate[:, 0:3], axis=0) != 0, axis=1) & localized[1:]) + 1
+    jitter = np.linalg.norm(np.diff(estimate[changed, 0:3], axis=0) - np.diff(truth[changed], axis=0), axis=1)
+    return {
+        "median": _r(np.median(error)),
+        "mean": _r(error.mean()),
+        "max": _r(error.max()),
+        "jitter_median": _r(np.median(jitter)) if len(jitter) else None,
+    }
+
+
 def _localization_summary(s: dict[str, np.ndarray], true_height: float) -> dict:
     loc, centre = s["localization"], s["skeleton_centre_W"]
     t = s["localization_t"]
@@ -158,12 +183,15 @@ def _localization_summary(s: dict[str, np.ndarray], true_height: float) -> dict:
     }
     if out["height_estimate_m"] is not None:
         out["height_error_m"] = _r(out["height_estimate_m"] - true_height)
-    if localized.any():
-        error = np.linalg.norm(loc[localized, 0:3] - centre[localized], axis=1)
-        out["position_error_m"] = {
-            "median": _r(np.median(error)),
-            "mean": _r(error.mean()),
-            "max": _r(error.max()),
+    errors = _estimate_errors(loc, centre)
+    if errors is not None:
+        out["position_error_m"] = errors  # the raw per-frame fixes, ~0.35 s old when they arrive
+    if "subject_state" in s:
+        state = s["subject_state"]
+        out["filtered"] = {
+            "position_error_m": _estimate_errors(state[:, :6], centre),  # predicted to now
+            "fixes_accepted": int(state[-1, STATE_ACCEPTED]),
+            "fixes_rejected": int(state[-1, STATE_REJECTED]),
         }
     return out
 
@@ -198,7 +226,20 @@ def _planning_summary(s: dict[str, np.ndarray]) -> dict | None:
         "responses": _responses(s),
         "infeasible": [{"request": k, "reason": r} for k, (ok, r) in handled.items() if not ok],
         "modes": [{"t": _r(t), "mode": m} for t, m in changes],
+        "tracking_request_steps_m": _tracking_request_steps(s),
     }
+
+
+def _tracking_request_steps(s: dict[str, np.ndarray]) -> dict | None:
+    """How far each new tracking request's camera position is from the one before it: a smooth
+    shot asks for nearby viewpoints (issue 12's target: no step over 0.2 m)."""
+    tracking = s["mapper_state_mode"] == "tracking"
+    ids, desired = s["mapper_state_request_id"], s["mapper_state_desired_W"]
+    new = np.flatnonzero(tracking[1:] & (np.diff(ids) > 0)) + 1
+    if len(new) < 2:
+        return None
+    steps = np.linalg.norm(np.diff(desired[new], axis=0), axis=1)
+    return {"requests": int(len(new)), "median": _r(np.median(steps)), "max": _r(steps.max())}
 
 
 def _responses(s: dict[str, np.ndarray]) -> list[dict]:
@@ -319,7 +360,11 @@ def plot_flight(s: dict[str, np.ndarray], filename: Path) -> None:
     loc = s["localization"]
     localized = loc[:, 4] == 1
     if localized.any():
-        a.plot(loc[localized, 0], loc[localized, 1], "m.", ms=3, label="subject (localized)")
+        a.plot(loc[localized, 0], loc[localized, 1], "m.", ms=3, label="subject (raw fixes)")
+    if "subject_state" in s:
+        f = s["subject_state"]
+        ok = f[:, STATE_STATUS] == 1
+        a.plot(f[ok, 0], f[ok, 1], "g-", lw=1, label="subject (filtered)")
     if "mapper_state_desired_W" in s:
         d = s["mapper_state_desired_W"]
         a.plot(d[:, 0], d[:, 1], "kx", ms=5, label="requested viewpoints")
@@ -349,7 +394,17 @@ def plot_flight(s: dict[str, np.ndarray], filename: Path) -> None:
     a = ax[2, 0]
     t_loc = s["localization_t"]
     error = np.linalg.norm(loc[:, 0:3] - s["skeleton_centre_W"], axis=1)
-    a.plot(t_loc[localized], error[localized], "m", label="localization error [m]")
+    a.plot(t_loc[localized], error[localized], "m", lw=1, label="raw fix error [m]")
+    if "subject_state" in s:
+        f, t_f = s["subject_state"], s["subject_state_t"]
+        ok = f[:, STATE_STATUS] == 1
+        f_error = np.linalg.norm(f[:, 0:3] - s["skeleton_centre_W"], axis=1)
+        a.plot(t_f[ok], f_error[ok], "g", label="filtered error [m]")
+        a.plot(
+            t_f[ok], np.linalg.norm(f[ok][:, STATE_POSITION_STD], axis=1), "g:", label="filter 1-sigma [m]"
+        )
+        rejected = np.flatnonzero(np.diff(f[:, STATE_REJECTED]) > 0) + 1
+        a.plot(t_f[rejected], np.zeros(len(rejected)), "rv", ms=5, label="fix rejected")
     a.plot(
         s["scale_t"],
         np.where(s["scale"][:, 2] > 0.5, s["scale"][:, 1], np.nan),

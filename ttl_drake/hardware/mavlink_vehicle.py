@@ -486,9 +486,13 @@ def supervise(
     elif sup.phase == "hold" and engage_now and snap.connected and tele.good and offboard is not None:
         s = dataclasses.replace(s, phase="engaging")
     elif (
-        sup.phase == "hold" and sup.took_control and not snap.connected and not sup.reason.startswith("link")
+        sup.phase == "hold"
+        and sup.took_control
+        and not snap.connected
+        and not sup.reason.startswith("link lost")
     ):
-        # A hold for stale telemetry becomes a link loss; what to do is decided once it is back.
+        # A hold for stale telemetry becomes a link loss, and so does a new loss after the link came
+        # back ("link back ..."); what to do is decided once it is back.
         s = dataclasses.replace(s, reason="link lost; hold until RequestEngage()", hold_mode_reached=False)
     elif sup.phase == "hold" and sup.reason.startswith("link lost") and snap.connected:
         s = dataclasses.replace(s, reason="link back after a loss; holding until RequestEngage()")
