@@ -778,7 +778,7 @@ def main(argv=None):
     parser.add_argument("--no-decoder-2d", action="store_true", help="decoder sees only its last output")
     parser.add_argument("--no-body-augmentation", action="store_true", help="no limb mixing etc.")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--bone-weight", type=float, default=1.0, help="weight of the bone-length loss")
+    parser.add_argument("--bone-weight", type=float, default=0.0, help="weight of the bone-length loss")
     parser.add_argument("--eval-every", type=int, default=1000)
     parser.add_argument("--eval-windows", type=int, default=1000, help="final evaluation, per held-out clip")
     parser.add_argument("--out", type=Path, default=LIFTER_WEIGHTS.parent)

@@ -216,3 +216,22 @@ def test_the_prediction_stops_at_its_horizon():
     out = h.feed(_fix(_walk(3.8), 3.8), 6.0)  # 2.2 s with no new fix
     # Predicted 0.5 s past the last fix at 0.85 m/s, not 2.2 s.
     np.testing.assert_allclose(out[STATE_POSITION], _walk(4.3), atol=0.05)
+
+
+def test_a_lost_subject_is_held_then_reacquired_where_it_reappears():
+    h = Harness()
+    p = np.array([1.0, 0.0, 0.95])
+    for k in range(10):
+        out = h.feed(_fix(p, 0.2 * k), 0.2 * k + 0.05)
+    out = h.feed(_fix(p, 1.8), 5.0)  # no detection for 3 s: lost, held where it was
+    assert out[STATE_STATUS] == LocalizationStatus.LOST
+    np.testing.assert_allclose(out[STATE_POSITION], p, atol=0.05)
+    elsewhere = p + np.array([2.0, 1.5, 0.0])  # it walked off while unseen
+    reacquired_after = None
+    for fixes, t in enumerate([5.2, 5.4, 5.6, 5.8], start=1):
+        out = h.feed(_fix(elsewhere, t), t + 0.05)
+        if out[STATE_STATUS] == LocalizationStatus.LOCALIZED and np.linalg.norm(out[0:3] - elsewhere) < 0.1:
+            reacquired_after = fixes
+            break
+    # Within four fixes: at worst three rejections, then the fourth restarts the filter there.
+    assert reacquired_after is not None and reacquired_after <= 4
