@@ -47,7 +47,7 @@ from ttl_drake.planning.min_snap import (  # noqa: E402
 )
 from ttl_drake.planning.waypoints import slerp_waypoints  # noqa: E402
 
-TARGET_MS = 3.0
+TARGET_MS = 1.5  # issue 12: a full plan (the feasibility loop included)
 PAPER_MS = 33.87
 
 

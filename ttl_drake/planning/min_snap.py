@@ -44,6 +44,7 @@ Formulation (the choices the paper leaves open):
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -179,6 +180,12 @@ def _falling_factorial(j: np.ndarray, k: int) -> np.ndarray:
     return np.where(j >= k, out, 0.0)
 
 
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)  # cached: shared by every caller
+    return array
+
+
+@functools.cache
 def snap_hessian(degree: int = 7, order: int = SNAP_ORDER) -> np.ndarray:
     """``Qhat`` with ``int_0^1 (d^order f / dtau^order)^2 dtau = c^T Qhat c`` for ``f = sum c_j tau^j``."""
     j = np.arange(degree + 1)
@@ -186,15 +193,16 @@ def snap_hessian(degree: int = 7, order: int = SNAP_ORDER) -> np.ndarray:
     power = j[:, None] + j[None, :] - 2 * order + 1
     with np.errstate(divide="ignore", invalid="ignore"):
         hessian = np.outer(factor, factor) / power
-    return np.where((j[:, None] >= order) & (j[None, :] >= order), hessian, 0.0)
+    return _read_only(np.where((j[:, None] >= order) & (j[None, :] >= order), hessian, 0.0))
 
 
+@functools.cache
 def _derivative_row(degree: int, order: int, tau: float) -> np.ndarray:
     """Row ``r`` with ``d^order/dtau^order sum c_j tau^j = r . c`` at ``tau`` (0 or 1)."""
     j = np.arange(degree + 1)
     factor = _falling_factorial(j, order)
     exponent = np.maximum(j - order, 0)
-    return factor * float(tau) ** exponent
+    return _read_only(factor * float(tau) ** exponent)
 
 
 def _check_layout(durations, waypoints, start_derivatives, degree, continuity):
@@ -469,15 +477,17 @@ def trapezoidal_segment_times(
     return np.maximum(np.maximum(position_times, yaw_times), limits.min_segment_time)
 
 
-def _basis(degree: int, samples: int) -> list[np.ndarray]:
-    """(samples, n + 1) matrices of tau^j and its first two tau-derivatives on [0, 1]."""
+@functools.cache
+def _basis(degree: int, samples: int) -> tuple[np.ndarray, ...]:
+    """(n + 1, samples) matrices of tau^j and its first two tau-derivatives on [0, 1] (transposed,
+    to multiply coefficient rows)."""
     tau = np.linspace(0.0, 1.0, samples)
     j = np.arange(degree + 1)
     out = []
     for order in range(3):
         factor = _falling_factorial(j, order)
-        out.append(factor * tau[:, None] ** np.maximum(j - order, 0))
-    return out
+        out.append(_read_only(np.ascontiguousarray((factor * tau[:, None] ** np.maximum(j - order, 0)).T)))
+    return tuple(out)
 
 
 def _peak(values: np.ndarray) -> float:
@@ -516,9 +526,10 @@ def _check_limits(
     """Samples x, y, z of every segment on a tau grid (both ends included) and checks the limits."""
     b0, b1, b2 = _basis(coefficients.shape[2] - 1, samples_per_segment)
     xyz = coefficients[:, :3, :]
-    position = np.einsum("kj,mdj->mkd", b0, xyz)
-    velocity = np.einsum("kj,mdj->mkd", b1, xyz) / durations[:, None, None]
-    acceleration = np.einsum("kj,mdj->mkd", b2, xyz) / durations[:, None, None] ** 2
+    # (M, 3, n + 1) @ (n + 1, K) -> (M, 3, K) -> (M, K, 3): samples of every segment.
+    position = (xyz @ b0).transpose(0, 2, 1)
+    velocity = (xyz @ b1).transpose(0, 2, 1) / durations[:, None, None]
+    acceleration = (xyz @ b2).transpose(0, 2, 1) / durations[:, None, None] ** 2
     max_speed = _peak(np.linalg.norm(velocity, axis=2))
     max_accel = _peak(np.linalg.norm(acceleration, axis=2))
     start = xyz[0, :, 0]
