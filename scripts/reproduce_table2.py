@@ -22,6 +22,7 @@ size when tracking started.
 """
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -35,13 +36,21 @@ PAPER = {"walk": (0.11, 0.12), "slow dance (Tai Chi stand-in)": (0.47, 0.39), "d
 TARGET = {"walk": 0.08, "slow dance (Tai Chi stand-in)": 0.26, "dance": 0.35}
 # Each motion as a function of its speed factor k: the clip's playback and the path scale together
 # (a walk's cadence with its ground speed, a dance's steps with its turning).
-WALK_CLIP_SPEED = 1.179  # m/s: cmu02_01's own pelvis speed (clips.root_speed)
+WALK_CLIP = "cmu02_01"
+
+
+@functools.cache
+def _walk_clip_speed() -> float:
+    """The walk clip's own pelvis speed [m/s]: playback at k / it keeps the feet from sliding."""
+    from ttl_drake.motion.clips import load_clip, root_speed
+
+    return root_speed(load_clip(WALK_CLIP))
 
 
 def motion_text(motion: str, k: float) -> str:
     if motion == "walk":
         return (
-            f"clip: cmu02_01\n  speed: {max(k / WALK_CLIP_SPEED, 0.05):.4f}\n"
+            f"clip: {WALK_CLIP}\n  speed: {max(k / _walk_clip_speed(), 0.05):.4f}\n"
             f"  path: !WalkPath {{waypoints: [[0, 0], [40, 0]], speed: {k:.4f}}}"
         )
     if motion == "slow dance (Tai Chi stand-in)":

@@ -25,7 +25,6 @@ import numpy as np
 from pydrake.systems.analysis import Simulator
 
 from ttl_drake.hardware.config import MavlinkVehicle
-from ttl_drake.localization.subject_filter import STATE_POSITION_STD, STATE_REJECTED, STATE_STATUS
 from ttl_drake.scenario import Scenario, ScenarioError, ValidateScenario
 
 # `ttl-drake fly` exit codes besides 0 (and 2: an invalid scenario).
@@ -228,6 +227,8 @@ def plot_flight(s: dict[str, np.ndarray], scenario: Scenario, filename: Path) ->
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from ttl_drake.simulate import plot_subject_filter_errors, plot_subject_filter_path
+
     spec = scenario.vehicle
     state, setpoint, t = s["vehicle_state"], s["setpoint"], s["vehicle_state_t"]
     fig, ax = plt.subplots(3, 2, figsize=(12, 11))
@@ -238,10 +239,7 @@ def plot_flight(s: dict[str, np.ndarray], scenario: Scenario, filename: Path) ->
     localized = loc[:, 4] == 1 if len(loc) else np.zeros(0, bool)
     if localized.any():
         a.plot(loc[localized, 0], loc[localized, 1], "m.", ms=3, label="subject (raw fixes)")
-    if "subject_state" in s and len(s["subject_state"]):
-        f = s["subject_state"]
-        ok = f[:, STATE_STATUS] == 1
-        a.plot(f[ok, 0], f[ok, 1], "g-", lw=1, label="subject (filtered)")
+    plot_subject_filter_path(a, s)
     if "subject_position_W" in s:
         subject = s["subject_position_W"]
         a.plot(subject[:, 0], subject[:, 1], "r", label="subject (rendered)")
@@ -284,19 +282,11 @@ def plot_flight(s: dict[str, np.ndarray], scenario: Scenario, filename: Path) ->
         truth = np.column_stack([np.interp(s["localization_t"], t_subject, subject[:, i]) for i in range(3)])
         error = np.linalg.norm(loc[:, 0:3] - truth, axis=1)
         a.plot(s["localization_t"][localized], error[localized], "m", lw=1, label="raw fix error [m]")
-    if "subject_state" in s and len(s["subject_state"]):
-        f, t_f = s["subject_state"], s["subject_state_t"]
-        ok = f[:, STATE_STATUS] == 1
-        a.plot(
-            t_f[ok], np.linalg.norm(f[ok][:, STATE_POSITION_STD], axis=1), "g:", label="filter 1-sigma [m]"
-        )
-        rejected = np.flatnonzero(np.diff(f[:, STATE_REJECTED]) > 0) + 1
-        a.plot(t_f[rejected], np.zeros(len(rejected)), "rv", ms=5, label="fix rejected")
-        if "subject_position_W" in s:
-            subject, t_subject = s["subject_position_W"], s["subject_position_W_t"]
-            truth = np.column_stack([np.interp(t_f, t_subject, subject[:, i]) for i in range(3)])
-            f_error = np.linalg.norm(f[:, 0:3] - truth, axis=1)
-            a.plot(t_f[ok], f_error[ok], "g", label="filtered error [m]")
+    truth = None
+    if "subject_state" in s and "subject_position_W" in s:
+        subject, t_subject = s["subject_position_W"], s["subject_position_W_t"]
+        truth = np.column_stack([np.interp(s["subject_state_t"], t_subject, subject[:, i]) for i in range(3)])
+    plot_subject_filter_errors(a, s, truth)
     a.set(xlabel="t [s]", title="Localization")
     a.legend(fontsize=8)
     fig.tight_layout()

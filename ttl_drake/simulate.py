@@ -15,6 +15,7 @@ from tqdm import tqdm
 
 from ttl_drake import skeleton as sk
 from ttl_drake.diagrams import MakeSimDiagram, SimDiagram
+from ttl_drake.localization.localizer import LocalizationStatus
 from ttl_drake.localization.subject_filter import (
     STATE_ACCEPTED,
     STATE_POSITION_STD,
@@ -343,6 +344,28 @@ def write_diagram_picture(sim: SimDiagram, out: Path) -> None:
         subprocess.run(["dot", "-Tsvg", str(dot), "-o", str(out / "diagram.svg")], check=False)
 
 
+def plot_subject_filter_path(a, s: dict[str, np.ndarray]) -> None:
+    """The filtered subject path in a top view (nothing without the filter's log)."""
+    if "subject_state" in s and len(s["subject_state"]):
+        f = s["subject_state"]
+        ok = f[:, STATE_STATUS] == LocalizationStatus.LOCALIZED
+        a.plot(f[ok, 0], f[ok, 1], "g-", lw=1, label="subject (filtered)")
+
+
+def plot_subject_filter_errors(a, s: dict[str, np.ndarray], truth: np.ndarray | None) -> None:
+    """The filter's 1-sigma, its rejected fixes and, given the true pelvis at the filter's log
+    times, its error (simulation and software in the loop; a real flight has no truth)."""
+    if "subject_state" not in s or not len(s["subject_state"]):
+        return
+    f, t_f = s["subject_state"], s["subject_state_t"]
+    ok = f[:, STATE_STATUS] == LocalizationStatus.LOCALIZED
+    if truth is not None:
+        a.plot(t_f[ok], np.linalg.norm(f[ok, 0:3] - truth[ok], axis=1), "g", label="filtered error [m]")
+    a.plot(t_f[ok], np.linalg.norm(f[ok][:, STATE_POSITION_STD], axis=1), "g:", label="filter 1-sigma [m]")
+    rejected = np.flatnonzero(np.diff(f[:, STATE_REJECTED]) > 0) + 1
+    a.plot(t_f[rejected], np.zeros(len(rejected)), "rv", ms=5, label="fix rejected")
+
+
 def plot_flight(s: dict[str, np.ndarray], filename: Path) -> None:
     import matplotlib
 
@@ -361,10 +384,7 @@ def plot_flight(s: dict[str, np.ndarray], filename: Path) -> None:
     localized = loc[:, 4] == 1
     if localized.any():
         a.plot(loc[localized, 0], loc[localized, 1], "m.", ms=3, label="subject (raw fixes)")
-    if "subject_state" in s:
-        f = s["subject_state"]
-        ok = f[:, STATE_STATUS] == 1
-        a.plot(f[ok, 0], f[ok, 1], "g-", lw=1, label="subject (filtered)")
+    plot_subject_filter_path(a, s)
     if "mapper_state_desired_W" in s:
         d = s["mapper_state_desired_W"]
         a.plot(d[:, 0], d[:, 1], "kx", ms=5, label="requested viewpoints")
@@ -395,16 +415,7 @@ def plot_flight(s: dict[str, np.ndarray], filename: Path) -> None:
     t_loc = s["localization_t"]
     error = np.linalg.norm(loc[:, 0:3] - s["skeleton_centre_W"], axis=1)
     a.plot(t_loc[localized], error[localized], "m", lw=1, label="raw fix error [m]")
-    if "subject_state" in s:
-        f, t_f = s["subject_state"], s["subject_state_t"]
-        ok = f[:, STATE_STATUS] == 1
-        f_error = np.linalg.norm(f[:, 0:3] - s["skeleton_centre_W"], axis=1)
-        a.plot(t_f[ok], f_error[ok], "g", label="filtered error [m]")
-        a.plot(
-            t_f[ok], np.linalg.norm(f[ok][:, STATE_POSITION_STD], axis=1), "g:", label="filter 1-sigma [m]"
-        )
-        rejected = np.flatnonzero(np.diff(f[:, STATE_REJECTED]) > 0) + 1
-        a.plot(t_f[rejected], np.zeros(len(rejected)), "rv", ms=5, label="fix rejected")
+    plot_subject_filter_errors(a, s, s.get("skeleton_centre_W"))
     a.plot(
         s["scale_t"],
         np.where(s["scale"][:, 2] > 0.5, s["scale"][:, 1], np.nan),

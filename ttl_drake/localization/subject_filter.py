@@ -115,7 +115,6 @@ class FilterState:
     accepted: int = 0
     rejected: int = 0
     consecutive_rejections: int = 0
-    last_d2: float = float("nan")
 
 
 class SubjectStateEstimator(LeafSystem):
@@ -222,17 +221,15 @@ class SubjectStateEstimator(LeafSystem):
                 fix_time=t_fix,
                 accepted=s.accepted + 1,
                 consecutive_rejections=0,
-                last_d2=float("nan"),
             )
         x, P = predict(s.x, s.P, t_fix - s.time, c.acceleration_std)
-        x, P, accepted, d2 = update(x, P, z, R, c.gate)
+        x, P, accepted, _ = update(x, P, z, R, c.gate)
         if not accepted:
             return replace(
                 s,
                 fix_time=t_fix,
                 rejected=s.rejected + 1,
                 consecutive_rejections=s.consecutive_rejections + 1,
-                last_d2=d2,
             )
         return replace(
             s,
@@ -242,5 +239,4 @@ class SubjectStateEstimator(LeafSystem):
             fix_time=t_fix,
             accepted=s.accepted + 1,
             consecutive_rejections=0,
-            last_d2=d2,
         )
