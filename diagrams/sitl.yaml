@@ -2,6 +2,7 @@
 # renderer from the pose the autopilot reports (LOCAL_POSITION_NED, attitude, gimbal attitude).
 # Rehearse a shot with it before flying:
 #   ttl-drake fly diagrams/sitl.yaml                      # ArduCopter SITL on tcp:127.0.0.1:5760
+#   ttl-drake fly diagrams/sitl.yaml --ui                 # ... from the browser (the UI's commands)
 #   ttl-drake fly diagrams/sitl.yaml --mavlink udpin:127.0.0.1:14540 --autopilot px4   # PX4 SIH
 # The world is the autopilot's local frame (x east, y north, z up; origin = its home): the
 # subject dances 6 m east of home, facing the drone, which takes off facing east. The scripted
@@ -12,6 +13,10 @@ camera: {width: 640, height: 360, fov_y_deg: 50.0, processing_width: 304, proces
 subject:
   clip: dance_b
   height: 1.75
+  # A slow dance: at full speed, from 6 m on this 640x360 camera, every scale window was rejected
+  # (heights below 1.4 m, the lifter's bias: issue 11), so the subject was never localized and the
+  # scripted views were never flown (simulated: 0 of 30 s localized at speed 1, from 7.5 s at 0.3).
+  speed: 0.3
   path: !Standing {position: [6.0, 0.0], heading_deg: 180.0}
 perception:
   detector: !BlazePoseDetector {mode: crop}

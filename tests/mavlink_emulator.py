@@ -29,7 +29,9 @@ offboard rules), not a flight stack:
   vehicle-frame q with GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME). MAV_CMD_DO_MOUNT_CONTROL (yaw
   relative to the heading) as the fallback; either can be switched off.
 * MAVLink 2 signing (``signing_key``): outgoing signed, unsigned incoming rejected (counted).
-* EXTENDED_SYS_STATE (landed state: on the ground below 0.2 m, else in air) when asked for.
+* EXTENDED_SYS_STATE (landed state: on the ground below 0.2 m, else in air), SYS_STATUS (a
+  battery draining 1 % a minute from 90 %) and GPS_RAW_INT (3D fix, 14 satellites) when asked for.
+* LAND / AUTO.LAND: straight down at 0.5 m/s, disarmed on touchdown.
 * The pilot: ``pilot_mode(name)`` (an RC mode switch) and ``pilot_disarm()`` take effect at once
   and show in an immediate HEARTBEAT. ``gimbal_needs_configure``: PITCHYAW is DENIED until
   MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE gave control to the sender (PX4's gimbal manager).
@@ -63,7 +65,12 @@ def px4_mode(main: int, sub: int = 0) -> int:
     return main << 16 | sub << 24
 
 
-PX4_MODES = {"POSCTL": px4_mode(3), "OFFBOARD": px4_mode(6), "AUTO.LOITER": px4_mode(4, 3)}
+PX4_MODES = {
+    "POSCTL": px4_mode(3),
+    "OFFBOARD": px4_mode(6),
+    "AUTO.LOITER": px4_mode(4, 3),
+    "AUTO.LAND": px4_mode(4, 6),
+}
 _G = 9.81
 
 
@@ -303,6 +310,8 @@ class VehicleEmulator:
                 R.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
                 R.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS,
                 R.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+                R.MAVLINK_MSG_ID_SYS_STATUS,
+                R.MAVLINK_MSG_ID_GPS_RAW_INT,
             }
             if msg_id not in known:
                 return R.MAV_RESULT_UNSUPPORTED
@@ -427,6 +436,11 @@ class VehicleEmulator:
                     yaw_t = t["yaw"] if not m & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE else None
                 elif flying:
                     p_t = self.p.copy()
+            elif self.mode in ("LAND", "AUTO.LAND"):
+                # Straight down at 0.5 m/s; disarmed on touchdown, as both autopilots do.
+                p_t = np.array([self.p[0], self.p[1], min(0.0, self.p[2] + 0.5 * self.tau)])
+                if not self.airborne:
+                    self.armed = False
             elif self.airborne:
                 p_t = self.hold_point  # BRAKE, LOITER, AUTO.LOITER, or GUIDED without a target
         v_old = self.v.copy()
@@ -475,6 +489,12 @@ class VehicleEmulator:
         elif msg_id == R.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             landed = R.MAV_LANDED_STATE_IN_AIR if self.airborne else R.MAV_LANDED_STATE_ON_GROUND
             mav.extended_sys_state_send(R.MAV_VTOL_STATE_UNDEFINED, landed)
+        elif msg_id == R.MAVLINK_MSG_ID_SYS_STATUS:
+            # A 4S battery draining 1 % a minute from 90 %.
+            remaining = max(0, int(90 - (time.monotonic() - self._t0) / 60.0))
+            mav.sys_status_send(0, 0, 0, 500, int(14000 + 25 * remaining), 1200, remaining, 0, 0, 0, 0, 0, 0)
+        elif msg_id == R.MAVLINK_MSG_ID_GPS_RAW_INT:
+            mav.gps_raw_int_send(t * 1000, 3, -353632620, 1491652370, 584000, 80, 120, 0, 0, 14)
         elif msg_id == R.MAVLINK_MSG_ID_LOCAL_POSITION_NED and "LOCAL_POSITION_NED" not in self.paused:
             p = np.full(3, np.nan) if self.nan_position else self.p
             mav.local_position_ned_send(t, *map(float, p), *map(float, self.v))

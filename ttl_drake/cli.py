@@ -35,22 +35,9 @@ def _simulate(args) -> int:
         print(f"Meshcat: {meshcat.web_url()}")
     ui = None
     if args.ui:
-        import torch
-
-        # Real time on 2 shared cores: torch's second thread makes each lift ~100x slower
-        # (spin-waiting for a busy core) instead of faster.
-        torch.set_num_threads(1)
-        # The page's server threads wait for the GIL while the simulation holds it: hand it over
-        # every millisecond (default 5 ms) so a click reaches the UI's queue within a few ms.
-        sys.setswitchinterval(0.001)
-        from ttl_drake.ui import MakeThroughTheLensUI
-
-        try:
-            ui = MakeThroughTheLensUI(scenario, host=args.host, port=args.port, log_folder=out)
-        except OSError as e:
-            print(f"ttl-drake: cannot serve the UI on {args.host}:{args.port}: {e}", file=sys.stderr)
+        ui = _start_ui(scenario, args, out)
+        if ui is None:
             return 2
-        print(f"Through-the-lens UI: {ui.url}", flush=True)
     print(f"Simulating {args.scenario or DEFAULT_SCENARIO} for {scenario.duration:g} s -> {out}/", flush=True)
     try:
         summary = run_simulation(
@@ -64,6 +51,30 @@ def _simulate(args) -> int:
     )
     print(f"Wrote {out}/: camera.mp4, signals.npz, flight.png, summary.json, diagram.dot")
     return 0
+
+
+def _start_ui(scenario, args, out: Path, **kwargs):
+    """The browser UI on ``args.host``:``args.port`` (None, with the reason on stderr, if it cannot
+    listen there); prints its URL (with the access token off loopback)."""
+    import torch
+
+    # Real time on 2 shared cores: torch's second thread makes each lift ~100x slower
+    # (spin-waiting for a busy core) instead of faster.
+    torch.set_num_threads(1)
+    # The page's server threads wait for the GIL while the simulation holds it: hand it over
+    # every millisecond (default 5 ms) so a click reaches the UI's queue within a few ms.
+    sys.setswitchinterval(0.001)
+    from ttl_drake.ui import MakeThroughTheLensUI
+
+    try:
+        ui = MakeThroughTheLensUI(scenario, host=args.host, port=args.port, log_folder=out, **kwargs)
+    except OSError as e:
+        print(f"ttl-drake: cannot serve the UI on {args.host}:{args.port}: {e}", file=sys.stderr)
+        return None
+    print(f"Through-the-lens UI: {ui.url}", flush=True)
+    if ui.token:
+        print("  (not on loopback: the page and every command need the access token in that URL)", flush=True)
+    return ui
 
 
 def _localize(args) -> int:
@@ -104,7 +115,19 @@ def _fly(args) -> int:
     if args.dry_run:
         return dry_run(scenario, args.wait)
     out = Path(args.out) if args.out else Path("runs") / "flight"
-    summary = fly(scenario, out, wait=args.wait, progress=not args.quiet)
+    ui = None
+    if args.ui:
+        if isinstance(scenario.flight, ScriptedOrbit):
+            print("ttl-drake: fly --ui needs a scenario whose flight is !ThroughTheLens", file=sys.stderr)
+            return 2
+        ui = _start_ui(scenario, args, out, hardware=True, allow_arming=scenario.vehicle.allow_arming)
+        if ui is None:
+            return 2
+    try:
+        summary = fly(scenario, out, wait=args.wait, progress=not args.quiet, ui=ui)
+    finally:
+        if ui is not None:
+            ui.close()
     keys = ("connected_at_start", "outcome", "final_mode", "released_to_hold", "setpoint_interval_ms")
     print(
         json.dumps({k: summary.get(k) for k in keys + ("localized_fraction", "height_estimate_m", "error")})
@@ -162,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--host",
         default="127.0.0.1",
-        help="address the UI page and its Meshcat listen on (default 127.0.0.1: this machine only)",
+        help="address of the UI page and its Meshcat (default 127.0.0.1; any other address needs the "
+        "printed access token)",
     )
     p.add_argument("--port", type=int, default=8000, help="port of the UI page (default 8000; 0: any free)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -197,6 +221,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=None)
     p.add_argument("--out", default=None, help="run folder (default: runs/flight)")
     p.add_argument("--wait", type=float, default=10.0, help="seconds to wait for telemetry")
+    p.add_argument(
+        "--ui", action="store_true", help="fly from the through-the-lens browser UI (flight: !ThroughTheLens)"
+    )
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address of the UI (default 127.0.0.1; any other address needs the printed access token)",
+    )
+    p.add_argument("--port", type=int, default=8000, help="port of the UI page (default 8000; 0: any free)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_fly)
     p = sub.add_parser("clips", help="list the motion clips (models/motions) with source and licence")

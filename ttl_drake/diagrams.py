@@ -183,6 +183,7 @@ USER_SOURCE_INPUTS = (
     "localization",
     "mapper_state",
     "plan_status",
+    "link_status",  # a real flight only
 )
 
 
@@ -427,6 +428,8 @@ def _AddPipeline(
             "mapper_state": mapper.GetOutputPort("mapper_state"),
             "plan_status": planner.GetOutputPort("plan_status"),
         }
+        if vehicle.HasOutputPort("link_status"):
+            signals["link_status"] = vehicle.GetOutputPort("link_status")
         for name in USER_SOURCE_INPUTS:
             if commands.HasInputPort(name):
                 builder.Connect(signals[name], commands.GetInputPort(name))
@@ -685,4 +688,7 @@ def MakeHardwareDiagram(
     )
     diagram = builder.Build()
     diagram.set_name("ttl_drake_hardware")
+    if hasattr(user_commands, "attach_vehicle"):
+        # The browser's Stop / Engage / Land go straight to the supervisor (thread-safe requests).
+        user_commands.attach_vehicle(vehicle.GetSubsystemByName("mavlink_vehicle"))
     return HardwareDiagram(diagram, scenario, loggers, abstract_loggers, writer, budgets)

@@ -57,10 +57,13 @@ def exit_code(summary: dict) -> int:
     return 0 if summary.get("outcome", {}).get("ok") else EXIT_FLIGHT_ENDED_BADLY
 
 
-def fly(scenario: Scenario, out: Path, *, wait: float = 10.0, progress: bool = True, link=None) -> dict:
+def fly(
+    scenario: Scenario, out: Path, *, wait: float = 10.0, progress: bool = True, link=None, ui=None
+) -> dict:
     """Builds the hardware diagram, waits for telemetry, runs ``scenario.duration`` in real time,
     releases the vehicle to hold and writes the run folder (video, signals, timeline, plot,
-    summary)."""
+    summary). ``ui``: a ThroughTheLensUI (``hardware=True``) instead of the scripted commands; the
+    caller closes it."""
     from ttl_drake.diagrams import MakeHardwareDiagram
 
     if not isinstance(scenario.vehicle, MavlinkVehicle):
@@ -70,7 +73,7 @@ def fly(scenario: Scenario, out: Path, *, wait: float = 10.0, progress: bool = T
     # The link's thread must get the GIL back within a millisecond or two, not Python's default 5 ms
     # (the stream of position targets is timed by it).
     sys.setswitchinterval(0.001)
-    hw = MakeHardwareDiagram(scenario, video_filename=out / "camera.mp4", link=link)
+    hw = MakeHardwareDiagram(scenario, video_filename=out / "camera.mp4", link=link, user_commands=ui)
     vehicle = hw.mavlink_vehicle
     summary: dict = {"connected_at_start": False}
     simulator, start = None, time.monotonic()
@@ -101,6 +104,8 @@ def fly(scenario: Scenario, out: Path, *, wait: float = 10.0, progress: bool = T
             signals = _signals(hw, context, snap, start)
             np.savez_compressed(out / "signals.npz", **signals)
             summary.update(_summary(hw, signals, snap, time.monotonic() - start, start))
+            if ui is not None:
+                summary["ui"] = {"commands": ui.command_log, "segments": ui.segments}
             _write_timeline(out / "timeline.csv", summary["timeline"])
             plot_flight(signals, scenario, out / "flight.png")
         hw.video_writer.close()

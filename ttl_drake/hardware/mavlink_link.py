@@ -62,6 +62,7 @@ from ttl_drake.hardware import frames
 from ttl_drake.hardware.mavlink_protocol import (
     DRY_RUN_ALLOWED_COMMANDS,
     GIMBAL_MANAGER_FLAGS_EARTH_LOCKED,
+    HOLD_MODE,
     NON_VEHICLE_TYPES,
     REBOOT_JUMP_MS,
     TYPE_MASK_FULL,
@@ -284,7 +285,8 @@ class MavlinkLink:
                 mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 30.0,
                 mavlink.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS: 10.0,
                 mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
-                mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+                mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,  # battery, for the operator only
+                mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,  # GPS fix, for the operator only
             }
         )
         self._link_timeout = link_timeout
@@ -342,6 +344,8 @@ class MavlinkLink:
         self._in_control = False
         self._takeover = ""
         self._takeover_at: float | None = None
+        # The operator's Stop (operator_hold): the engagement it stopped and the mode it asked for.
+        self._operator_hold: tuple[int, str] | None = None
         self._mode_request: str | None = None  # asked for, not yet shown by the HEARTBEAT
         self._mode_requested_at = 0.0
         self._mode_next_try = 0.0
@@ -391,7 +395,8 @@ class MavlinkLink:
                 mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: spec.telemetry_rate_hz,
                 mavlink.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS: spec.gimbal_rate_hz,
                 mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
-                mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+                mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,  # battery, for the operator only
+                mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,  # GPS fix, for the operator only
             },
             link_timeout=spec.link_timeout,
             heartbeat_timeout=spec.heartbeat_timeout,
@@ -601,6 +606,11 @@ class MavlinkLink:
                 self._arming_next_try, self._arming_status, self._arming_reasons = 0.0, "", []
                 self._takeoff_done, self._takeoff_next_try = False, 0.0
                 self._mode_request = None
+                self._operator_hold = None
+            if self._operator_hold is not None and self._operator_hold[0] == engagement:
+                # Stopped by the operator: in this engagement nothing but the hold mode (a publish
+                # computed before the Stop must not ask for GUIDED, arm or take off again).
+                mode, arm, takeoff_altitude = self._operator_hold[1], False, None
             if self._takeover or not control:
                 if self._in_control:
                     self._event(now, "control released" if not self._takeover else "control ended")
@@ -622,6 +632,25 @@ class MavlinkLink:
             self._want_armed = bool(arm) and not self._armed_seen
             if takeoff_altitude != self._want_takeoff:
                 self._want_takeoff, self._takeoff_done, self._takeoff_next_try = takeoff_altitude, False, 0.0
+
+    def operator_hold(self, mode: str | None = None) -> bool:
+        """The operator's Stop, from any thread, at once (not at the diagram's next update): stop
+        streaming targets and ask for the hold mode (``mode``, default BRAKE / AUTO.LOITER). Until
+        the next engagement, ``set_intents`` asks for nothing else and no target is streamed.
+        False if the vehicle is not ours to command (never engaged, released or taken over)."""
+        with self._lock:
+            now = self._clock()
+            hold = mode or HOLD_MODE.get(self._autopilot)
+            if not self._in_control or self._takeover or hold is None:
+                return False
+            self._operator_hold = (self._engagement, hold)
+            self._stream_target = None
+            self._want_armed, self._want_takeoff = False, None
+            if hold != self._heard_mode and hold != self._mode_request:
+                self._mode_request, self._mode_requested_at = hold, now
+                self._mode_next_try, self._mode_backoff = 0.0, 0.5
+            self._event(now, f"operator stop: asking for mode {hold}")
+            return True
 
     def release(self) -> None:
         """Ask nothing more of the vehicle (the end of a run, a hold reached)."""
@@ -668,7 +697,8 @@ class MavlinkLink:
                 self.would_send.append(message_fields(self.position_target_message(*target)))
                 self._counters["dry_run_suppressed"] += 1
                 return False
-            if not self._in_control or self._takeover:
+            stopped = self._operator_hold is not None and self._operator_hold[0] == self._engagement
+            if not self._in_control or self._takeover or stopped:
                 self._stream_target = None
                 return False
             self._stream_target = (*target, self._clock())

@@ -55,6 +55,8 @@ PX4_AUTO_SUB_MODES = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL"
 # The mode we fly in and the one we hold in, per autopilot (PX4's "HOLD" is AUTO.LOITER).
 OFFBOARD_MODE = {"ardupilot": "GUIDED", "px4": "OFFBOARD"}
 HOLD_MODE = {"ardupilot": "BRAKE", "px4": "AUTO.LOITER"}
+# The operator's "Land" (only with allow_arming): the autopilot's own landing mode.
+LAND_MODE = {"ardupilot": "LAND", "px4": "AUTO.LAND"}
 
 # --- SET_POSITION_TARGET_LOCAL_NED type_mask (POSITION_TARGET_TYPEMASK in common.xml) -------------
 # A set bit means "ignore this field": X/Y/Z 1, 2, 4; VX/VY/VZ 8, 16, 32; AX/AY/AZ 64, 128, 256;

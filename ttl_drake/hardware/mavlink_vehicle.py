@@ -57,6 +57,7 @@ from ttl_drake.hardware import config, frames
 from ttl_drake.hardware.mavlink_link import LinkSnapshot, MavlinkLink
 from ttl_drake.hardware.mavlink_protocol import (
     HOLD_MODE,
+    LAND_MODE,
     LANDED_STATE_NAMES,
     OFFBOARD_MODE,
     command_name,
@@ -380,6 +381,9 @@ class Supervision:
     hold_mode_reached: bool = False  # it was reached (or the vehicle is not ours): leave the mode
     origin_xy: tuple[float, float] | None = None  # the geofence centre (first good position)
     engage_seen: int = 0  # RequestEngage() calls consumed
+    hold_seen: int = 0  # RequestHold() calls consumed
+    land_seen: int = 0  # RequestLand() calls consumed
+    landing: bool = False  # the hold is the operator's landing: ask for LAND_MODE, not HOLD_MODE
     engaging_since: float = math.nan  # wall clock
     engage_point: np.ndarray | None = None  # where engaging started (PX4 streams a hover there)
     takeoff_needed: bool = False
@@ -413,6 +417,8 @@ def supervise(
     subject,
     spec: config.MavlinkVehicle,
     engage_requests: int,
+    hold_requests: int = 0,
+    land_requests: int = 0,
 ) -> Supervision:
     """One step of the engagement state machine (pure; wall time from ``snap.time``).
 
@@ -429,6 +435,12 @@ def supervise(
     * hold: after a link or telemetry failsafe, ask for the hold mode while the vehicle is still in
       our mode (GUIDED/OFFBOARD); a vehicle in any other mode (the pilot's, or the autopilot's own
       failsafe such as RTL) is left alone and reported.
+    * The operator (``RequestHold()``, the UI's Stop): connecting, engaging or engaged -> hold, the
+      hold mode asked for as after a failsafe (not counted as one) if we had engaged.
+      ``RequestLand()`` (only with ``allow_arming``): -> hold asking for the landing mode (LAND /
+      AUTO.LAND), from our flying or hold mode only (the pilot's mode is never commanded).
+    Requests are counters: each call is acted upon once, the newest first (land over hold over
+    engage when they arrive together: the most cautious wins).
     """
     now = snap.time
     period = 1.0 / spec.stream_rate_hz
@@ -444,8 +456,11 @@ def supervise(
     # A request made before the vehicle is there stays pending; later ones are consumed at once
     # (one made while the link is down does not re-engage when it comes back).
     engage_now = engage_requests > sup.engage_seen
+    hold_now = hold_requests > sup.hold_seen
+    land_now = land_requests > sup.land_seen
     if sup.phase != "connecting":
         s = dataclasses.replace(s, engage_seen=engage_requests)
+    s = dataclasses.replace(s, hold_seen=hold_requests, land_seen=land_requests)
     ours = snap.engagement == sup.engagement and sup.engagement > 0
 
     failsafe, command_hold = "", True
@@ -478,6 +493,32 @@ def supervise(
             takeover=failsafe if failsafe.startswith("pilot took over") else sup.takeover,
             arming_failed=failsafe if failsafe.startswith("arming failed") else sup.arming_failed,
         )
+    elif (
+        land_now
+        and spec.allow_arming
+        and sup.took_control
+        and snap.connected
+        and snap.mode in (offboard, hold_mode)
+        and not (ours and snap.takeover)
+    ):
+        s = dataclasses.replace(
+            s,
+            phase="hold",
+            reason=f"operator: land ({LAND_MODE.get(ap)}); hold until RequestEngage()",
+            command_hold=True,
+            hold_mode_reached=False,
+            landing=True,
+        )
+    elif hold_now and sup.phase in ("connecting", "engaging", "engaged"):
+        # Before we ever engaged there is nothing to ask of the vehicle: just never engage on
+        # our own (engage_on_start) until the operator says so.
+        s = dataclasses.replace(
+            s,
+            phase="hold",
+            reason="operator: stop (hold); hold until RequestEngage()",
+            command_hold=True,
+            hold_mode_reached=False,
+        )
     elif sup.phase == "connecting" and snap.connected and tele.good:
         if spec.engage_on_start:
             s = dataclasses.replace(s, phase="engaging")
@@ -507,6 +548,7 @@ def supervise(
             takeoff_needed=on_ground(snap, z),
             took_control=True,
             command_hold=True,
+            landing=False,
         )
     limits = SafetyLimits.FromSpec(spec, s.origin_xy or (0.0, 0.0))
     current, yaw, velocity = tele.state[0:3], float(tele.state[5]), tele.state[6:9]
@@ -552,10 +594,12 @@ def supervise(
         s = dataclasses.replace(s, target=target, mode_wanted=offboard, control=True)
     if s.phase == "hold":
         s = dataclasses.replace(s, control=False)
+        wanted = LAND_MODE.get(ap) if s.landing else hold_mode
+        ask_from = (offboard, hold_mode) if s.landing else (offboard,)
         if s.took_control and s.command_hold and snap.connected and not s.hold_mode_reached:
-            if snap.mode == offboard and not (ours and snap.takeover):
-                s = dataclasses.replace(s, mode_wanted=hold_mode, control=True)
-            elif snap.mode == hold_mode:
+            if snap.mode in ask_from and snap.mode != wanted and not (ours and snap.takeover):
+                s = dataclasses.replace(s, mode_wanted=wanted, control=True)
+            elif snap.mode == wanted:
                 s = dataclasses.replace(s, hold_mode_reached=True)
             else:
                 # Not ours any more (the pilot, or the autopilot's own failsafe): never override it.
@@ -596,6 +640,29 @@ class LinkStatus:
     gimbal_note: str = ""
     engagement: int = 0
     in_control: bool = False
+    landing: bool = False  # the operator asked to land (the hold asks for the landing mode)
+    # For the operator (nothing decides on them): SYS_STATUS and GPS_RAW_INT, NaN / -1 if unknown.
+    battery_voltage: float = float("nan")  # [V]
+    battery_remaining: float = float("nan")  # [%]
+    gps_fix: int = -1  # GPS_FIX_TYPE (3: 3D fix)
+    gps_satellites: int = -1
+
+
+def battery_and_gps(snap: LinkSnapshot) -> dict:
+    """The operator's battery and GPS fields of LinkStatus from the newest SYS_STATUS / GPS_RAW_INT
+    (MAVLink's "unknown" values, UINT16_MAX mV, -1 %, 255 satellites, become NaN / -1)."""
+    out = {}
+    sys_status = snap.messages.get("SYS_STATUS")
+    if sys_status is not None:
+        mv, pct = int(sys_status.msg.voltage_battery), int(sys_status.msg.battery_remaining)
+        out["battery_voltage"] = mv / 1000.0 if mv != 0xFFFF else float("nan")
+        out["battery_remaining"] = float(pct) if pct >= 0 else float("nan")
+    gps = snap.messages.get("GPS_RAW_INT")
+    if gps is not None:
+        out["gps_fix"] = int(gps.msg.fix_type)
+        n = int(gps.msg.satellites_visible)
+        out["gps_satellites"] = n if n != 255 else -1
+    return out
 
 
 # The ``engagement`` output: [engaged (1/0), engaged_since (the diagram time it last became engaged;
@@ -643,7 +710,7 @@ class MavlinkVehicle(LeafSystem):
         self._link = link if link is not None else MavlinkLink.FromSpec(spec)
         self._link.start()
         self._engage_lock = threading.Lock()
-        self._engage_requests = 0
+        self._engage_requests = self._hold_requests = self._land_requests = 0
         period = 1.0 / spec.stream_rate_hz
 
         self._setpoint = self.DeclareVectorInputPort("setpoint", SETPOINT_SIZE)
@@ -676,6 +743,27 @@ class MavlinkVehicle(LeafSystem):
         """Leave hold and fly the setpoints again (thread-safe; latched by the next update)."""
         with self._engage_lock:
             self._engage_requests += 1
+
+    def RequestHold(self) -> None:
+        """The operator's Stop, from any thread: the link stops the targets and asks for the hold
+        mode at once (``MavlinkLink.operator_hold``: a busy diagram does not delay it), and the
+        supervisor goes to hold at its next update (thread-safe)."""
+        with self._engage_lock:
+            self._hold_requests += 1
+        self._link.operator_hold(self._spec.hold_mode or None)
+
+    def RequestLand(self) -> bool:
+        """The operator's Land (thread-safe): the autopilot's landing mode, asked for only with
+        ``allow_arming`` and only from our flying or hold mode. False if not allowed at all."""
+        if not self._spec.allow_arming:
+            return False
+        with self._engage_lock:
+            self._land_requests += 1
+        return True
+
+    @property
+    def allow_arming(self) -> bool:
+        return bool(self._spec.allow_arming)
 
     def WaitForTelemetry(self, timeout: float = 10.0) -> bool:
         """Blocks (wall clock) until the link is connected with good telemetry; call before simulating."""
@@ -713,7 +801,7 @@ class MavlinkVehicle(LeafSystem):
         snap = self._link.snapshot()
         tele = telemetry_from_snapshot(snap, spec.stale_timeout)
         with self._engage_lock:
-            engage_requests = self._engage_requests
+            requests = (self._engage_requests, self._hold_requests, self._land_requests)
         sup = context.get_abstract_state(self._supervision).get_value()
         setpoint = self._vector_input(self._setpoint, context, SETPOINT_SIZE)
         subject = self._vector_input(self._subject, context, 3)
@@ -724,7 +812,7 @@ class MavlinkVehicle(LeafSystem):
             setpoint,
             subject if np.all(np.isfinite(subject)) else None,
             spec,
-            engage_requests,
+            *requests,
         )
         state.get_mutable_abstract_state(self._supervision).set_value(new)
         if new.phase == "engaged" and sup.phase != "engaged":
@@ -769,6 +857,8 @@ class MavlinkVehicle(LeafSystem):
             gimbal_note=snap.gimbal_note,
             engagement=new.engagement,
             in_control=snap.in_control,
+            landing=new.landing,
+            **battery_and_gps(snap),
         )
         state.get_mutable_abstract_state(self._status).set_value(status)
 

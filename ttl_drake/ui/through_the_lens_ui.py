@@ -32,7 +32,10 @@ holding this system in one thread.
 
 from __future__ import annotations
 
+import hmac
 import json
+import math
+import secrets
 import threading
 import time
 from collections import deque
@@ -40,6 +43,7 @@ from dataclasses import dataclass
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
 
 import cv2
 import numpy as np
@@ -51,6 +55,7 @@ from pydrake.systems.sensors import ImageRgba8U
 
 from ttl_drake import skeleton as sk
 from ttl_drake.geometry import rotation_z
+from ttl_drake.hardware.mavlink_protocol import mavlink
 from ttl_drake.localization.camera_pose_history import PoseHistory
 from ttl_drake.localization.localizer import (
     LOC_POSITION,
@@ -68,7 +73,7 @@ from ttl_drake.planning.commands import HOLD, TRACK, VIEW, UserCommand
 from ttl_drake.planning.messages import PlanStatus
 from ttl_drake.planning.viewpoint import VirtualCamera
 from ttl_drake.planning.viewpoint_mapper import INITIALIZING, MapperState
-from ttl_drake.recording import draw_detection
+from ttl_drake.recording import VideoFile, draw_detection
 from ttl_drake.ui.page import render_page
 
 # The page's buttons and the UserCommand mode each one sends.
@@ -79,6 +84,8 @@ NOMINAL_HEIGHT = 1.7
 MAX_ELEVATION_DEG = 89.0
 
 _CENTRE, _RIGHT, _LEFT = Rgba(0.92, 0.85, 0.55, 1.0), Rgba(0.88, 0.28, 0.22, 1.0), Rgba(0.25, 0.5, 0.95, 1.0)
+_HEADING, _PATH = Rgba(1.0, 0.75, 0.1, 1.0), Rgba(1.0, 0.75, 0.1, 0.8)
+HEADING_ARROW_M = 0.8  # length of the heading arrow in the preview
 # Drawn segments: the skeleton's bones plus the torso and neck (index 14 = mid-shoulder, 15 = mid-hip).
 _J = sk.JOINT_INDEX
 _MID_SHOULDER, _MID_HIP = sk.NUM_JOINTS, sk.NUM_JOINTS + 1
@@ -149,16 +156,107 @@ def segment_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return M
 
 
+GPS_FIX_NAMES = {
+    0: "no GPS",
+    1: "no fix",
+    2: "2D fix",
+    3: "3D fix",
+    4: "DGPS",
+    5: "RTK float",
+    6: "RTK fixed",
+}
+
+
+def vehicle_status(status, allow_arming: bool) -> dict:
+    """What the page shows of a real vehicle (a ``LinkStatus``): one status line, the banner when
+    the pilot or a failsafe ended our control (with its reason), and which buttons make sense."""
+    if not status.connected:
+        link = "link LOST" if status.link_lost_count else "connecting"
+    else:
+        link = f"link ok (telemetry {status.telemetry_age:.2f} s old)"
+    parts = [
+        f"Vehicle: {status.mode or '?'}",
+        "armed" if status.armed else "disarmed",
+        link,
+    ]
+    if math.isfinite(status.battery_voltage):
+        battery = f"battery {status.battery_voltage:.1f} V"
+        if math.isfinite(status.battery_remaining):
+            battery += f" {status.battery_remaining:.0f} %"
+        parts.append(battery)
+    if status.gps_fix >= 0:
+        gps = f"GPS {GPS_FIX_NAMES.get(status.gps_fix, f'fix type {status.gps_fix}')}"
+        if status.gps_satellites >= 0:
+            gps += f", {status.gps_satellites} satellites"
+        parts.append(gps)
+    phase_text = f"Control: {status.phase}" + (f" ({status.reason})" if status.reason else "")
+    banner, banner_level = "", ""
+    if status.takeover:
+        banner, banner_level = f"The pilot has control: {status.takeover}. We send nothing.", "bad"
+    elif status.phase == "hold" and status.failsafe_reason and not status.reason.startswith("operator"):
+        banner, banner_level = f"Failsafe: {status.failsafe_reason}. Holding; Engage to fly again.", "bad"
+    elif status.landing:
+        banner, banner_level = "Landing (the operator's Land)", "warn"
+    elif status.phase == "hold" and status.reason.startswith("operator"):
+        banner, banner_level = "Stopped: holding. Engage to fly again.", "warn"
+    on_ground = status.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND or not status.armed
+    return {
+        "phase": status.phase,
+        "mode": status.mode,
+        "armed": status.armed,
+        "connected": status.connected,
+        "battery_voltage": status.battery_voltage if math.isfinite(status.battery_voltage) else None,
+        "battery_remaining": status.battery_remaining if math.isfinite(status.battery_remaining) else None,
+        "gps_fix": status.gps_fix,
+        "gps_satellites": status.gps_satellites,
+        "takeover": status.takeover,
+        "failsafe_reason": status.failsafe_reason,
+        "text": ", ".join(parts),
+        "phase_text": phase_text,
+        "banner": banner,
+        "banner_level": banner_level,
+        "can_engage": status.connected and status.phase == "hold",
+        "engage_label": "Take off" if on_ground else "Engage",
+        "can_land": allow_arming and status.connected and status.phase != "connecting" and not on_ground,
+        "allow_arming": allow_arming,
+    }
+
+
 # --- The page's server ----------------------------------------------------------------------------
+
+# Every action the page can post, with what it needs:
+#   view, track, stop: a UserCommand (paper Sec. IV); view/track only once the subject is localized.
+#   engage, land: the vehicle's supervisor (a real flight only; land only with allow_arming).
+#   record_start, record_stop: camera video segments in the run folder.
+#   save_shot, shot: saved viewpoints ("shots"): save the preview's view; fly to shot ``index``.
+#   preview_drone: put the preview camera where the real one is.
+#   take_control: become the controlling browser (when none is, or it has gone quiet).
+VEHICLE_ACTIONS = ("engage", "land")
+# Handled by the page's server and the preview alone: no UserCommand.
+LOCAL_ACTIONS = ("record_start", "record_stop", "save_shot", "preview_drone", "take_control")
+ALL_ACTIONS = (*ACTIONS, "shot", *VEHICLE_ACTIONS, *LOCAL_ACTIONS)
+# A controlling browser that has not polled the status for this long may be replaced [s] (only the
+# seat: nothing in flight changes when a browser goes away).
+CONTROL_TIMEOUT = 5.0
+MAX_SHOTS = 24
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+def needs_token(host: str) -> bool:
+    """The page is open to this machine only on loopback; on any other address every request must
+    carry the access token."""
+    return host not in LOOPBACK_HOSTS
 
 
 @dataclass(frozen=True)
 class Click:
-    """A button press as the server received it."""
+    """A request the server accepted for the simulation thread (Meshcat and the Context live there)."""
 
-    action: str  # a key of ACTIONS
+    action: str  # a key of ACTIONS or LOCAL_ACTIONS
     received_wall: float  # time.time() when the server got it [s]
     clicked_wall: float  # the browser's clock at the click [s] (same machine: same clock), or NaN
+    index: int = -1  # shot: which one
+    name: str = ""  # save_shot: its name
 
 
 _MAX_BODY = 4096  # bytes: a command is a few dozen
@@ -167,12 +265,19 @@ _MAX_BODY = 4096  # bytes: a command is a few dozen
 class _Shared:
     """What the HTTP threads and the simulation exchange, under one lock."""
 
-    def __init__(self, page: str):
+    def __init__(self, page: str, token: str | None):
         self.lock = threading.Lock()
         self.page = page.encode()
+        self.token = token
+        self.vehicle = None  # the MavlinkVehicle (RequestEngage/RequestHold/RequestLand), if any
         self.jpeg: bytes | None = None
         self.status: dict = {"ready": False, "mode": "starting", "mode_text": "starting..."}
         self.clicks: deque[Click] = deque(maxlen=64)
+        self.controller: str | None = None  # the controlling browser's id
+        self.controller_seen = -math.inf  # time.monotonic() of its last request
+        self.shots: list[dict] = []
+        self.recording = False  # what the operator asked for (the segment follows at the next frame)
+        self.can_record = False
 
     def push_click(self, click: Click) -> None:
         with self.lock:
@@ -182,6 +287,24 @@ class _Shared:
         """The oldest click not yet latched (one per poll, so each becomes a command of its own)."""
         with self.lock:
             return self.clicks.popleft() if self.clicks else None
+
+    def seat(self, client: str, now: float) -> str:
+        """'you' (controlling), 'free' (nobody is, or the controller went quiet) or 'taken'."""
+        if self.controller == client:
+            return "you"
+        if self.controller is None or now - self.controller_seen > CONTROL_TIMEOUT:
+            return "free"
+        return "taken"
+
+
+class _RefusedError(Exception):
+    def __init__(self, code: HTTPStatus, message: str):
+        super().__init__(message)
+        self.code, self.message = code, message
+
+
+def _query(path: str) -> dict[str, str]:
+    return {k: v[-1] for k, v in parse_qs(urlsplit(path).query).items()}
 
 
 class _Handler(BaseHTTPRequestHandler):
@@ -202,9 +325,25 @@ class _Handler(BaseHTTPRequestHandler):
     def _json(self, value, code=HTTPStatus.OK) -> None:
         self._send(code, json.dumps(value).encode(), "application/json")
 
+    def _authorized(self, shared: _Shared) -> bool:
+        """With a token (a non-loopback --host), every request must carry it: ``?token=`` or the
+        ``X-TTL-Token`` header. Compared in constant time."""
+        if shared.token is None:
+            return True
+        given = self.headers.get("X-TTL-Token") or _query(self.path).get("token", "")
+        if hmac.compare_digest(given.encode(), shared.token.encode()):
+            return True
+        self._json(
+            {"accepted": False, "message": "access token missing or wrong: open the URL ttl-drake printed"},
+            HTTPStatus.FORBIDDEN,
+        )
+        return False
+
     def do_GET(self):  # noqa: N802 (http.server's name)
         shared: _Shared = self.server.shared
-        path = self.path.split("?", 1)[0]
+        if not self._authorized(shared):
+            return
+        path = urlsplit(self.path).path
         if path in ("/", "/index.html"):
             self._send(HTTPStatus.OK, shared.page, "text/html; charset=utf-8")
         elif path == "/frame.jpg":
@@ -215,50 +354,130 @@ class _Handler(BaseHTTPRequestHandler):
             else:
                 self._send(HTTPStatus.OK, jpeg, "image/jpeg")
         elif path == "/status.json":
+            client = _query(self.path).get("client", "")
+            now = time.monotonic()
             with shared.lock:
                 status = dict(shared.status)
+                if client and shared.controller == client:
+                    shared.controller_seen = now
+                status["control"] = shared.seat(client, now)
+                status["shots"] = list(shared.shots)
+                status["recording"] = shared.recording
             self._json(status)
         else:
             self._send(HTTPStatus.NOT_FOUND, b"not found", "text/plain")
 
-    def do_POST(self):  # noqa: N802
-        shared: _Shared = self.server.shared
-        received = time.time()
-        if self.path.split("?", 1)[0] != "/command":
-            self._send(HTTPStatus.NOT_FOUND, b"not found", "text/plain")
-            return
+    def _read_body(self) -> dict:
         # Read exactly the announced body, never "until the client leaves": a missing, negative or
         # huge Content-Length is refused before anything is read.
         try:
             length = int(self.headers.get("Content-Length", ""))
         except ValueError:
-            self._json({"accepted": False, "message": "Content-Length required"}, HTTPStatus.LENGTH_REQUIRED)
-            return
+            raise _RefusedError(HTTPStatus.LENGTH_REQUIRED, "Content-Length required") from None
         if not 0 <= length <= _MAX_BODY:
-            self._json(
-                {"accepted": False, "message": f"Content-Length {length} outside 0..{_MAX_BODY}"},
-                HTTPStatus.REQUEST_ENTITY_TOO_LARGE if length > _MAX_BODY else HTTPStatus.BAD_REQUEST,
-            )
-            return
+            code = HTTPStatus.REQUEST_ENTITY_TOO_LARGE if length > _MAX_BODY else HTTPStatus.BAD_REQUEST
+            raise _RefusedError(code, f"Content-Length {length} outside 0..{_MAX_BODY}")
         try:
             body = json.loads(self.rfile.read(length) or b"{}")
-            if not isinstance(body, dict):
-                raise TypeError(f"a JSON object is expected, got {type(body).__name__}")
-            action = str(body.get("action", ""))
+        except ValueError as e:
+            raise _RefusedError(HTTPStatus.BAD_REQUEST, f"bad request: {e}") from None
+        if not isinstance(body, dict):
+            raise _RefusedError(
+                HTTPStatus.BAD_REQUEST, f"bad request: a JSON object is expected, got {type(body).__name__}"
+            )
+        return body
+
+    def do_POST(self):  # noqa: N802
+        shared: _Shared = self.server.shared
+        received = time.time()
+        if not self._authorized(shared):
+            return
+        if urlsplit(self.path).path != "/command":
+            self._send(HTTPStatus.NOT_FOUND, b"not found", "text/plain")
+            return
+        try:
+            reply = self._command(shared, self._read_body(), received)
+        except _RefusedError as e:
+            self._json({"accepted": False, "message": e.message}, e.code)
+            return
+        self._json(reply)
+
+    def _command(self, shared: _Shared, body: dict, received: float) -> dict:
+        """Validates one posted command and hands it on; raises _RefusedError with the reason."""
+        action = body.get("action", "")
+        if not isinstance(action, str) or action not in ALL_ACTIONS:
+            raise _RefusedError(
+                HTTPStatus.BAD_REQUEST, f"unknown action {action!r}; known: {', '.join(ALL_ACTIONS)}"
+            )
+        client = body.get("client", "")
+        if not isinstance(client, str) or len(client) > 64:
+            raise _RefusedError(HTTPStatus.BAD_REQUEST, "client must be a string of at most 64 characters")
+        try:
             clicked = float(body.get("clicked_at_ms", "nan")) / 1e3
-        except (ValueError, TypeError) as e:
-            self._json({"accepted": False, "message": f"bad request: {e}"}, HTTPStatus.BAD_REQUEST)
-            return
-        if action not in ACTIONS:
-            self._json({"accepted": False, "message": f"unknown action {action!r}"}, HTTPStatus.BAD_REQUEST)
-            return
+        except (TypeError, ValueError):
+            raise _RefusedError(HTTPStatus.BAD_REQUEST, "clicked_at_ms must be a number") from None
+        index, name = -1, ""
+        if action == "shot":
+            index = body.get("index")
+            if not isinstance(index, int) or isinstance(index, bool):
+                raise _RefusedError(HTTPStatus.BAD_REQUEST, "shot needs an integer index")
+        if action == "save_shot":
+            name = body.get("name", "")
+            if not isinstance(name, str) or len(name) > 40:
+                raise _RefusedError(
+                    HTTPStatus.BAD_REQUEST, "a shot's name is a string of at most 40 characters"
+                )
+        vehicle = shared.vehicle
+        if action in VEHICLE_ACTIONS and vehicle is None:
+            raise _RefusedError(
+                HTTPStatus.BAD_REQUEST, f"{action}: this run has no vehicle to command (a simulation)"
+            )
+        now = time.monotonic()
         with shared.lock:
+            seat = shared.seat(client, now)
             ready = shared.status.get("ready", False)
-        if not ready:
-            self._json({"accepted": False, "message": "not yet: the subject is not localized"})
-            return
-        shared.push_click(Click(action, received, clicked))
-        self._json({"accepted": True})
+            # Stop is every browser's and claims nothing: anyone watching may stop the drone,
+            # only the controlling browser may fly it.
+            if action != "stop":
+                if seat == "taken":
+                    raise _RefusedError(
+                        HTTPStatus.CONFLICT, "view only: another browser is in control (Stop still works)"
+                    )
+                shared.controller, shared.controller_seen = client, now
+            if action == "shot" and not 0 <= index < len(shared.shots):
+                raise _RefusedError(HTTPStatus.BAD_REQUEST, f"no shot {index}: {len(shared.shots)} saved")
+            if action == "save_shot" and len(shared.shots) >= MAX_SHOTS:
+                raise _RefusedError(HTTPStatus.CONFLICT, f"{MAX_SHOTS} shots saved already")
+            if action == "record_start" and shared.recording:
+                raise _RefusedError(HTTPStatus.CONFLICT, "already recording")
+            if action == "record_stop" and not shared.recording:
+                raise _RefusedError(HTTPStatus.CONFLICT, "not recording")
+            if action == "record_start" and not shared.can_record:
+                raise _RefusedError(HTTPStatus.CONFLICT, "recording needs a run folder (log_folder)")
+            if action in ("record_start", "record_stop"):
+                # The simulation thread opens and closes the segment at its next frame.
+                shared.recording = action == "record_start"
+                return {"accepted": True, "message": "recording" if shared.recording else "recording stopped"}
+        if action == "take_control":
+            return {"accepted": True, "message": "you are in control"}
+        if action == "stop" and vehicle is not None:
+            # Straight to the supervisor from this thread: the hold does not wait for the UI's poll
+            # nor for the subject to be localized.
+            vehicle.RequestHold()
+            if ready:
+                shared.push_click(Click(action, received, clicked))
+            return {"accepted": True, "message": "stop: holding"}
+        if action == "engage":
+            vehicle.RequestEngage()
+            return {"accepted": True, "message": "engage requested"}
+        if action == "land":
+            if not vehicle.RequestLand():
+                raise _RefusedError(HTTPStatus.CONFLICT, "land: only with --allow-arming")
+            return {"accepted": True, "message": "land requested"}
+        if action in ("view", "track", "stop", "shot") and not ready:
+            return {"accepted": False, "message": "not yet: the subject is not localized"}
+        shared.push_click(Click(action, received, clicked, index, name))
+        return {"accepted": True}
 
 
 # --- The system -----------------------------------------------------------------------------------
@@ -279,6 +498,7 @@ class ThroughTheLensUI(LeafSystem):
         - localization
         - mapper_state
         - plan_status
+        - link_status (only with ``vehicle``)
         output_ports:
         - user_command
 
@@ -291,7 +511,15 @@ class ThroughTheLensUI(LeafSystem):
         poll_period: how often clicks are latched [s] (bounds the click-to-command delay).
         view_rate: camera-view frames and preview updates per second.
         jpeg_quality: of the camera-view frames (0-100).
-        log_folder: also write ``ui_commands.json`` (every latched command) there.
+        log_folder: also write ``ui_commands.json`` (every latched command) and ``shots.json`` there,
+            and the recorded segments in ``recordings/`` (``segments.json`` lists them with times).
+        hardware: a real flight: the page shows the ``link_status`` input (mode, armed, link,
+            battery, GPS, engagement, failsafes) and has Engage / Take off and Land. The vehicle
+            (a MavlinkVehicle) is attached with ``attach_vehicle`` once the diagram is built; from
+            then Stop also holds it at once (from the HTTP thread, whatever the pipeline's state).
+        allow_arming: the run may arm, take off and land (``fly --allow-arming``).
+        token: the access token every request must carry; default: a random one when ``host`` is
+            not loopback, none on loopback.
     """
 
     def __init__(
@@ -307,6 +535,9 @@ class ThroughTheLensUI(LeafSystem):
         view_rate: float = 10.0,
         jpeg_quality: int = 80,
         log_folder: str | Path | None = None,
+        hardware: bool = False,
+        allow_arming: bool = False,
+        token: str | None = None,
     ):
         super().__init__()
         self._history = self.DeclareAbstractInputPort(
@@ -319,6 +550,11 @@ class ThroughTheLensUI(LeafSystem):
         self._localization = self.DeclareVectorInputPort("localization", LOC_SIZE)
         self._mapper = self.DeclareAbstractInputPort("mapper_state", AbstractValue.Make(MapperState()))
         self._plan = self.DeclareAbstractInputPort("plan_status", AbstractValue.Make(PlanStatus()))
+        self._link_status = None
+        if hardware:
+            from ttl_drake.hardware.mavlink_vehicle import LinkStatus
+
+            self._link_status = self.DeclareAbstractInputPort("link_status", AbstractValue.Make(LinkStatus()))
         self._command = self.DeclareAbstractState(AbstractValue.Make(UserCommand()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(poll_period, 0.0, self._update_command)
         # Every camera frame, at the video writer's times, so the image is rendered once; every
@@ -329,7 +565,14 @@ class ThroughTheLensUI(LeafSystem):
         self.DeclareStateOutputPort("user_command", self._command)
 
         self._jpeg_quality = int(jpeg_quality)
-        self._log_file = Path(log_folder) / "ui_commands.json" if log_folder is not None else None
+        self._folder = Path(log_folder) if log_folder is not None else None
+        self._log_file = self._folder / "ui_commands.json" if self._folder is not None else None
+        self._allow_arming = bool(allow_arming)
+        self._segment = None  # the VideoFile being recorded
+        self._segment_start = (math.nan, math.nan)  # its first frame's (sim time, wall time)
+        self.segments: list[dict] = []
+        self._path_W: deque[np.ndarray] = deque(maxlen=int(30 * view_rate))  # the last 30 s
+        self._ground_o = -1.0  # the preview's ground height below the pelvis [m] (until a model)
         # Side data for reports and tests, like the video writer's timings: every latched command.
         self.command_log: list[dict] = []
         self._message = ""
@@ -338,7 +581,13 @@ class ThroughTheLensUI(LeafSystem):
         self._fov_y_deg = fov_y_deg
         self._setup_preview()
 
-        self._shared = _Shared(render_page(self._meshcat.port(), aspect))
+        if token is None and needs_token(host):
+            token = secrets.token_urlsafe(16)
+        self._token = token
+        self._shared = _Shared(
+            render_page(self._meshcat.port(), aspect, fov_y_deg, hardware, self._allow_arming), token
+        )
+        self._shared.can_record = self._folder is not None
         self._server = ThreadingHTTPServer((host, port), _Handler)
         self._server.daemon_threads = True
         self._server.shared = self._shared
@@ -351,7 +600,18 @@ class ThroughTheLensUI(LeafSystem):
     @property
     def url(self) -> str:
         host = "127.0.0.1" if self._host in ("", "0.0.0.0", "*") else self._host
-        return f"http://{host}:{self._server.server_address[1]}/"
+        if ":" in host:
+            host = f"[{host}]"
+        query = f"?token={self._token}" if self._token else ""
+        return f"http://{host}:{self._server.server_address[1]}/{query}"
+
+    @property
+    def token(self) -> str | None:
+        return self._token
+
+    def attach_vehicle(self, vehicle) -> None:
+        """A real flight's MavlinkVehicle, for Stop / Engage / Land (MakeHardwareDiagram calls it)."""
+        self._shared.vehicle = vehicle
 
     @property
     def meshcat(self) -> Meshcat:
@@ -367,6 +627,7 @@ class ThroughTheLensUI(LeafSystem):
         self._server.shutdown()
         self._server.server_close()
         self._thread.join(timeout=5)
+        self._close_segment()
         self._write_log()
 
     # --- events ---------------------------------------------------------------------------------
@@ -375,63 +636,124 @@ class ThroughTheLensUI(LeafSystem):
         # One click per poll, in order: two clicks within a poll are two commands, 10 ms apart
         # (the mapper sees each; none is lost behind a later one).
         click = self._shared.pop_click()
-        clicks = [click] if click is not None else []
-        if not clicks:
+        if click is None:
+            return EventStatus.DidNothing()
+        if click.action in LOCAL_ACTIONS:
+            self._local_action(context, click)
             return EventStatus.DidNothing()
         mapper: MapperState = self._mapper.Eval(context)
         command: UserCommand = context.get_abstract_state(self._command).get_value()
         t = context.get_time()
-        latched = False
-        for click in clicks:
-            if mapper.mode == INITIALIZING:
-                self._message = f"'{click.action}' ignored: the subject is not localized yet"
-                continue
-            entry = {"action": click.action, "preview_camera_o": None}
-            azimuth = elevation = distance = None
-            if click.action == "view":
-                X_oC = self._meshcat.GetTrackedCameraPose()
-                if X_oC is not None:
-                    p = X_oC.translation()
-                    entry["preview_camera_o"] = [float(x) for x in p]
-                    azimuth, elevation, distance = view_from_preview_camera(p)
-                elif mapper.virtual is not None:
-                    # The browser has not reported a camera (it never moved): fly to the virtual
-                    # camera the preview was set to.
-                    v = mapper.virtual
-                    azimuth, elevation, distance = np.degrees(v.azimuth), np.degrees(v.elevation), v.distance
-                self._message = (
-                    "fly to the current view"
-                    if azimuth is None
-                    else f"fly to azimuth {azimuth:.1f} deg, elevation {elevation:.1f} deg, "
-                    f"distance {distance:.2f} m"
-                )
-            else:
-                self._message = "track the subject" if click.action == "track" else "stop: hold position"
-            command = UserCommand(
-                ACTIONS[click.action], azimuth, elevation, distance, None, command.command_id + 1, t
-            )
-            entry.update(
-                command_id=command.command_id,
-                mode=command.mode,
-                azimuth_deg=azimuth,
-                elevation_deg=elevation,
-                distance=distance,
-                sim_time=t,
-                clicked_wall=click.clicked_wall if np.isfinite(click.clicked_wall) else None,
-                received_wall=click.received_wall,
-                latched_wall=time.time(),
-                frame_heading=float(mapper.frame_heading) if np.isfinite(mapper.frame_heading) else None,
-            )
-            self.command_log.append(entry)
-            latched = True
-        if not latched:
+        if mapper.mode == INITIALIZING:
+            self._message = f"'{click.action}' ignored: the subject is not localized yet"
             return EventStatus.DidNothing()
+        entry = {"action": click.action, "preview_camera_o": None}
+        azimuth = elevation = distance = None
+        mode = VIEW if click.action == "shot" else ACTIONS[click.action]
+        if click.action == "view":
+            X_oC = self._meshcat.GetTrackedCameraPose()
+            if X_oC is not None:
+                p = X_oC.translation()
+                entry["preview_camera_o"] = [float(x) for x in p]
+                azimuth, elevation, distance = view_from_preview_camera(p)
+            elif mapper.virtual is not None:
+                # The browser has not reported a camera (it never moved): fly to the virtual
+                # camera the preview was set to.
+                v = mapper.virtual
+                azimuth, elevation, distance = np.degrees(v.azimuth), np.degrees(v.elevation), v.distance
+            self._message = (
+                "fly to the current view"
+                if azimuth is None
+                else f"fly to azimuth {azimuth:.1f} deg, elevation {elevation:.1f} deg, "
+                f"distance {distance:.2f} m"
+            )
+        elif click.action == "shot":
+            with self._shared.lock:
+                shot = dict(self._shared.shots[click.index])
+            azimuth, elevation, distance = shot["azimuth_deg"], shot["elevation_deg"], shot["distance"]
+            entry["shot"] = shot["name"]
+            self._set_preview_view(azimuth, elevation, distance)
+            self._message = f"fly to shot '{shot['name']}'"
+        else:
+            self._message = "track the subject" if click.action == "track" else "stop: hold position"
+        command = UserCommand(mode, azimuth, elevation, distance, None, command.command_id + 1, t)
+        entry.update(
+            command_id=command.command_id,
+            mode=command.mode,
+            azimuth_deg=azimuth,
+            elevation_deg=elevation,
+            distance=distance,
+            sim_time=t,
+            clicked_wall=click.clicked_wall if np.isfinite(click.clicked_wall) else None,
+            received_wall=click.received_wall,
+            latched_wall=time.time(),
+            frame_heading=float(mapper.frame_heading) if np.isfinite(mapper.frame_heading) else None,
+        )
+        self.command_log.append(entry)
         state.get_mutable_abstract_state(self._command).set_value(command)
         self._write_log()
         return EventStatus.Succeeded()
 
+    def _local_action(self, context, click: Click) -> None:
+        """The page's actions that change no command: they act on the preview and the shots."""
+        if click.action == "save_shot":
+            view = self._current_view(context)
+            if view is None:
+                self._message = "no view to save yet"
+                return
+            with self._shared.lock:
+                name = click.name or f"Shot {len(self._shared.shots) + 1}"
+                shot = {"name": name, "azimuth_deg": view[0], "elevation_deg": view[1], "distance": view[2]}
+                self._shared.shots.append(shot)
+                shots = list(self._shared.shots)
+            self._message = (
+                f"saved '{name}': azimuth {view[0]:.1f} deg, elevation {view[1]:.1f} deg, "
+                f"distance {view[2]:.2f} m"
+            )
+            if self._folder is not None:
+                self._folder.mkdir(parents=True, exist_ok=True)
+                (self._folder / "shots.json").write_text(json.dumps(shots, indent=1))
+        elif click.action == "preview_drone":
+            drone = self._drone_in_frame_o(context)
+            if drone is None:
+                self._message = "the drone's view needs the subject localized"
+                return
+            self._meshcat.SetCameraPose(drone, [0.0, 0.0, 0.0])
+            self._message = "preview from the drone's view"
+
+    def _current_view(self, context) -> tuple[float, float, float] | None:
+        """The preview camera's virtual view (azimuth deg, elevation deg, distance m), or the
+        mapper's virtual camera while the browser has not reported one."""
+        X_oC = self._meshcat.GetTrackedCameraPose()
+        if X_oC is not None:
+            return view_from_preview_camera(X_oC.translation())
+        v = self._mapper.Eval(context).virtual
+        if v is None:
+            return None
+        return float(np.degrees(v.azimuth)), float(np.degrees(v.elevation)), float(v.distance)
+
+    def _set_preview_view(self, azimuth_deg: float, elevation_deg: float, distance: float) -> None:
+        v = VirtualCamera(
+            np.radians(azimuth_deg), np.radians(elevation_deg), distance, np.radians(self._fov_y_deg)
+        )
+        self._meshcat.SetCameraPose(v.position(), [0.0, 0.0, 0.0])
+
+    def _drone_in_frame_o(self, context) -> np.ndarray | None:
+        """The real camera's position relative to the localized subject, in frame o."""
+        history: PoseHistory = self._history.Eval(context)
+        mapper: MapperState = self._mapper.Eval(context)
+        loc = self._localization.Eval(context)
+        p_WS = np.asarray(loc[LOC_POSITION])
+        if len(history.rows) == 0 or loc[LOC_STATUS] != LocalizationStatus.LOCALIZED:
+            return None
+        X_now = history.at(history.rows[-1, 0])
+        if X_now is None or not np.all(np.isfinite(p_WS)) or not np.isfinite(mapper.frame_heading):
+            return None
+        return rotation_z(-mapper.frame_heading) @ (X_now.translation() - p_WS)
+
     def _publish_view(self, context):
         frame = int(round(context.get_time() * self._fps))
+        self._record(context)
         if frame % self._every:
             return
         self._publish_camera(context)
@@ -453,6 +775,47 @@ class ThroughTheLensUI(LeafSystem):
             with self._shared.lock:
                 self._shared.jpeg = jpeg.tobytes()
 
+    # --- recording ------------------------------------------------------------------------------
+
+    def _record(self, context) -> None:
+        """Every camera frame while the operator records: the clean image (no overlay) into the
+        current segment; a segment opens and closes at the first frame after Record / Stop."""
+        with self._shared.lock:
+            wanted = self._shared.recording
+        if not wanted:
+            self._close_segment()
+            return
+        image = self._color.Eval(context)
+        if image.width() == 0:
+            return
+        if self._segment is None:
+            folder = self._folder / "recordings"
+            folder.mkdir(parents=True, exist_ok=True)
+            name = f"segment_{len(self.segments) + 1:03d}.mp4"
+            self._segment = VideoFile(folder / name, self._fps, (image.width(), image.height()))
+            self._segment_start = (context.get_time(), time.time())
+        self._segment.write(cv2.cvtColor(image.data, cv2.COLOR_RGBA2BGR))
+        self._segment_end = context.get_time()
+
+    def _close_segment(self) -> None:
+        if self._segment is None:
+            return
+        self._segment.close()
+        start, start_wall = self._segment_start
+        self.segments.append(
+            {
+                "file": f"recordings/{self._segment.filename.name}",
+                "frames": self._segment.frames,
+                "start_time": start,
+                "end_time": self._segment_end,
+                "start_wall": start_wall,
+                "end_wall": time.time(),
+                "codec": self._segment.codec,
+            }
+        )
+        self._segment = None
+        (self._folder / "recordings" / "segments.json").write_text(json.dumps(self.segments, indent=1))
+
     # --- 3D preview -----------------------------------------------------------------------------
 
     def _setup_preview(self) -> None:
@@ -468,7 +831,9 @@ class ThroughTheLensUI(LeafSystem):
             m.SetObject(f"/model/joints/{k}", Sphere(0.05 if k else 0.11), colour)
         m.SetObject("/drone/real", Box(0.35, 0.35, 0.08), Rgba(0.15, 0.15, 0.18, 1.0))
         m.SetObject("/drone/target", Sphere(0.12), Rgba(0.2, 0.85, 0.4, 0.6))
-        for path in ("/model", "/drone/real", "/drone/target"):
+        # The estimated subject's heading (an arrow on the ground) and its path over the last 30 s.
+        m.SetObject("/subject/heading", Cylinder(0.03, 1.0), _HEADING)
+        for path in ("/model", "/drone/real", "/drone/target", "/subject"):
             m.SetProperty(path, "visible", False)
         # Until the subject is localized: a frontal view at about the drone's distance.
         m.SetCameraPose([5.0, 0.0, 1.2], [0.0, 0.0, 0.0])
@@ -500,7 +865,8 @@ class ThroughTheLensUI(LeafSystem):
                 m.SetTransform(f"/model/bones/{k}", segment_matrix(points[i], points[j]))
             for k in range(sk.NUM_JOINTS):
                 m.SetTransform(f"/model/joints/{k}", RigidTransform(joints[k]))
-            m.SetTransform("/Grid", RigidTransform([0.0, 0.0, ground_height_o(joints, h)]))
+            self._ground_o = ground_height_o(joints, h)
+            m.SetTransform("/Grid", RigidTransform([0.0, 0.0, self._ground_o]))
             m.SetProperty("/model", "visible", True)
         if mapper.mode != INITIALIZING and mapper.virtual is not None and not self._preview_camera_set:
             # First localized: the preview camera starts at the real drone's view (frame o,
@@ -515,6 +881,7 @@ class ThroughTheLensUI(LeafSystem):
             and X_now is not None
         ):
             R_oW = rotation_z(-heading)
+            self._draw_subject_track(p_WS, R_oW, mapper.subject_heading - heading)
             m.SetTransform("/drone/real", RigidTransform(R_oW @ (X_now.translation() - p_WS)))
             m.SetProperty("/drone/real", "visible", True)
             if mapper.desired_camera_W is not None and mapper.mode != INITIALIZING:
@@ -522,6 +889,20 @@ class ThroughTheLensUI(LeafSystem):
                 m.SetProperty("/drone/target", "visible", True)
         X_oC = m.GetTrackedCameraPose()
         return view_from_preview_camera(X_oC.translation()) if X_oC is not None else None
+
+    def _draw_subject_track(self, p_WS: np.ndarray, R_oW: np.ndarray, heading_o: float) -> None:
+        """The subject's estimated path (the last 30 s) and heading, on the preview's ground."""
+        m = self._meshcat
+        self._path_W.append(np.array(p_WS, float))
+        ground = np.array([0.0, 0.0, self._ground_o])
+        if len(self._path_W) >= 2:
+            path_o = (np.array(self._path_W) - p_WS) @ R_oW.T
+            path_o[:, 2] = self._ground_o
+            m.SetLine("/subject/path", path_o.T, 3.0, _PATH)
+        if np.isfinite(heading_o):
+            tip = ground + HEADING_ARROW_M * np.array([np.cos(heading_o), np.sin(heading_o), 0.0])
+            m.SetTransform("/subject/heading", segment_matrix(ground, tip))
+        m.SetProperty("/subject", "visible", True)
 
     # --- status ---------------------------------------------------------------------------------
 
@@ -585,7 +966,11 @@ class ThroughTheLensUI(LeafSystem):
             "adjusted_text": ("Adjusted: " + "; ".join(mapper.adjusted)) if mapper.adjusted else "",
             "message": self._message,
             "commands": list(self.command_log),
+            "segments": list(self.segments),
+            "vehicle": None,
         }
+        if self._link_status is not None and self._link_status.HasValue(context):
+            value["vehicle"] = vehicle_status(self._link_status.Eval(context), self._allow_arming)
         with self._shared.lock:
             self._shared.status = value
 

@@ -1,0 +1,389 @@
+"""`ttl-drake fly --ui` driven by a real headless Chromium, for tests/test_fly_ui_browser.py.
+
+The vehicle is the MAVLink emulator (``emulator``, CI) or a real autopilot's SITL (``ardupilot``:
+TTL_ARDUCOPTER; ``px4``: TTL_PX4; booted by tests/sitl_run.py's Autopilot, judged from its own
+telemetry on a second port). ``ttl-drake fly diagrams/sitl.yaml --ui`` runs as a subprocess, on
+Drake's rendered camera seen from the vehicle's telemetry (software in the loop), with BlazePose.
+
+Inside a network namespace of the test's own (``TTL_UI_NETNS=1``: ``unshare -n``) the UI listens
+on 10.77.0.1, an address that exists only there (not loopback), so an access token is required:
+the browser opens the printed URL with the token; requests without it must get 403.
+
+The browser, as an operator would: wait for the vehicle's status and the localized subject, orbit
+the preview, Fly to this view, save the view as a shot, orbit away, recall the shot, record a
+segment, open a second browser (it must be view only), Stop. Usage::
+
+    python tests/fly_ui_run.py VEHICLE OUT_DIR       # report in OUT_DIR/report.json
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+import traceback
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).parent))
+SCENARIO = REPO / "diagrams" / "sitl.yaml"
+NETNS_ADDRESS = "10.77.0.1"
+ORBIT_DEG = 40.0  # the dragged view: counter-clockwise from the drone's own view
+AWAY_DEG = -30.0  # the orbit away before the shot is recalled
+VIEW_SETTLE_S = 9.0  # wall seconds for the flight to the dragged view
+
+
+def _free_udp_port(host: str) -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind((host, 0))
+        return sock.getsockname()[1]
+
+
+def _wrap_deg(a):
+    return (np.asarray(a) + 180.0) % 360.0 - 180.0
+
+
+def _three_to_drake(p):
+    return np.array([p[0], -p[2], p[1]])
+
+
+def _view_of(p):
+    p = np.asarray(p, float)
+    d = np.linalg.norm(p)
+    return float(np.degrees(np.arctan2(p[1], p[0]))), float(np.degrees(np.arcsin(p[2] / d))), float(d)
+
+
+class Vehicle:
+    """The emulator or a SITL autopilot, with the URL for our link and its own record of modes
+    (time.monotonic, mode): the emulator's state, or the autopilot's HEARTBEATs on a second port."""
+
+    def __init__(self, kind: str, workdir: Path, host: str):
+        self.kind = kind
+        if kind == "emulator":
+            from mavlink_emulator import VehicleEmulator
+
+            port = _free_udp_port("127.0.0.1")
+            # On the ground, disarmed, facing east (the subject stands 6 m east).
+            self.emu = VehicleEmulator(port, yaw_ned=np.pi / 2).start()
+            self.url, self.autopilot = f"udpin:127.0.0.1:{port}", "ardupilot"
+        else:
+            from sitl_run import Autopilot
+
+            self.sitl = Autopilot(kind, workdir)
+            self.sitl.start()
+            self.url, self.autopilot = self.sitl.url, kind
+
+    def modes(self) -> list[tuple[float, str]]:
+        if self.kind == "emulator":
+            with self.emu._lock:
+                return list(self.emu.mode_times)
+        with self.sitl.observer._lock:
+            return [(t, m) for t, m, _ in self.sitl.observer.modes]
+
+    def status(self) -> dict:
+        """What the page should show, from the vehicle's side."""
+        if self.kind == "emulator":
+            return {"mode": self.emu.mode, "armed": self.emu.armed}
+        return {"mode": self.sitl.observer.mode()}
+
+    def stop(self):
+        if self.kind == "emulator":
+            self.emu.stop()
+        else:
+            self.sitl.stop()
+
+
+class Fly:
+    """``ttl-drake fly --ui`` in a subprocess."""
+
+    def __init__(self, vehicle: Vehicle, out: Path, host: str, duration: float):
+        self.out = out
+        env = dict(os.environ, OMP_NUM_THREADS="1")
+        cmd = [sys.executable, "-m", "ttl_drake.cli", "fly", str(SCENARIO), "--mavlink", vehicle.url]
+        cmd += ["--autopilot", vehicle.autopilot, "--ui", "--host", host, "--port", "0"]
+        cmd += ["--duration", str(duration), "--out", str(out / "run"), "--quiet", "--wait", "60"]
+        self.log = open(out / "fly.log", "w+")  # noqa: SIM115 (closed in stop())
+        self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=self.log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            found = re.search(r"Through-the-lens UI: (http://\S+)", self.output())
+            if found:
+                self.url = found.group(1)
+                return
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.2)
+        raise RuntimeError(f"the UI did not start:\n{self.output()}")
+
+    def output(self) -> str:
+        self.log.seek(0)
+        return self.log.read()
+
+    def base(self) -> str:
+        return self.url.split("?", 1)[0]
+
+    def token(self) -> str:
+        return self.url.split("token=", 1)[1] if "token=" in self.url else ""
+
+    def get(self, path: str, token: bool = True) -> tuple[int, bytes]:
+        query = f"?token={self.token()}" if token and self.token() else ""
+        try:
+            with urllib.request.urlopen(self.base() + path + query, timeout=5) as reply:
+                return reply.status, reply.read()
+        except urllib.error.HTTPError as e:
+            return e.code, e.read()
+
+    def post(self, body: dict, token: bool = True) -> tuple[int, dict]:
+        headers = {"Content-Type": "application/json"}
+        if token and self.token():
+            headers["X-TTL-Token"] = self.token()
+        request = urllib.request.Request(self.base() + "command", json.dumps(body).encode(), headers)
+        try:
+            with urllib.request.urlopen(request, timeout=5) as reply:
+                return reply.status, json.loads(reply.read())
+        except urllib.error.HTTPError as e:
+            return e.code, json.loads(e.read())
+
+    def status(self) -> dict:
+        code, body = self.get("status.json")
+        assert code == 200, (code, body)
+        return json.loads(body)
+
+    def wait_status(self, predicate, timeout: float, what: str) -> dict:
+        deadline = time.monotonic() + timeout
+        s = {}
+        while time.monotonic() < deadline:
+            s = self.status()
+            if predicate(s):
+                return s
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"ttl-drake fly ended while waiting for {what}:\n{self.output()[-3000:]}")
+            time.sleep(0.05)
+        raise RuntimeError(f"timed out waiting for {what}; last status: {json.dumps(s)[:1500]}")
+
+    def stop(self, timeout: float = 60.0) -> int | None:
+        """Ctrl-C, as an operator ends a flight: the run folder is written."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+
+def _preview_camera(frame) -> np.ndarray:
+    p = frame.evaluate(
+        "() => { const c = window.viewer.camera; c.updateMatrixWorld();"
+        " return c.getWorldPosition(c.position.clone()).toArray(); }"
+    )
+    return _three_to_drake(p)
+
+
+def _orbit(page, frame, degrees: float) -> None:
+    """Drag in the preview: three.js turns 360 deg per canvas height of horizontal drag, leftward
+    is counter-clockwise seen from above (+azimuth)."""
+    height = frame.evaluate("window.viewer.renderer.domElement.clientHeight")
+    box = page.locator("#preview").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    dx = degrees / 360.0 * height
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    for k in range(1, 6):
+        page.mouse.move(cx - dx * k / 5, cy)
+    page.mouse.up()
+    time.sleep(0.4)
+
+
+def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
+    from playwright.sync_api import sync_playwright
+
+    from ttl_drake.ui.browser import CHROMIUM, CHROMIUM_ARGS
+
+    report["url_has_token"] = bool(fly.token())
+    # Without the token (or with a wrong one) nothing is served and nothing is commanded.
+    report["no_token"] = {
+        "page": fly.get("", token=False)[0],
+        "status": fly.get("status.json", token=False)[0],
+        "stop": fly.post({"action": "stop"}, token=False)[0],
+    }
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 412, "height": 900})  # a phone
+        page.goto(fly.url)
+        # The vehicle's status on the page (from MAVLink): mode, armed, battery, GPS.
+        page.wait_for_function(
+            "document.getElementById('vehicle').textContent.includes('armed')", timeout=60_000
+        )
+        s = fly.wait_status(lambda s: s["vehicle"] and s["vehicle"]["phase"] == "engaged", 90, "engaged")
+        report["vehicle_text"] = page.inner_text("#vehicle")
+        report["vehicle_status"] = s["vehicle"]
+        report["vehicle_side"] = vehicle.status()
+        report["control_text"] = page.inner_text("#control-text")
+        page.wait_for_function(
+            "document.body.dataset.localization === 'localized' && document.body.dataset.mode === 'view'",
+            timeout=120_000,
+        )
+        report["localized_at_s"] = fly.status()["sim_time"]
+        frame = None
+        deadline = time.monotonic() + 30
+        while frame is None and time.monotonic() < deadline:
+            frame = next((f for f in page.frames if "tracked_camera=on" in f.url), None)
+            time.sleep(0.2)
+        frame.wait_for_function("window.viewer && window.viewer.camera", timeout=30_000)
+        deadline = time.monotonic() + 10
+        while abs(_view_of(_preview_camera(frame))[0]) > 1.0 and time.monotonic() < deadline:
+            time.sleep(0.1)
+
+        # Fly to a dragged view.
+        _orbit(page, frame, ORBIT_DEG)
+        az1, el1, d1 = _view_of(_preview_camera(frame))
+        fly.wait_status(
+            lambda s: s["virtual_camera"] and abs(_wrap_deg(s["virtual_camera"]["azimuth_deg"] - az1)) < 0.3,
+            5,
+            "the tracked camera",
+        )
+        page.click("#fly")
+        s = fly.wait_status(lambda s: len(s["commands"]) >= 1, 5, "the view command")
+        view = s["commands"][0]
+        report["view_command"] = view
+        report["dragged_view"] = [az1, el1, d1]
+        time.sleep(VIEW_SETTLE_S)
+        report["view_settled_sim_time"] = fly.status()["sim_time"]
+
+        # Save the view as a shot, orbit away, recall it: a new command with the shot's view.
+        page.click("#save-shot")
+        s = fly.wait_status(lambda s: len(s["shots"]) == 1, 5, "the saved shot")
+        report["shot"] = s["shots"][0]
+        page.wait_for_selector("#shots button.shot", timeout=5_000)
+        _orbit(page, frame, AWAY_DEG)
+        page.click("#shots button.shot")
+        s = fly.wait_status(lambda s: len(s["commands"]) >= 2, 5, "the shot's command")
+        report["shot_command"] = s["commands"][1]
+
+        # Record a segment of about two seconds.
+        page.click("#record")
+        fly.wait_status(lambda s: s["recording"], 5, "recording")
+        time.sleep(2.0)
+        page.click("#record")
+        s = fly.wait_status(lambda s: len(s["segments"]) == 1, 5, "the segment")
+        report["segment"] = s["segments"][0]
+
+        # A second browser: view only, its commands refused, the page says so.
+        other = browser.new_context(viewport={"width": 412, "height": 900}).new_page()
+        other.goto(fly.url)
+        other.wait_for_function("document.body.dataset.control === 'taken'", timeout=20_000)
+        report["second_browser"] = {
+            "control_text": other.inner_text("#control-text"),
+            "fly_enabled": other.is_enabled("#fly"),
+            "view_post": fly.post({"action": "view", "client": "second-browser"}),
+        }
+
+        # Stop: from the click (the browser's clock in the click handler; same machine, so the
+        # same wall clock) to the autopilot's own report of its hold mode (monotonic here).
+        hold = "BRAKE" if vehicle.autopilot == "ardupilot" else "AUTO.LOITER"
+        before = len(vehicle.modes())
+        page.click("#stop")
+        deadline = time.monotonic() + 5
+        reached = None
+        while reached is None and time.monotonic() < deadline:
+            reached = next((t for t, m in vehicle.modes()[before:] if m == hold), None)
+            time.sleep(0.005)
+        s = fly.wait_status(lambda s: s["vehicle"]["phase"] == "hold", 5, "hold")
+        stop = [c for c in s["commands"] if c["action"] == "stop"][-1]
+        wall_minus_monotonic = time.time() - time.monotonic()
+        report["stop_command"] = stop
+        report["stop_latency_s"] = (
+            None if reached is None else reached + wall_minus_monotonic - stop["clicked_wall"]
+        )
+        report["stop_click_to_server_s"] = stop["received_wall"] - stop["clicked_wall"]
+        page.wait_for_function("document.getElementById('banner').textContent !== ''", timeout=5_000)
+        report["after_stop"] = {"vehicle": s["vehicle"], "banner": page.inner_text("#banner")}
+        page.screenshot(path=str(fly.out / "fly_ui.png"), full_page=True)
+        browser.close()
+
+
+def measure_flight(fly: Fly, report: dict) -> None:
+    """Where the vehicle flew for the view command, from its logged telemetry (the vehicle's own
+    position) and the rendered subject's true pelvis."""
+    from ttl_drake.scenario import LoadScenario
+
+    run = fly.out / "run"
+    signals = np.load(run / "signals.npz")
+    scenario = LoadScenario(SCENARIO)
+    t = signals["vehicle_state_t"]
+    x = signals["vehicle_state"]
+    yaw = x[:, 5]
+    m = np.asarray(scenario.gimbal.mount_offset)
+    c, s = np.cos(yaw), np.sin(yaw)
+    p_WC = x[:, 0:3] + np.column_stack([c * m[0] - s * m[1], s * m[0] + c * m[1], np.full_like(c, m[2])])
+    view = report["view_command"]
+    j = int(np.searchsorted(t, report["view_settled_sim_time"])) - 1
+
+    def seen_from(subject_t, subject):
+        k = min(int(np.searchsorted(subject_t, view["sim_time"])), len(subject) - 1)
+        rel = p_WC[j] - subject[k, 0:3]
+        return float(_wrap_deg(np.degrees(np.arctan2(rel[1], rel[0]) - view["frame_heading"]))), float(
+            np.linalg.norm(rel)
+        )
+
+    # The view is flown about the subject as the flight estimated it (the filter's position, what
+    # the mapper used); about the true subject it is off by the localization error (issue 11).
+    azimuth, distance = seen_from(signals["subject_state_t"], signals["subject_state"])
+    true_azimuth, true_distance = seen_from(signals["subject_position_W_t"], signals["subject_position_W"])
+    report["flew_to"] = {
+        "azimuth_deg": azimuth,
+        "distance_m": distance,
+        "expected_distance_m": float(scenario.flight.beta * view["distance"]),
+        "speed_m_s": float(np.linalg.norm(x[j, 6:9])),
+        "about_the_true_subject": {"azimuth_deg": true_azimuth, "distance_m": true_distance},
+    }
+    summary = json.loads((run / "summary.json").read_text())
+    report["summary_ui"] = summary.get("ui")
+    report["summary_outcome"] = summary.get("outcome")
+
+
+def main(kind: str, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    report: dict = {"vehicle": kind}
+    host = "127.0.0.1"
+    if os.environ.get("TTL_UI_NETNS"):
+        subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
+        subprocess.run(["ip", "addr", "add", f"{NETNS_ADDRESS}/32", "dev", "lo"], check=True)
+        host = NETNS_ADDRESS
+    report["host"] = host
+    vehicle = fly = None
+    try:
+        vehicle = Vehicle(kind, out, host)
+        fly = Fly(vehicle, out, host, duration=240.0)
+        drive(vehicle, fly, report)
+    except Exception:
+        report["error"] = traceback.format_exc()
+    finally:
+        if fly is not None:
+            report["exit_code"] = fly.stop()
+            report["fly_log_tail"] = fly.output()[-2000:]
+            fly.log.close()
+        if vehicle is not None:
+            report["modes"] = vehicle.modes()
+            vehicle.stop()
+    if fly is not None and "error" not in report:
+        try:
+            measure_flight(fly, report)
+        except Exception:
+            report["error"] = traceback.format_exc()
+    (out / "report.json").write_text(json.dumps(report, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], Path(sys.argv[2]))

@@ -1,0 +1,185 @@
+"""The operator's Stop and Land in the supervisor (``supervise``'s hold and land requests).
+
+Expected phases and modes are the rules of the issue, worked out by hand: Stop holds from every
+phase (also before we ever engaged, and never re-engages on its own); the hold mode is asked for
+only while the vehicle is in our mode; Land only with allow_arming and only from our flying or hold
+mode; the pilot's mode is never commanded."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from test_safety_edges import _snap
+
+from ttl_drake.control.tracking_controller import hover_setpoint
+from ttl_drake.hardware.config import MavlinkVehicle
+from ttl_drake.hardware.mavlink_link import LinkSnapshot, Received
+from ttl_drake.hardware.mavlink_protocol import mavlink
+from ttl_drake.hardware.mavlink_vehicle import (
+    Supervision,
+    battery_and_gps,
+    supervise,
+    telemetry_from_snapshot,
+)
+
+
+def _step(sup, snap, spec=None, engage=0, hold=0, land=0):
+    spec = spec or MavlinkVehicle()
+    setpoint = hover_setpoint([2.0, 1.0, 3.0], yaw=math.pi / 2)
+    tele = telemetry_from_snapshot(snap, spec.stale_timeout)
+    return supervise(sup, snap, tele, setpoint, None, spec, engage, hold, land)
+
+
+def _engaged(spec=None):
+    sup = _step(Supervision(), _snap(0.0), spec)
+    assert sup.phase == "engaged"
+    return sup
+
+
+def test_stop_while_engaged_holds_and_asks_for_brake_not_as_a_failsafe():
+    sup = _step(_engaged(), _snap(0.05), hold=1)
+    assert sup.phase == "hold" and sup.target is None
+    assert sup.mode_wanted == "BRAKE" and sup.control
+    assert sup.failsafe_count == 0 and sup.reason.startswith("operator: stop")
+    # BRAKE reached: released; the same request is not acted upon twice.
+    sup = _step(sup, _snap(0.1, mode="BRAKE"), hold=1)
+    assert sup.hold_mode_reached and not sup.control and sup.mode_wanted is None
+    # A new Engage leaves the hold.
+    again = _step(sup, _snap(0.15, mode="BRAKE"), engage=1, hold=1)
+    assert again.phase == "engaging" and again.mode_wanted == "GUIDED"
+
+
+def test_stop_on_px4_asks_for_auto_loiter():
+    spec = MavlinkVehicle(autopilot="px4")
+    sup = _step(Supervision(), _snap(0.0, autopilot="px4", mode="OFFBOARD"), spec)
+    sup = _step(sup, _snap(0.05, autopilot="px4", mode="OFFBOARD"), spec, hold=1)
+    assert sup.phase == "hold" and sup.mode_wanted == "AUTO.LOITER"
+
+
+def test_stop_before_engaging_means_never_engage_on_start():
+    # Pressed while still connecting (no telemetry yet): hold, and the vehicle is asked nothing.
+    sup = _step(Supervision(), _snap(0.0, connected=False), hold=1)
+    assert sup.phase == "hold" and not sup.took_control
+    sup = _step(sup, _snap(0.05, mode="LOITER"), hold=1)
+    assert sup.phase == "hold" and sup.mode_wanted is None and not sup.control
+    # Only the operator's Engage flies it.
+    assert _step(sup, _snap(0.1, mode="LOITER"), engage=1, hold=1).phase == "engaging"
+
+
+def test_stop_during_the_takeoff_holds():
+    spec = MavlinkVehicle(allow_arming=True, takeoff_altitude=2.5)
+    ground = dict(mode="GUIDED", armed=False, ned=(1.0, 2.0, 0.0))
+    sup = _step(Supervision(), _snap(0.0, **ground), spec)
+    assert sup.phase == "engaging" and sup.takeoff_altitude == 2.5
+    sup = _step(sup, _snap(0.05, **ground), spec, hold=1)
+    assert sup.phase == "hold" and sup.takeoff_altitude is None and sup.mode_wanted == "BRAKE"
+
+
+def test_stop_after_the_pilot_took_over_changes_nothing():
+    sup = _step(_engaged(), _snap(0.05, mode="LOITER"))
+    assert sup.phase == "hold" and sup.takeover
+    after = _step(sup, _snap(0.1, mode="LOITER"), hold=1)
+    assert after.mode_wanted is None and not after.control and after.takeover == sup.takeover
+
+
+def test_land_needs_allow_arming():
+    sup = _step(_engaged(), _snap(0.05), land=1)
+    assert sup.phase == "engaged" and sup.mode_wanted == "GUIDED"
+
+
+def test_land_from_guided_and_from_brake_asks_for_land():
+    spec = MavlinkVehicle(allow_arming=True)
+    sup = _step(_engaged(spec), _snap(0.05), spec, land=1)
+    assert sup.phase == "hold" and sup.landing and sup.mode_wanted == "LAND" and sup.control
+    assert sup.failsafe_count == 0
+    sup = _step(sup, _snap(0.1, mode="LAND"), spec, land=1)
+    assert sup.hold_mode_reached and not sup.control
+    # After a Stop (in BRAKE, released), Land takes the vehicle from our hold mode to LAND.
+    held = _step(_step(_engaged(spec), _snap(0.05), spec, hold=1), _snap(0.1, mode="BRAKE"), spec, hold=1)
+    assert held.hold_mode_reached
+    landing = _step(held, _snap(0.15, mode="BRAKE"), spec, hold=1, land=1)
+    assert landing.landing and landing.mode_wanted == "LAND" and landing.control
+    # Landed and disarmed by the autopilot: not a takeover, nothing asked.
+    down = _step(landing, _snap(0.2, mode="LAND", armed=False, ned=(1.0, 2.0, 0.0)), spec, hold=1, land=1)
+    assert down.phase == "hold" and not down.takeover and down.mode_wanted is None
+    # A new Engage is a new take-off, not a landing.
+    up = _step(
+        down, _snap(0.25, mode="LAND", armed=False, ned=(1.0, 2.0, 0.0)), spec, engage=1, hold=1, land=1
+    )
+    assert up.phase == "engaging" and not up.landing and up.takeoff_altitude == spec.takeoff_altitude
+
+
+def test_land_never_commands_the_pilots_mode():
+    spec = MavlinkVehicle(allow_arming=True)
+    sup = _step(_engaged(spec), _snap(0.05, mode="LOITER"), spec)
+    assert sup.takeover
+    after = _step(sup, _snap(0.1, mode="LOITER"), spec, land=1)
+    assert not after.landing and after.mode_wanted is None and not after.control
+    # Nor before we ever engaged (the vehicle was never ours).
+    never = _step(Supervision(), _snap(0.0, connected=False), spec, hold=1)
+    never = _step(never, _snap(0.05, mode="GUIDED"), spec, hold=1, land=1)
+    assert not never.landing and never.mode_wanted is None
+
+
+def test_battery_and_gps_from_their_messages():
+    sys_status = mavlink.MAVLink_sys_status_message(0, 0, 0, 500, 15610, 1200, 64, 0, 0, 0, 0, 0, 0)
+    gps = mavlink.MAVLink_gps_raw_int_message(0, 3, 0, 0, 0, 80, 120, 0, 0, 14)
+    snap = LinkSnapshot(messages={"SYS_STATUS": Received(sys_status, 0.0), "GPS_RAW_INT": Received(gps, 0.0)})
+    assert battery_and_gps(snap) == {
+        "battery_voltage": 15.61,
+        "battery_remaining": 64.0,
+        "gps_fix": 3,
+        "gps_satellites": 14,
+    }
+    # MAVLink's "unknown": UINT16_MAX mV, -1 %, 255 satellites.
+    unknown = mavlink.MAVLink_sys_status_message(0, 0, 0, 0, 0xFFFF, -1, -1, 0, 0, 0, 0, 0, 0)
+    no_fix = mavlink.MAVLink_gps_raw_int_message(0, 0, 0, 0, 0, 0, 0, 0, 0, 255)
+    out = battery_and_gps(
+        LinkSnapshot(messages={"SYS_STATUS": Received(unknown, 0.0), "GPS_RAW_INT": Received(no_fix, 0.0)})
+    )
+    assert np.isnan(out["battery_voltage"]) and np.isnan(out["battery_remaining"])
+    assert out["gps_fix"] == 0 and out["gps_satellites"] == -1
+    assert battery_and_gps(LinkSnapshot()) == {}
+
+
+# --- The link's immediate Stop, against the emulator ------------------------------------------------
+def test_the_links_stop_holds_at_once_and_a_stale_publish_cannot_undo_it():
+    import time
+
+    from mavlink_emulator import VehicleEmulator
+
+    from ttl_drake.hardware.mavlink_link import MavlinkLink
+
+    link = MavlinkLink("udpin:127.0.0.1:0").start()
+    emu = VehicleEmulator(link.local_port, position_ned=(0, 0, -3), armed=True, mode="GUIDED").start()
+    try:
+        assert link.wait_for(lambda s: s.connected and s.mode == "GUIDED", 5)
+        assert not link.operator_hold(), "never engaged: not ours to stop"
+        link.set_intents(mode="GUIDED", engagement=1)
+        link.set_position_target([0, 0, 3], [0, 0, 0], [0, 0, 0], 0.0, 0.0)
+        assert link.wait_for(lambda s: s.in_control, 2)
+        time.sleep(0.3)
+        assert emu.targets, "the stream had started"
+        # Ours: BRAKE asked for within the link's poll period (10 ms), whatever the diagram does.
+        clicked = time.monotonic()
+        assert link.operator_hold()
+        deadline = time.monotonic() + 2
+        while emu.mode != "BRAKE" and time.monotonic() < deadline:
+            time.sleep(0.002)
+        with emu._lock:
+            braked_at = next(t for t, m in emu.mode_times if m == "BRAKE")
+        assert braked_at - clicked <= 0.1, braked_at - clicked
+        # What the diagram computed before the Stop (GUIDED, a target) changes nothing now.
+        link.set_intents(mode="GUIDED", engagement=1)
+        assert not link.set_position_target([5, 0, 3], [0, 0, 0], [0, 0, 0], 0.0, 0.0)
+        n = len(emu.targets)
+        time.sleep(0.5)
+        assert emu.mode == "BRAKE" and len(emu.targets) == n
+        assert "GUIDED" not in [m for t, m in emu.mode_times if t > braked_at]
+        # A new engagement flies again.
+        link.set_intents(mode="GUIDED", engagement=2)
+        assert link.wait_for(lambda s: s.mode == "GUIDED", 3)
+    finally:
+        emu.stop()
+        link.close()
