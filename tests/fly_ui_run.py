@@ -40,6 +40,7 @@ NETNS_ADDRESS = "10.77.0.1"
 ORBIT_DEG = 40.0  # the dragged view: counter-clockwise from the drone's own view
 AWAY_DEG = -30.0  # the orbit away before the shot is recalled
 VIEW_SETTLE_S = 9.0  # wall seconds for the flight to the dragged view
+STOP_CYCLES = 5  # Stop, Engage, ... : the Stop latency's spread
 
 
 def _free_udp_port(host: str) -> int:
@@ -289,26 +290,40 @@ def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
             "view_post": fly.post({"action": "view", "client": "second-browser"}),
         }
 
-        # Stop: from the click (the browser's clock in the click handler; same machine, so the
-        # same wall clock) to the autopilot's own report of its hold mode (monotonic here).
+        # Stop, STOP_CYCLES times (Engage again in between): from the click (the browser's clock in
+        # the click handler; the same machine's wall clock) to the autopilot's own report of its
+        # hold mode (the emulator's state, or SITL's HEARTBEAT on the observer's port).
         hold = "BRAKE" if vehicle.autopilot == "ardupilot" else "AUTO.LOITER"
-        before = len(vehicle.modes())
-        page.click("#stop")
-        deadline = time.monotonic() + 5
-        reached = None
-        while reached is None and time.monotonic() < deadline:
-            reached = next((t for t, m in vehicle.modes()[before:] if m == hold), None)
-            time.sleep(0.005)
-        s = fly.wait_status(lambda s: s["vehicle"]["phase"] == "hold", 5, "hold")
-        stop = [c for c in s["commands"] if c["action"] == "stop"][-1]
-        wall_minus_monotonic = time.time() - time.monotonic()
-        report["stop_command"] = stop
-        report["stop_latency_s"] = (
-            None if reached is None else reached + wall_minus_monotonic - stop["clicked_wall"]
-        )
-        report["stop_click_to_server_s"] = stop["received_wall"] - stop["clicked_wall"]
-        page.wait_for_function("document.getElementById('banner').textContent !== ''", timeout=5_000)
-        report["after_stop"] = {"vehicle": s["vehicle"], "banner": page.inner_text("#banner")}
+        report["stops"] = []
+        for cycle in range(STOP_CYCLES):
+            if cycle:
+                page.wait_for_function("!document.getElementById('engage').disabled", timeout=10_000)
+                page.click("#engage")
+                fly.wait_status(lambda s: s["vehicle"]["phase"] == "engaged", 20, "engaged again")
+                time.sleep(1.0)
+            before = len(vehicle.modes())
+            n_commands = len(fly.status()["commands"])
+            page.click("#stop")
+            deadline = time.monotonic() + 5
+            reached = None
+            while reached is None and time.monotonic() < deadline:
+                reached = next((t for t, m in vehicle.modes()[before:] if m == hold), None)
+                time.sleep(0.005)
+            s = fly.wait_status(
+                lambda s, n=n_commands: s["vehicle"]["phase"] == "hold" and len(s["commands"]) > n, 5, "hold"
+            )
+            stop = s["commands"][-1]
+            reached_wall = None if reached is None else reached + time.time() - time.monotonic()
+            report["stops"].append(
+                {
+                    "click_to_hold_s": None if reached is None else reached_wall - stop["clicked_wall"],
+                    "click_to_server_s": stop["received_wall"] - stop["clicked_wall"],
+                    "server_to_hold_s": None if reached is None else reached_wall - stop["received_wall"],
+                }
+            )
+            if not cycle:
+                page.wait_for_function("document.getElementById('banner').textContent !== ''", timeout=5_000)
+                report["after_stop"] = {"vehicle": s["vehicle"], "banner": page.inner_text("#banner")}
         page.screenshot(path=str(fly.out / "fly_ui.png"), full_page=True)
         browser.close()
 
@@ -350,6 +365,14 @@ def measure_flight(fly: Fly, report: dict) -> None:
     }
     summary = json.loads((run / "summary.json").read_text())
     report["summary_ui"] = summary.get("ui")
+    # Click -> trajectory: the browser's click to the latched command (wall clock), then the
+    # command to the start of the trajectory it caused (the diagram's clock, real time here).
+    responses = {r["command_time"]: r["response_s"] for r in summary["ui"]["responses"]}
+    report["click_to_trajectory_s"] = [
+        c["latched_wall"] - c["clicked_wall"] + responses[round(c["sim_time"], 4)]
+        for c in summary["ui"]["commands"]
+        if c["mode"] == "view" and round(c["sim_time"], 4) in responses
+    ]
     report["summary_outcome"] = summary.get("outcome")
 
 

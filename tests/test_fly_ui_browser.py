@@ -110,8 +110,9 @@ def test_fly_with_the_ui(vehicle):
     assert second["control_text"].startswith("View only") and not second["fly_enabled"]
     assert second["view_post"][0] == 409, second
 
-    # Stop: the autopilot reports its hold mode within 0.2 s of the click.
-    assert r["stop_latency_s"] is not None and r["stop_latency_s"] <= 0.2, r["stop_latency_s"]
+    # Stop: the autopilot reports its hold mode within 0.2 s of the click, every time.
+    stops = r["stops"]
+    assert all(x["click_to_hold_s"] is not None and x["click_to_hold_s"] <= 0.2 for x in stops), stops
     assert r["after_stop"]["vehicle"]["phase"] == "hold"
     assert r["after_stop"]["banner"].startswith("Stopped"), r["after_stop"]
     assert r["summary_outcome"]["ok"], r["summary_outcome"]

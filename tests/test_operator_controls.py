@@ -50,6 +50,15 @@ def test_stop_while_engaged_holds_and_asks_for_brake_not_as_a_failsafe():
     assert again.phase == "engaging" and again.mode_wanted == "GUIDED"
 
 
+def test_the_stops_own_brake_seen_before_the_request_is_not_the_pilot():
+    # The link asked for BRAKE at once; the HEARTBEAT showing it beat the diagram's next update.
+    sup = _step(_engaged(), _snap(0.05, mode="BRAKE"), hold=1)
+    assert sup.phase == "hold" and sup.reason.startswith("operator: stop")
+    assert not sup.takeover and sup.failsafe_count == 0
+    # Without a Stop, BRAKE is the pilot's.
+    assert _step(_engaged(), _snap(0.05, mode="BRAKE")).takeover == "pilot took over: mode changed to BRAKE"
+
+
 def test_stop_on_px4_asks_for_auto_loiter():
     spec = MavlinkVehicle(autopilot="px4")
     sup = _step(Supervision(), _snap(0.0, autopilot="px4", mode="OFFBOARD"), spec)

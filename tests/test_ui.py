@@ -248,3 +248,27 @@ def test_cli_refuses_the_ui_for_a_scripted_orbit(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
     err = capsys.readouterr().err
     assert "!ThroughTheLens" in err and "!ScriptedOrbit" in err
+
+
+def test_planning_responses_pair_each_command_with_its_own_trajectory():
+    from ttl_drake.simulate import planning_responses
+
+    # Mapper updates every 0.1 s; the command at 1.0 s issued request 5 at 1.1 s, which the planner
+    # made active at 1.3 s (+ 0.05 s latency); the command at 2.0 s was ignored (subject lost): the
+    # request 6 at 3.2 s came from a third command at 3.15 s.
+    t_map = np.round(np.arange(0.0, 4.0, 0.1), 3)
+    ids = np.where(t_map < 1.1, 4, np.where(t_map < 3.2, 5, 6))
+    t_plan = np.round(np.arange(0.0, 4.0, 0.1), 3)
+    active = np.where(t_plan < 1.3, 4, np.where(t_plan < 3.4, 5, 6))
+    signals = dict(
+        mapper_state_t=t_map,
+        mapper_state_request_id=ids,
+        plan_status_t=t_plan,
+        plan_status_active_request=active,
+        planning_latency=np.array(0.05),
+        command_times=np.array([1.0, 2.0, 3.15]),
+    )
+    assert planning_responses(signals) == [
+        {"command_time": 1.0, "request": 5, "response_s": 0.35},
+        {"command_time": 3.15, "request": 6, "response_s": 0.3},
+    ]

@@ -105,7 +105,20 @@ def fly(
             np.savez_compressed(out / "signals.npz", **signals)
             summary.update(_summary(hw, signals, snap, time.monotonic() - start, start))
             if ui is not None:
-                summary["ui"] = {"commands": ui.command_log, "segments": ui.segments}
+                from ttl_drake.simulate import planning_responses
+
+                # Each command's response: from the latched command (diagram time, real time here)
+                # to the start of the trajectory it caused, as in the simulation's summary.
+                timing = dict(
+                    signals,
+                    command_times=np.array(ui.command_times),
+                    planning_latency=np.array(hw.budgets.planning.latency),
+                )
+                summary["ui"] = {
+                    "commands": ui.command_log,
+                    "segments": ui.segments,
+                    "responses": planning_responses(timing),
+                }
             _write_timeline(out / "timeline.csv", summary["timeline"])
             plot_flight(signals, scenario, out / "flight.png")
         hw.video_writer.close()

@@ -224,7 +224,7 @@ def _planning_summary(s: dict[str, np.ndarray]) -> dict | None:
     ]
     return {
         "requests": len(handled),
-        "responses": _responses(s),
+        "responses": planning_responses(s),
         "infeasible": [{"request": k, "reason": r} for k, (ok, r) in handled.items() if not ok],
         "modes": [{"t": _r(t), "mode": m} for t, m in changes],
         "tracking_request_steps_m": _tracking_request_steps(s),
@@ -243,7 +243,7 @@ def _tracking_request_steps(s: dict[str, np.ndarray]) -> dict | None:
     return {"requests": int(len(new)), "median": _r(np.median(steps)), "max": _r(steps.max())}
 
 
-def _responses(s: dict[str, np.ndarray]) -> list[dict]:
+def planning_responses(s: dict[str, np.ndarray]) -> list[dict]:
     """For each user command: when it was given, and when the trajectory it caused took effect.
 
     A command changes the mapper's note at its update; the request it issues becomes the planner's
@@ -253,11 +253,14 @@ def _responses(s: dict[str, np.ndarray]) -> list[dict]:
     t_map, ids = s["mapper_state_t"], s["mapper_state_request_id"]
     t_plan, active = s["plan_status_t"], s["plan_status_active_request"]
     latency = float(s.get("planning_latency", 0.0))
-    for command_time in s.get("command_times", []):
+    command_times = list(s.get("command_times", []))
+    for k, command_time in enumerate(command_times):
         before = ids[t_map < command_time - 1e-9]
         previous = before[-1] if len(before) else -1
-        # The first request the mapper issued at or after the command...
-        later = np.nonzero((t_map >= command_time - 1e-9) & (ids > previous))[0]
+        # The first request the mapper issued at or after the command, before the next command (a
+        # command the mapper ignored, e.g. with the subject lost, has no response)...
+        until = command_times[k + 1] - 1e-9 if k + 1 < len(command_times) else np.inf
+        later = np.nonzero((t_map >= command_time - 1e-9) & (t_map < until) & (ids > previous))[0]
         if not len(later):
             continue
         rid = ids[later[0]]

@@ -477,7 +477,9 @@ def supervise(
             failsafe = f"unsupported autopilot {ap!r}"
         elif sup.phase == "engaged" and not snap.armed:
             failsafe, command_hold = "pilot took over: the vehicle was disarmed", False
-        elif sup.phase == "engaged" and snap.mode != offboard:
+        elif sup.phase == "engaged" and snap.mode != offboard and not (hold_now and snap.mode == hold_mode):
+            # (The operator's Stop reaches the link at once: its hold mode may show before this
+            # update sees the request. That is the Stop, not the pilot.)
             failsafe, command_hold = f"pilot took over: mode changed to {snap.mode}", False
         elif ours and snap.arming_failed:
             failsafe, command_hold = f"arming failed: {snap.arming}", False
