@@ -206,6 +206,30 @@ def _orbit(page, frame, degrees: float) -> None:
     time.sleep(0.4)
 
 
+def click_until_flown(page, fly: Fly, selector: str, report: dict, key: str, tries: int = 3) -> dict:
+    """Clicks ``selector`` until the mapper answers with a new viewpoint request, as an operator
+    would: a command given while the subject is lost is ignored (the page says so), so wait for it
+    to be localized again and click again. Returns the command that was flown."""
+    report[key] = 0
+    for _ in range(tries):
+        fly.wait_status(
+            lambda s: s["localization"] == "localized" and s["mode"] != "initializing", 60, "localized"
+        )
+        before = fly.status()
+        page.click(selector)
+        report[key] += 1
+        n = len(before["commands"])
+        s = fly.wait_status(lambda s, n=n: len(s["commands"]) > n, 5, "the command")
+        command = s["commands"][-1]
+        try:
+            last = before["plan_request"]
+            fly.wait_status(lambda s, last=last: s["plan_request"] > last, 3, "a new plan")
+            return command
+        except RuntimeError:
+            report.setdefault("ignored", []).append(fly.status()["mode_text"])
+    raise RuntimeError(f"{selector}: no plan after {tries} clicks: {report.get('ignored')}")
+
+
 def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
     from playwright.sync_api import sync_playwright
 
@@ -254,9 +278,7 @@ def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
             5,
             "the tracked camera",
         )
-        page.click("#fly")
-        s = fly.wait_status(lambda s: len(s["commands"]) >= 1, 5, "the view command")
-        view = s["commands"][0]
+        view = click_until_flown(page, fly, "#fly", report, "view_attempts")
         report["view_command"] = view
         report["dragged_view"] = [az1, el1, d1]
         time.sleep(VIEW_SETTLE_S)
@@ -268,9 +290,7 @@ def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
         report["shot"] = s["shots"][0]
         page.wait_for_selector("#shots button.shot", timeout=5_000)
         _orbit(page, frame, AWAY_DEG)
-        page.click("#shots button.shot")
-        s = fly.wait_status(lambda s: len(s["commands"]) >= 2, 5, "the shot's command")
-        report["shot_command"] = s["commands"][1]
+        report["shot_command"] = click_until_flown(page, fly, "#shots button.shot", report, "shot_attempts")
 
         # Record a segment of about two seconds.
         page.click("#record")

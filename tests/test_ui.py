@@ -272,3 +272,103 @@ def test_planning_responses_pair_each_command_with_its_own_trajectory():
         {"command_time": 1.0, "request": 5, "response_s": 0.35},
         {"command_time": 3.15, "request": 6, "response_s": 0.3},
     ]
+
+
+def test_vehicle_status_lines_and_banners_by_hand():
+    from ttl_drake.hardware.mavlink_vehicle import LinkStatus
+    from ttl_drake.ui.through_the_lens_ui import vehicle_status
+
+    flying = LinkStatus(connected=True, mode="GUIDED", armed=True, phase="engaged", telemetry_age=0.034,
+                        battery_voltage=15.61, battery_remaining=64.0, gps_fix=3, gps_satellites=14,
+                        landed_state=2)  # fmt: skip
+    v = vehicle_status(flying, allow_arming=True)
+    assert v["text"] == (
+        "Vehicle: GUIDED, armed, link ok (telemetry 0.03 s old), battery 15.6 V 64 %, "
+        "GPS 3D fix, 14 satellites"
+    )
+    assert v["banner"] == "" and not v["can_engage"] and v["can_land"] and v["engage_label"] == "Engage"
+    # The pilot's mode change: a red banner with the reason; nothing to land (not ours).
+    pilot = LinkStatus(connected=True, mode="LOITER", armed=True, phase="hold", landed_state=2,
+                       takeover="pilot took over: mode changed to LOITER",
+                       failsafe_reason="pilot took over: mode changed to LOITER")  # fmt: skip
+    v = vehicle_status(pilot, allow_arming=True)
+    assert v["banner"] == "The pilot has control: pilot took over: mode changed to LOITER. We send nothing."
+    assert v["banner_level"] == "bad" and v["can_engage"]
+    # A link loss: the failsafe banner; the link line says LOST.
+    lost = LinkStatus(connected=False, phase="hold", failsafe_reason="link lost", link_lost_count=1,
+                      reason="link lost; hold until RequestEngage()", armed=True)  # fmt: skip
+    v = vehicle_status(lost, allow_arming=False)
+    assert "link LOST" in v["text"] and v["banner"] == "Failsafe: link lost. Holding; Engage to fly again."
+    assert not v["can_engage"] and not v["can_land"]
+    # The operator's Stop is not a failsafe; on the ground, Engage is "Take off" only with arming.
+    stopped = LinkStatus(connected=True, mode="BRAKE", armed=True, phase="hold", landed_state=2,
+                         reason="operator: stop (hold); hold until RequestEngage()")  # fmt: skip
+    assert vehicle_status(stopped, allow_arming=False)["banner"] == "Stopped: holding. Engage to fly again."
+    ground = LinkStatus(connected=True, mode="STABILIZE", armed=False, phase="hold", landed_state=1)
+    assert vehicle_status(ground, allow_arming=True)["engage_label"] == "Take off"
+    assert vehicle_status(ground, allow_arming=False)["engage_label"] == "Engage"
+    assert not vehicle_status(ground, allow_arming=True)["can_land"]
+
+
+def test_the_operators_commands_are_checked_before_anything_changes(tmp_path):
+    dut = ThroughTheLensUI(camera_fps=30.0, aspect=2.0, fov_y_deg=50.0, port=0, log_folder=tmp_path)
+    try:
+        context = dut.CreateDefaultContext()
+        mapper = MapperState(mode=VIEWING, frame_heading=0.3, virtual=VirtualCamera(0.0, 0.2, 4.8, 0.9))
+        _fix_inputs(dut, context, mapper)
+        simulator = Simulator(dut, context)
+        simulator.AdvanceTo(0.05)
+
+        def post(body):
+            request = urllib.request.Request(dut.url + "command", json.dumps(body).encode())
+            try:
+                with urllib.request.urlopen(request, timeout=5) as reply:
+                    return reply.status, json.loads(reply.read())
+            except urllib.error.HTTPError as e:
+                return e.code, json.loads(e.read())
+
+        mine = {"client": "A"}
+        assert post({"action": "shot", "index": 0, **mine})[0] == 400  # no shot saved yet
+        assert post({"action": "shot", "index": "0", **mine})[0] == 400
+        assert post({"action": "save_shot", "name": "x" * 41, **mine})[0] == 400
+        assert post({"action": "record_stop", **mine})[0] == 409  # not recording
+        assert post({"action": "engage", **mine})[0] == 400  # a simulation: no vehicle
+        assert post({"action": "land", **mine})[0] == 400
+        assert post({"action": "view", "client": 7})[0] == 400
+        # A second browser may not command while A is in control, but may stop.
+        assert post({"action": "view", "client": "B"})[0] == 409
+        assert post({"action": "take_control", "client": "B"})[0] == 409
+        assert post({"action": "stop", "client": "B"}) == (200, {"accepted": True})
+        # A saves a shot (the mapper's virtual camera: the browser never reported one).
+        assert post({"action": "save_shot", "name": "wide", **mine})[0] == 200
+        simulator.AdvanceTo(0.1)
+        status = json.loads(_get(dut.url, "status.json?client=A")[1])
+        assert status["control"] == "you"
+        assert status["shots"] == [
+            {
+                "name": "wide",
+                "azimuth_deg": 0.0,
+                "elevation_deg": pytest.approx(np.degrees(0.2)),
+                "distance": 4.8,
+            }
+        ]
+        assert json.loads((tmp_path / "shots.json").read_text())[0]["name"] == "wide"
+        assert post({"action": "shot", "index": 1, **mine})[0] == 400
+        assert post({"action": "shot", "index": 0, **mine})[0] == 200
+        simulator.AdvanceTo(0.15)
+        command = dut.GetOutputPort("user_command").Eval(context)
+        assert command.mode == VIEW and command.distance == pytest.approx(4.8)
+        # Recording: a segment of the frames between start and stop, listed with its times.
+        assert post({"action": "record_start", **mine})[0] == 200
+        assert post({"action": "record_start", **mine})[0] == 409
+        simulator.AdvanceTo(0.5)
+        assert post({"action": "record_stop", **mine})[0] == 200
+        simulator.AdvanceTo(0.6)
+        (segment,) = dut.segments
+        assert segment["file"] == "recordings/segment_001.mp4"
+        video = cv2.VideoCapture(str(tmp_path / segment["file"]))
+        assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == segment["frames"]
+        # Frames at 30 fps from the first after the start (t = 0.167) to the last before the stop.
+        assert 9 <= segment["frames"] <= 12 and segment["end_time"] <= 0.5 + 1e-9
+    finally:
+        dut.close()

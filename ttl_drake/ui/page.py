@@ -49,6 +49,7 @@ PAGE_TEMPLATE = """<!doctype html>
   #shots button { flex: 0 1 auto; min-height: 40px; font-size: 13px; background: #2b5d8f; }
   #status { padding: 8px 10px 10px; font-size: 13px; }
   #status div { white-space: nowrap; overflow: hidden; text-overflow: ellipsis; }
+  #status #vehicle, #status #phase, #status #message { white-space: normal; }
   #status .warn { color: #ffb454; } #status .bad { color: #ff6b61; }
   #mode { font-weight: 600; }
   #take-control { display: none; margin-left: 8px; padding: 2px 8px; }

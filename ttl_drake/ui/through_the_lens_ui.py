@@ -216,7 +216,7 @@ def vehicle_status(status, allow_arming: bool) -> dict:
         "banner": banner,
         "banner_level": banner_level,
         "can_engage": status.connected and status.phase == "hold",
-        "engage_label": "Take off" if on_ground else "Engage",
+        "engage_label": "Take off" if on_ground and allow_arming else "Engage",
         "can_land": allow_arming and status.connected and status.phase != "connecting" and not on_ground,
         "allow_arming": allow_arming,
     }
