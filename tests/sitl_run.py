@@ -10,7 +10,7 @@ the failures (SITL killed; for PX4 the link cut by pausing a UDP relay while PX4
 Run inside a network namespace with loopback up (test_sitl.py does ``unshare -n``); every socket
 is on 127.0.0.1. Usage::
 
-    python tests/sitl_run.py CASE AUTOPILOT OUT_DIR   # CASE: mission, pilot, kill, arming_refused
+    python tests/sitl_run.py CASE AUTOPILOT OUT_DIR   # CASE: mission, pilot, kill, kill_twice, arming_refused
 
 ``AUTOPILOT`` is ``ardupilot`` (binary in TTL_ARDUCOPTER) or ``px4`` (build folder in TTL_PX4, with
 bin/px4, etc/ and rootfs/). The report is OUT_DIR/report.json.
@@ -311,9 +311,8 @@ def fly_case(case: str, kind: str, out: Path) -> dict:
     try:
         autopilot.start()
         obs = autopilot.observer
-        duration = {"mission": 45.0, "pilot": 30.0, "kill": 25.0, "kill_udp": 25.0, "arming_refused": 12.0}[
-            case
-        ]
+        durations = {"mission": 45.0, "pilot": 30.0, "kill": 25.0, "kill_udp": 25.0, "kill_twice": 75.0}
+        duration = durations.get(case, 12.0)  # arming_refused: 12 s
         scenario = _scenario(autopilot, duration)
         if case == "arming_refused":
             scenario.vehicle.arming_timeout = 6.0
@@ -363,6 +362,17 @@ def _act(case: str, autopilot: Autopilot, link: MavlinkLink, spec, events: dict)
             events["restored_at"] = time.monotonic()
         else:
             events["cut_at"] = autopilot.kill()
+    if case == "kill_twice":
+        # Lost; the autopilot boots again (the link reconnects by itself: "link back"); lost again.
+        link.wait_for(lambda s: not s.connected, 5.0)
+        events["first_lost_at"] = link.snapshot().lost_at
+        autopilot.observer.stop()
+        autopilot.start()
+        events["back"] = (
+            link.wait_for(lambda s: s.connected and "LOCAL_POSITION_NED" in s.messages, 60) is not None
+        )
+        time.sleep(3.0)
+        events["cut_at"] = autopilot.kill()
 
 
 def _measure(obs: Observer, link: MavlinkLink, summary: dict, scenario, events: dict, run: Path) -> dict:
@@ -411,6 +421,12 @@ def _measure(obs: Observer, link: MavlinkLink, summary: dict, scenario, events: 
             result["our_requests_after_restore"] = [
                 text for t, text in snap.events if t > restored and text.startswith(("asking", "takeoff"))
             ]
+    if "first_lost_at" in events:
+        snap = link.snapshot()
+        result["link_back"] = events["back"]
+        result["link_lost_count"] = snap.counters.get("link_lost", 0)
+        result["final_reason"] = (summary.get("link") or {}).get("reason")
+        result["link_events"] = [text for _, text in snap.events if "link" in text][-10:]
     result["overshoot_m"] = _overshoot(run, obs, link)
     result["takeover"] = (summary.get("link") or {}).get("takeover")
     return result

@@ -87,6 +87,17 @@ def test_arducopter_link_loss_over_udp_is_detected_within_a_second(tmp_path):
     assert r["link_lost_detected_after_s"] is not None and r["link_lost_detected_after_s"] <= 1.0, r
 
 
+def test_arducopter_a_second_link_loss_after_the_link_came_back_is_reported(tmp_path):
+    # SITL killed, booted again (the link reconnects: "link back"), killed again: the second loss is
+    # detected within a second and is what the operator is told (not the stale "link back").
+    r = _fly("ardupilot", "kill_twice", tmp_path)
+    assert r["link_back"], r
+    assert r["link_lost_count"] == 2, r
+    assert r["link_lost_detected_after_s"] is not None and r["link_lost_detected_after_s"] <= 1.0, r
+    assert r["final_reason"].startswith("link lost"), r["final_reason"]
+    assert r["summary_outcome"]["link_lost"] and r["exit_code"] != 0
+
+
 def test_refused_arming_is_reported_with_the_autopilots_reason(autopilot, tmp_path):
     r = _fly(autopilot, "arming_refused", tmp_path)
     assert r["exit_code"] != 0 and r["summary_outcome"]["arming_failed"], r
