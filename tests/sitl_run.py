@@ -203,8 +203,13 @@ class Autopilot:
         )
         extra = self.workdir / "gimbal.parm"
         extra.write_text(ARDUPILOT_PARAMS + "".join(f"{k} {v}\n" for k, v in self.params.items()))
-        serial0 = "tcp:0" if self.transport == "tcp" else "udpclient:127.0.0.1:14550"
-        self.url = "tcp:127.0.0.1:5760" if self.transport == "tcp" else "udpin:127.0.0.1:14550"
+        tcp = self.transport == "tcp"
+        serial0 = "tcp:0" if tcp else "udpclient:127.0.0.1:14550"
+        self.url = "tcp:127.0.0.1:5760" if tcp else "udpin:127.0.0.1:14550"
+        # Over UDP the observer's port is UDP too: SITL's TCP ports cannot be bound again for a
+        # minute after it was killed (TIME_WAIT), and kill_twice boots it again at once.
+        serial1 = "tcp:2" if tcp else "udpclient:127.0.0.1:14552"
+        observer_url = "tcp:127.0.0.1:5762" if tcp else "udpin:127.0.0.1:14552"
         # Boot at 10x so the EKF is using GPS in seconds, then real time for the flight.
         cmd = [
             str(exe),
@@ -221,10 +226,12 @@ class Autopilot:
             "--serial0",
             serial0,
             "--serial1",
-            "tcp:2",
+            serial1,
         ]
+        if not tcp:  # SERIAL2 would listen on TCP 5763 (nobody uses it here)
+            cmd += ["--serial2", "udpclient:127.0.0.1:14553"]
         self.process = subprocess.Popen(cmd, cwd=self.workdir, stdout=self.log, stderr=subprocess.STDOUT)
-        self.observer = Observer("tcp:127.0.0.1:5762")
+        self.observer = Observer(observer_url)
         self.observer.start()
         ready = self.observer.wait(
             lambda o: len(o.positions) > 5 and any("using GPS" in t for _, t in o.texts), 90
@@ -302,7 +309,7 @@ def _engaged(link: MavlinkLink, observer: Observer, takeoff: float):
 def fly_case(case: str, kind: str, out: Path) -> dict:
     from ttl_drake.fly import exit_code, fly
 
-    transport = "udp" if case == "kill_udp" else "tcp"
+    transport = "udp" if case in ("kill_udp", "kill_twice") else "tcp"
     # Arming the autopilot must refuse: ArduPilot's battery check above SITL's 12.6 V; PX4 asks
     # for a mission it does not have.
     refuse = {"ardupilot": {"BATT_ARM_VOLT": 20.0}, "px4": {"COM_ARM_MIS_REQ": 1}}[kind]
@@ -351,7 +358,7 @@ def _act(case: str, autopilot: Autopilot, link: MavlinkLink, spec, events: dict)
         obs.pilot_set_mode(mode)
         obs.wait(lambda o: o.mode() == mode, 5.0)
         events["pilot_mode_seen_at"] = time.monotonic()
-    elif case in ("kill", "kill_udp"):
+    elif case in ("kill", "kill_udp", "kill_twice"):
         time.sleep(5.0)
         if autopilot.kind == "px4":
             autopilot.relay.paused.set()  # the link goes: PX4 runs on and decides for itself
@@ -423,7 +430,7 @@ def _measure(obs: Observer, link: MavlinkLink, summary: dict, scenario, events: 
             ]
     if "first_lost_at" in events:
         snap = link.snapshot()
-        result["link_back"] = events["back"]
+        result["link_back"] = events.get("back", False)
         result["link_lost_count"] = snap.counters.get("link_lost", 0)
         result["final_reason"] = (summary.get("link") or {}).get("reason")
         result["link_events"] = [text for _, text in snap.events if "link" in text][-10:]

@@ -88,8 +88,8 @@ def test_arducopter_link_loss_over_udp_is_detected_within_a_second(tmp_path):
 
 
 def test_arducopter_a_second_link_loss_after_the_link_came_back_is_reported(tmp_path):
-    # SITL killed, booted again (the link reconnects: "link back"), killed again: the second loss is
-    # detected within a second and is what the operator is told (not the stale "link back").
+    # SITL killed, booted again (the link hears it again: "link back"), killed again, over UDP: the
+    # second loss is detected within a second and is what the operator is told (not "link back").
     r = _fly("ardupilot", "kill_twice", tmp_path)
     assert r["link_back"], r
     assert r["link_lost_count"] == 2, r
