@@ -3,7 +3,9 @@
 Usage::
 
     python scripts/eval_lifter.py [--weights models/lifter/lifter.pt] [--compare OTHER.pt]
-        [--corpus runs/mocap] [--windows 1000] [--seed 7]
+        [--corpus runs/mocap] [--windows 1000] [--seed 7] [--out runs/eval_lifter] [--address auto]
+
+Each (weights, held-out group) is a trial on Ray (``ttl_drake.sweeps``; OUT/trials.csv, resumable).
 
 Held out (``train_lifter.eval_groups``): the DeepMimic clips dance_b, kick, spin and, with
 ``--corpus`` (``scripts/import_mocap.py``), every clip of CMU subjects 02, 13 and 90, on the
@@ -78,24 +80,36 @@ def depth_ratios(model, data: dict, use_true_2d: bool) -> np.ndarray:
     return out
 
 
-def depth_table(model, sets: dict) -> dict:
-    """{kind: {view: (median ratio, n, failures)}} pooled over the groups."""
-    table = {}
-    for kind, key, true_2d in (("GT 2D", "clean", True), ("BlazePose-like 2D", "noisy", False)):
-        ratios, views = [], []
-        for group in sets.values():
-            ratios.append(depth_ratios(model, group[key], true_2d))
-            views.append(view_direction(group[key]["p_C"][:, -1]))
-        r, v = np.concatenate(ratios), np.concatenate(views)
-        table[kind] = {
-            view: (
-                float(np.nanmedian(r[v == view])),
-                int(np.sum(v == view)),
-                int(np.sum(np.isnan(r[v == view]))),
+def group_trial(config: dict, context=None) -> dict:
+    """One held-out group evaluated with one set of weights (a sweep trial, ``ttl_drake.sweeps``):
+    the group's windows are the very ones ``train_lifter.make_eval_sets`` makes for it (same seed,
+    same group index), so the pooled figures equal a single evaluation of all groups."""
+    _, held_people, _ = train_lifter.split_people(Path(config["bodies"]))
+    groups = train_lifter.eval_groups(Path(config["corpus"]) if config["corpus"] else None, held_people)
+    clips, people = groups[config["group"]]
+    bank = train_lifter.ClipBank(clips)
+    model = load_lifter(Path(config["weights"]))
+    model.eval()
+    out = {}
+    for i, (kind, noise, true_2d) in enumerate(
+        (("gt2d", train_lifter.EVAL_CLEAN, True), ("noisy2d", train_lifter.EVAL_DETECTOR, False))
+    ):
+        rng = np.random.default_rng([config["seed"], config["group_index"], i])
+        data = train_lifter.synth_windows(bank, rng, config["windows"], model.window, noise, people=people)
+        pred = train_lifter.predict_last(model, data, true_2d)
+        truth = data["p_C"][:, -1]
+        out[f"mpjpe_{kind}_mm"] = 1000 * float(train_lifter.scaled_errors(pred, truth).mean())
+        out[f"mpjpe_{kind}_procrustes_mm"] = 1000 * float(train_lifter.procrustes_errors(pred, truth).mean())
+        ratios, views = depth_ratios(model, data, true_2d), view_direction(truth)
+        for view in VIEWS:
+            r = ratios[views == view]
+            out[f"depth_{kind}_{view}_median"] = (
+                float(np.nanmedian(r)) if np.any(np.isfinite(r)) else float("nan")
             )
-            for view in VIEWS
-        }
-    return table
+            out[f"depth_{kind}_{view}_n"] = int(len(r))
+            out[f"depth_{kind}_{view}_failures"] = int(np.sum(np.isnan(r)))
+    out["windows"] = int(config["windows"])
+    return out
 
 
 def main(argv=None):
@@ -106,28 +120,57 @@ def main(argv=None):
     parser.add_argument("--bodies", type=Path, default=bodies.BODIES_FILE)
     parser.add_argument("--windows", type=int, default=1000, help="windows per held-out group")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--out", type=Path, default=Path("runs/eval_lifter"), help="the trials' table")
+    parser.add_argument("--address", default=None, help="a Ray cluster (e.g. auto)")
+    parser.add_argument("--workers", type=int, default=None)
     args = parser.parse_args(argv)
+    from ttl_drake.sweeps import run_sweep
 
     torch.set_num_threads(1)
     _, held_people, held_names = train_lifter.split_people(args.bodies)
     groups = train_lifter.eval_groups(args.corpus, held_people)
-    sets = train_lifter.make_eval_sets(train_lifter.DEFAULT_WINDOW, args.windows, args.seed, groups)
     print(
         f"held-out groups: {', '.join(groups)}; bodies: {', '.join(held_names) or 'their own'}; "
         f"{args.windows} windows each"
     )
+    weights = [("weights", args.weights)] + ([("compare", args.compare)] if args.compare else [])
+    configs = [
+        {
+            "weights": str(path.resolve()),
+            "group": name,
+            "group_index": j,
+            "windows": args.windows,
+            "seed": args.seed,
+            "corpus": str(args.corpus.resolve()) if args.corpus else "",
+            "bodies": str(args.bodies.resolve()),
+        }
+        for _, path in weights
+        for j, name in enumerate(groups)
+    ]
+    rows = run_sweep(
+        "eval_lifter:group_trial",
+        configs,
+        args.out / "trials.csv",
+        paths=[Path(__file__).parent],
+        address=args.address,
+        workers=args.workers,
+        desc="groups",
+    )
     out = {}
-    for label, path in (("weights", args.weights), ("compare", args.compare)):
-        if path is None:
-            continue
+    for label, path in weights:
+        mine = {r["group"]: r for r in rows if r["weights"] == str(path.resolve())}
         model = load_lifter(path)
-        results = train_lifter.evaluate(model, sets)
-        model.eval()
-        depth = depth_table(model, sets)
         ms = train_lifter.runtime_per_call(model)
-        out[label] = (results, depth, ms)
+        out[label] = (mine, ms)
         print(f"\n== {path} (W = {model.window}, {model.config()})")
         print("MPJPE [mm], last frame of each window (scale fitted by least squares):")
+        results = {g: {k: (r[f"mpjpe_{k}_mm"], r[f"mpjpe_{k}_procrustes_mm"]) for k in ("gt2d", "noisy2d")}
+                   for g, r in mine.items()}  # fmt: skip
+        n = np.array([r["windows"] for r in mine.values()], float)
+        results["all"] = {
+            k: tuple(float(np.average([v[k][i] for v in results.values()], weights=n)) for i in range(2))
+            for k in ("gt2d", "noisy2d")
+        }
         print(train_lifter.format_results(results))
         gt, noisy = results["all"]["gt2d"], results["all"]["noisy2d"]
         print(f"\n{'':46s}{'measured':>10s}{'target':>10s}")
@@ -136,10 +179,16 @@ def main(argv=None):
             f"{'MPJPE, BlazePose-like 2D [mm]':46s}{noisy[0]:10.1f}{TARGET_NOISY_2D_MM:10.0f}"
             f"   (Procrustes {noisy[1]:.1f})"
         )
-        for kind, rows in depth.items():
-            for view, (ratio, n, fails) in rows.items():
-                name = f"pelvis depth ratio, {kind}, {view}"
-                print(f"{name:46s}{ratio:10.3f}{'1 +- 0.03':>10s}   ({n} windows, {fails} without a fit)")
+        for kind, name in (("gt2d", "GT 2D"), ("noisy2d", "BlazePose-like 2D")):
+            for view in VIEWS:
+                medians = [r[f"depth_{kind}_{view}_median"] for r in mine.values()]
+                count = sum(r[f"depth_{kind}_{view}_n"] for r in mine.values())
+                fails = sum(r[f"depth_{kind}_{view}_failures"] for r in mine.values())
+                label_ = f"pelvis depth ratio, {name}, {view}"
+                print(
+                    f"{label_:46s}{np.nanmedian(medians):10.3f}{'1 +- 0.03':>10s}"
+                    f"   (median of the groups' medians; {count} windows, {fails} without a fit)"
+                )
         print(
             f"{'runtime per call [ms]':46s}{ms:10.2f}{TARGET_RUNTIME_MS:10.1f}"
             f"   (paper: {PAPER_RUNTIME_MS} ms on a TK1 GPU)"

@@ -5,49 +5,75 @@ Fig. 3: static subject; camera displacement {0.4, 1.2, 2.0} m x navigation noise
 0.12} m x camera-subject distance 3-11 m. Fig. 4: displacement 1.2 m, noise 0.12 m, the subject
 moving within a radius {0, 0.3, 0.5, 1.0, 2.0} m. 2D joints are projected with detector-like noise
 (the full grid; rendered frames through BlazePose are `ttl-drake simulate` with the BlazePose
-detector); 3D poses from the trained lifter (or --lifter oracle). Runs on a process pool, prints a
-table beside the targets, and writes a plot and results.json.
+detector); 3D poses from the trained lifter (or --lifter oracle). Runs on Ray (ttl_drake.sweeps:
+local by default, ``--address`` for a cluster; resumable: finished trials in OUT/trials.csv are
+not run again), prints a table beside the targets, and writes a plot and results.json.
 
-    python scripts/reproduce_fig3.py [--fig 4] [--trials 20] [--lifter oracle] [--out runs/fig3]
-        [--corpus runs/mocap]
+    python scripts/reproduce_fig3.py [--fig 4] [--trials 12] [--lifter oracle] [--out runs/fig3]
+        [--corpus runs/mocap] [--full] [--address auto] [--workers N]
 
-With ``--corpus`` (``scripts/import_mocap.py``) the trials cycle over the CMU clips of the lifter's
-held-out subjects (02, 13, 90: never seen in training, like the paper's test clips) and the
-DeepMimic held-out clips, on the held-out subjects' bodies; without it, over the DeepMimic clips
-below on their own body.
+``--full`` is the paper's grid: 9 distances (3, 4, ..., 11 m) and 42 trials per cell (the paper's
+42 clips; ours cycle). With ``--corpus`` (``scripts/import_mocap.py``) the trials cycle over the
+CMU clips of the lifter's held-out subjects (02, 13, 90: never seen in training, like the paper's
+test clips) and the DeepMimic held-out clips, on the held-out subjects' bodies; without it, over the
+DeepMimic clips below on their own body.
 """
 
 import argparse
 import itertools
 import json
-import os
-from multiprocessing import Pool
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 # Upright motions, as the paper's (standing, jumping, walking...): a lying body has no stature to fit.
 CLIPS = ("walk", "run", "dance_a", "dance_b", "jump", "kick", "punch", "spin", "spinkick")
 DISTANCES = (3.0, 5.0, 7.0, 9.0, 11.0)
-_lifter = None
+FULL_DISTANCES = tuple(float(d) for d in range(3, 12))
+METHODS = ("anchored", "least_squares", "eq5")
 
 
-def _init(lifter_choice):
-    global _lifter
-    import torch
+def trial_configs(fig: int, trials: int, distances, subjects) -> list[dict]:
+    """The grid's trials: each cell's ``trials`` cycle over the (clip, body) subjects."""
+    if fig == 3:
+        cells = list(itertools.product((0.4, 1.2, 2.0), (0.0, 0.04, 0.08, 0.12), distances, (0.0,)))
+    else:
+        cells = list(itertools.product((1.2,), (0.12,), distances, (0.0, 0.3, 0.5, 1.0, 2.0)))
+    return [
+        {
+            "clip": subjects[k % len(subjects)][0],
+            "body": subjects[k % len(subjects)][1],
+            "distance": d,
+            "displacement": disp,
+            "nav_noise": noise,
+            "moving_radius": radius,
+            "seed": hash((disp, noise, d, radius, k)) % 2**31,
+        }
+        for disp, noise, d, radius in cells
+        for k in range(trials)
+    ]
 
-    torch.set_num_threads(1)
-    if lifter_choice != "oracle":
-        from ttl_drake.perception.lifter import load_lifter
 
-        _lifter = load_lifter(None if lifter_choice == "network" else lifter_choice)
-
-
-def _run(trial):
-    from ttl_drake.localization.experiments import run_trial
-
-    return trial, run_trial(trial, _lifter)
+def cell_table(rows: list[dict]) -> list[dict]:
+    """Medians per grid cell from the trials' rows."""
+    cells: dict = {}
+    for r in rows:
+        cells.setdefault((r["displacement"], r["nav_noise"], r["distance"], r["moving_radius"]), []).append(r)
+    table = []
+    for key in sorted(cells):
+        row = {"displacement": key[0], "nav_noise": key[1], "distance": key[2], "moving_radius": key[3]}
+        row["trials"] = len(cells[key])
+        for method in METHODS:
+            row[method] = {
+                "median_error_m": float(np.median([r[f"{method}_error_m"] for r in cells[key]])),
+                "median_height_error_m": float(
+                    np.median([abs(r[f"{method}_height_error_m"]) for r in cells[key]])
+                ),
+            }
+        table.append(row)
+    return table
 
 
 def main():
@@ -56,67 +82,57 @@ def main():
     )
     parser.add_argument("--fig", type=int, choices=(3, 4), default=3)
     parser.add_argument("--trials", type=int, default=12, help="trials per cell (clips cycle)")
+    parser.add_argument("--full", action="store_true", help="the paper's grid: 9 distances, 42 trials a cell")
     parser.add_argument(
         "--lifter", default="network", help="'network' (models/lifter), 'oracle', or a weights file"
     )
-    parser.add_argument("--workers", type=int, default=os.cpu_count())
+    parser.add_argument("--workers", type=int, default=None, help="local Ray workers (default: all cores)")
+    parser.add_argument("--address", default=None, help="a Ray cluster (e.g. auto, ray://head:10001)")
     parser.add_argument("--out", default=None)
     parser.add_argument("--corpus", type=Path, help="CMU clips of scripts/import_mocap.py")
     args = parser.parse_args()
-    from ttl_drake.localization.experiments import Trial
+    from ttl_drake.sweeps import run_sweep
 
     out = Path(args.out or f"runs/fig{args.fig}")
     out.mkdir(parents=True, exist_ok=True)
-    if args.fig == 3:
-        cells = list(itertools.product((0.4, 1.2, 2.0), (0.0, 0.04, 0.08, 0.12), DISTANCES, (0.0,)))
-    else:
-        cells = list(itertools.product((1.2,), (0.12,), DISTANCES, (0.0, 0.3, 0.5, 1.0, 2.0)))
     subjects = held_out_subjects(args.corpus) if args.corpus else [(c, "") for c in CLIPS]
     print(
         f"{len(subjects)} clips: {', '.join(Path(c).stem + (f' on {b}' if b else '') for c, b in subjects)}"
     )
-    trials = [
-        Trial(
-            subjects[k % len(subjects)][0],
-            d,
-            disp,
-            noise,
-            radius,
-            seed=hash((disp, noise, d, radius, k)) % 2**31,
-            body=subjects[k % len(subjects)][1],
-        )
-        for disp, noise, d, radius in cells
-        for k in range(args.trials)
-    ]
-    results = {}
-    with Pool(args.workers, initializer=_init, initargs=(args.lifter,)) as pool:
-        for trial, r in tqdm(pool.imap_unordered(_run, trials, chunksize=8), total=len(trials), unit="trial"):
-            key = (trial.displacement, trial.nav_noise, trial.distance, trial.moving_radius)
-            results.setdefault(key, []).append(r)
-    table = []
-    for key in sorted(results):
-        row = {"displacement": key[0], "nav_noise": key[1], "distance": key[2], "moving_radius": key[3]}
-        for method in ("anchored", "least_squares", "eq5"):
-            pos = [r[method][0] for r in results[key]]
-            hgt = [abs(r[method][1]) for r in results[key]]
-            row[method] = {
-                "median_error_m": float(np.median(pos)),
-                "median_height_error_m": float(np.median(hgt)),
-            }
-        table.append(row)
+    trials = 42 if args.full else args.trials
+    configs = trial_configs(args.fig, trials, FULL_DISTANCES if args.full else DISTANCES, subjects)
+    # One table per lifter: a rerun with another lifter is another sweep, not a resume.
+    table_file = out / f"trials_{Path(args.lifter).stem}.csv"
+    start = time.perf_counter()
+    rows = run_sweep(
+        "ttl_drake.localization.experiments:localization_trial",
+        configs,
+        table_file,
+        setup="ttl_drake.localization.experiments:load_trial_lifter",
+        setup_args=(args.lifter,),
+        address=args.address,
+        workers=args.workers,
+        desc=f"fig {args.fig}",
+    )
+    wall = time.perf_counter() - start
+    stats = run_sweep.last_stats
+    rate = stats["ran"] / wall if stats["ran"] else float("nan")
+    print(
+        f"{stats['trials']} trials ({stats['already_done']} already in {table_file}, {stats['ran']} run) "
+        f"in {wall:.1f} s: {rate:.2f} trials/s"
+    )
+    table = cell_table(rows)
     (out / "results.json").write_text(
-        json.dumps({"lifter": args.lifter, "trials": args.trials, "table": table}, indent=2)
+        json.dumps({"lifter": args.lifter, "trials": trials, "sweep": stats, "table": table}, indent=2)
     )
     _print(table, args.fig)
     _plot(table, args.fig, out / f"fig{args.fig}.png")
-    print(f"\nwrote {out}/results.json and {out}/fig{args.fig}.png")
+    print(f"\nwrote {table_file}, {out}/results.json and {out}/fig{args.fig}.png")
 
 
 def held_out_subjects(corpus: Path) -> list[tuple[str, str]]:
     """(clip, body) of the lifter's held-out groups (``train_lifter.eval_groups``): each clip on
     its own body (CMU ASF clips) or on the held-out bodies in turn."""
-    import sys
-
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import train_lifter
 

@@ -18,16 +18,17 @@ subject's offset from the image centre (% of the image height) and its apparent 
 size when tracking started.
 
     python scripts/reproduce_table2.py [--duration 40] [--detector projected|blazepose]
-        [--raw-fixes] [--out runs/table2]
+        [--raw-fixes] [--out runs/table2] [--address auto] [--workers N]
+
+The three simulations run on Ray (ttl_drake.sweeps; OUT/trials.csv holds one row per motion and
+settings, and a rerun only runs what it does not hold).
 """
 
 import argparse
 import functools
 import json
 import math
-import os
 import tempfile
-from multiprocessing import Pool
 from pathlib import Path
 
 import numpy as np
@@ -127,11 +128,14 @@ output: {{video: false}}
 """
 
 
+def table2_trial(config: dict, context=None) -> dict:
+    """One motion's simulation (a sweep trial: ``ttl_drake.sweeps``); the metrics of ``run``."""
+    args = (config["motion"], config["speed_factor"], config["duration"], config["detector"])
+    return run((*args, config["subject_filter"]))[1]
+
+
 def run(args):
     motion, k, duration, detector, subject_filter = args
-    import torch
-
-    torch.set_num_threads(1)
     from ttl_drake.scenario import LoadScenario
     from ttl_drake.simulate import run_simulation
 
@@ -196,7 +200,11 @@ def main():
         action="store_true",
         help="use the localizer's raw fixes (no subject filter), as the paper",
     )
+    parser.add_argument("--address", default=None, help="a Ray cluster (e.g. auto)")
+    parser.add_argument("--workers", type=int, default=None)
     args = parser.parse_args()
+    from ttl_drake.sweeps import run_sweep
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print("choosing each motion's speed so its true ASDV is the paper's ...", flush=True)
@@ -204,10 +212,27 @@ def main():
     for motion in PAPER:
         factors[motion] = speed_factor(motion, args.duration)
         print(f"  {motion}: speed factor {factors[motion][0]:.3f}, true ASDV {factors[motion][1]:.3f} m/s")
-    jobs = [(m, factors[m][0], args.duration, args.detector, not args.raw_fixes) for m in PAPER]
-    print(f"running {len(jobs)} simulations of {args.duration:g} s on {os.cpu_count()} cores ...", flush=True)
-    with Pool(min(len(jobs), os.cpu_count())) as pool:
-        results = dict(pool.imap_unordered(run, jobs))
+    configs = [
+        {
+            "motion": m,
+            "speed_factor": factors[m][0],
+            "duration": args.duration,
+            "detector": args.detector,
+            "subject_filter": not args.raw_fixes,
+        }
+        for m in PAPER
+    ]
+    print(f"{len(configs)} simulations of {args.duration:g} s ...", flush=True)
+    rows = run_sweep(
+        "reproduce_table2:table2_trial",
+        configs,
+        out / "trials.csv",
+        paths=[Path(__file__).parent],
+        address=args.address,
+        workers=args.workers,
+        desc="simulations",
+    )
+    results = {r["motion"]: r for r in rows}
     for motion, (_, asdv) in factors.items():
         results[motion]["true_asdv_mps"] = asdv
     filtered = "raw fixes (paper)" if args.raw_fixes else "subject filter"

@@ -112,3 +112,25 @@ def _moving_path(radius: float, rng) -> tuple[np.ndarray, np.ndarray]:
         return r * np.array([np.cos(a), np.sin(a)])
 
     return point(), point()
+
+
+# --- As sweep trials (ttl_drake.sweeps): a flat config in, flat metrics out ----------------------
+def load_trial_lifter(choice: str = "network"):
+    """A sweep worker's setup: the lifter of ``choice`` ('network': models/lifter, 'oracle': None,
+    or a weights file)."""
+    if choice == "oracle":
+        return None
+    from ttl_drake.perception.lifter import load_lifter
+
+    return load_lifter(None if choice == "network" else choice)
+
+
+def localization_trial(config: dict, lifter=None) -> dict:
+    """``run_trial`` on a flat config (the fields of ``Trial``): each scale method's position
+    error and height error, as columns ``<method>_error_m`` and ``<method>_height_error_m``."""
+    result = run_trial(Trial(**config), lifter)
+    out = {}
+    for name, (position_error, height_error) in result.items():
+        out[f"{name}_error_m"] = position_error
+        out[f"{name}_height_error_m"] = height_error
+    return out
