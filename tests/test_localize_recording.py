@@ -101,3 +101,58 @@ def test_a_broken_recording_names_the_file_the_row_and_the_problem(tmp_path, bro
 def test_the_hand_written_recording_itself_loads(tmp_path):
     rec = LoadRecording(_write(tmp_path / "rec", ground_truth=["0.0,0,0,1,1.8", "0.1,0,0,1,1.8"]))
     assert rec.size == (64, 48) and list(rec.frames) == [0, 1] and rec.K[0, 2] == 31.5
+
+
+def test_the_ground_truth_is_the_pelvis_and_a_v1_file_is_read_as_the_centroid(tmp_path, recording):
+    rec = LoadRecording(recording)
+    # The simulation's recording: pelvis, stature, centroid; the pelvis is the hips' midpoint,
+    # below the centroid of the 14 joints for a standing person.
+    assert rec.ground_truth.shape[1] == 8 and np.all(np.isfinite(rec.ground_truth))
+    assert np.all(rec.ground_truth[:, 3] < rec.ground_truth[:, 7])
+    # A v1 file (t, centroid, height) loads: no pelvis, the centroid in its own columns.
+    v1 = LoadRecording(_write(tmp_path / "v1", ground_truth=["0.0,1,2,1.1,1.8", "0.1,1,2,1.1,1.8"]))
+    assert np.all(np.isnan(v1.ground_truth[:, 1:4]))
+    np.testing.assert_array_equal(v1.ground_truth[0, [0, 4, 5, 6, 7]], [0.0, 1.8, 1, 2, 1.1])
+
+
+def test_frames_are_decoded_lazily_in_any_order_and_their_size_is_checked(tmp_path):
+    import cv2
+
+    from ttl_drake.localization.offline import FrameSource
+
+    folder = tmp_path / "rec"
+    folder.mkdir()
+    writer = cv2.VideoWriter(str(folder / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30, (64, 48))
+    for n in range(40):
+        frame = np.zeros((48, 64, 3), np.uint8)
+        frame[:, : n + 1] = 255  # frame n: the first n + 1 columns white
+        writer.write(frame)
+    writer.release()
+    source = FrameSource(folder, np.arange(40), (64, 48))
+    for n in (0, 1, 25, 3, 39, 39):  # forward, back (a seek), the same frame again
+        white = int(np.sum(source.image(n)[24, :, 0] > 128))
+        assert white == n + 1, (n, white)
+    with pytest.raises(RecordingError, match=r"frame 0 is 64 x 48 px but camera.json says 80 x 48"):
+        FrameSource(folder, np.arange(40), (80, 48)).image(0)
+    with pytest.raises(RecordingError, match="ends after 40 frames; poses.csv asks for frame 45"):
+        FrameSource(folder, np.array([45])).image(0)
+
+
+def test_a_recording_without_a_fix_says_why(tmp_path, capsys):
+    import cv2
+
+    # The issue's case: 15 frames at 60 fps (0.23 s) with metres of camera travel, here with no
+    # person in them either.
+    rows = [f"{i},{i / 60:.6f},{0.4 * i:.3f},0,2,0.5,-0.5,0.5,-0.5" for i in range(15)]
+    folder = _write(tmp_path / "rec", poses=rows)
+    (folder / "frames").mkdir()
+    for i in range(15):
+        cv2.imwrite(str(folder / "frames" / f"{i:06d}.png"), np.full((48, 64, 3), 90, np.uint8))
+    assert main(["localize", str(folder), "--quiet", "--out", str(tmp_path / "out")]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["localized_fraction"] == 0.0
+    reasons = summary["no_fix"]["reasons"]
+    assert reasons[0] == "a person was found in only 0 % of the frames"
+    assert reasons[1].startswith("the recording spans 0.23 s; a scale window needs 15 poses at least 0.129 s")
+    assert summary["no_fix"]["camera_travel_m"] == pytest.approx(5.6)
+    assert "no fix. Why:" in capsys.readouterr().err

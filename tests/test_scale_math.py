@@ -180,3 +180,14 @@ def test_anchored_beats_per_step_estimators_under_pixel_noise():
     medians = {f.__name__: np.median(e) for f, e in errors.items()}
     assert medians["scale_anchored"] < 0.05
     assert medians["scale_anchored"] < min(medians["scale_least_squares"], medians["scale_eq5"])
+
+
+def test_camera_travel_is_the_windows_spread_not_its_first_to_last_distance():
+    from ttl_drake.localization.scale_math import camera_travel
+
+    # Out 1 m east and back: first-to-last 0, the baseline 1 m.
+    there_and_back = [[0, 0, 2], [0.5, 0, 2], [1.0, 0, 2], [0.5, 0, 2], [0.0, 0, 2]]
+    assert camera_travel(there_and_back) == pytest.approx(1.0)
+    # An L: 3 m then 4 m: the largest distance is the hypotenuse, 5 m.
+    assert camera_travel([[0, 0, 0], [3, 0, 0], [3, 4, 0]]) == pytest.approx(5.0)
+    assert camera_travel([[1, 2, 3]]) == 0.0

@@ -89,6 +89,10 @@ def _localize(args) -> int:
         print(f"ttl-drake: invalid recording: {e}", file=sys.stderr)
         return 2
     print(json.dumps(summary, indent=2))
+    if "no_fix" in summary:
+        print("ttl-drake localize: no fix. Why:", file=sys.stderr)
+        for reason in summary["no_fix"]["reasons"]:
+            print(f"  - {reason}", file=sys.stderr)
     print(f"Wrote {out}/: localization.csv, localization.png, summary.json")
     return 0
 

@@ -135,7 +135,10 @@ class CameraVideoWriter(LeafSystem):
         if self._clean is not None:
             self._clean.write(bgr)
             self.camera_poses.append(RigidTransform(X_WC))
-            self.ground_truth.append(np.concatenate([[context.get_time()], joints_W.mean(axis=0)]))
+            # The pelvis (what the localizer estimates), then the joint centroid.
+            self.ground_truth.append(
+                np.concatenate([[context.get_time()], sk.mid_hip(joints_W), joints_W.mean(axis=0)])
+            )
         if self._file is None:
             return
         if self._overlay_gt:
@@ -153,7 +156,7 @@ class CameraVideoWriter(LeafSystem):
             status = ("initializing", "localized", "lost")[int(loc[4])] if np.isfinite(loc[4]) else "?"
             text = f"subject: {status}"
             if status != "initializing" and np.isfinite(loc[3]):
-                error = np.linalg.norm(loc[0:3] - joints_W.mean(axis=0))
+                error = np.linalg.norm(loc[0:3] - sk.mid_hip(joints_W))  # the pelvis, as estimated
                 text += f", height {loc[3]:.2f} m, position error {error:.2f} m"
             lines.append(text)
         for i, line in enumerate(lines):
@@ -167,9 +170,8 @@ class CameraVideoWriter(LeafSystem):
             from ttl_drake.localization.offline import SaveRecording
 
             self._clean.close()
-            gt = np.column_stack(
-                [np.array(self.ground_truth), np.full(len(self.ground_truth), subject_height)]
-            )
+            g = np.array(self.ground_truth)
+            gt = np.column_stack([g[:, :4], np.full(len(g), subject_height), g[:, 4:7]])
             SaveRecording(self._recording, self._K, self._size, self.frame_times, self.camera_poses, None, gt)
             self._clean = None
 

@@ -17,6 +17,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ttl_drake.localization.camera_pose_history import PoseHistory
 from ttl_drake.localization.scale_math import (
+    camera_travel,
     estimate_scale,
     normalized_stature,
     subject_position,
@@ -106,7 +107,7 @@ class ScaleEstimator(LeafSystem):
     2 s). A window whose height is outside 1.4-2.2 m, whose ratio variance exceeds 0.4 or whose
     camera hardly moved is rejected and slides on by one frame (paper). Accepted windows keep
     refining the estimate: their alphas are averaged, weighted by the squared camera travel
-    (more motion, more information).
+    (more motion, more information; the travel is the window positions' spread, camera_travel).
     """
 
     def __init__(
@@ -139,6 +140,15 @@ class ScaleEstimator(LeafSystem):
     def state_of(self, context) -> ScaleState:
         return context.get_abstract_state(self._state).get_value()
 
+    @property
+    def window_size(self) -> int:
+        return self._window_size
+
+    @property
+    def min_spacing(self) -> float:
+        """The least time between two poses of a window [s]."""
+        return self._min_spacing
+
     def _update(self, context, state):
         s: ScaleState = context.get_abstract_state(self._state).get_value()
         pose = self._pose.Eval(context)
@@ -170,7 +180,7 @@ class ScaleEstimator(LeafSystem):
         if not est.valid:
             # Paper: slide the window and try again.
             return replace(s, window=window[1:], last_reason=est.reason, history=(*s.history, record))
-        w = float(np.sum((T_w[-1] - T_w[0]) ** 2))
+        w = camera_travel(T_w) ** 2
         alpha = est.alpha if s.weight == 0 else (s.alpha * s.weight + est.alpha * w) / (s.weight + w)
         height = est.height if s.weight == 0 else (s.height * s.weight + est.height * w) / (s.weight + w)
         return ScaleState(

@@ -9,8 +9,10 @@ A recording is a folder:
   right, +y down in the image. From a drone: navigation pose composed with the gimbal angles.
 * the frames: ``frames/%06d.png`` (or .jpg) numbered by ``frame``, or one ``video.mp4`` whose
   n-th frame is frame n.
-* optionally ``ground_truth.csv``: ``t,x,y,z,height`` (the subject's joint centroid and stature),
-  used only to report errors.
+* optionally ``ground_truth.csv``: ``t,x,y,z,height,cx,cy,cz``: the subject's pelvis (mid-hip,
+  what the localizer estimates), stature, and joint centroid, used only to report errors. The
+  older ``t,x,y,z,height`` (x, y, z the joint centroid, 12-16 cm from the pelvis) is still read and
+  compared as the centroid it is.
 
 The same LeafSystems as the live diagram run over it (detector, lifter, scale estimator,
 localizer), on the recording's own clock.
@@ -53,16 +55,14 @@ class Recording:
     frames: np.ndarray  # frame numbers
     times: np.ndarray
     poses: list[RigidTransform]
-    ground_truth: np.ndarray | None  # (N, 5): t, x, y, z, height
+    ground_truth: np.ndarray | None  # (N, 8): t, pelvis x y z, height, centroid x y z (NaN if unknown)
 
     def image(self, i: int) -> np.ndarray:
-        """RGB uint8 of the i-th frame."""
-        return self._images()[i]
-
-    def _images(self):
-        if not hasattr(self, "_cache"):
-            self._cache = _read_frames(self.folder, self.frames)
-        return self._cache
+        """RGB uint8 of the i-th frame, decoded when asked for (one frame in memory at a time:
+        a long video needs no more RAM than a short one)."""
+        if not hasattr(self, "_source"):
+            self._source = FrameSource(self.folder, self.frames, self.size)
+        return self._source.image(i)
 
 
 def LoadRecording(folder: str | Path) -> Recording:
@@ -86,10 +86,7 @@ def LoadRecording(folder: str | Path) -> Recording:
     gt_file = folder / "ground_truth.csv"
     gt = None
     if gt_file.exists():
-        gt = _read_csv(gt_file, ["t", "x", "y", "z", "height"])
-        if not np.all(np.isfinite(gt)):
-            row = int(np.nonzero(~np.all(np.isfinite(gt), axis=1))[0][0]) + 1
-            raise RecordingError(f"{gt_file} row {row}: values must be finite")
+        gt = _read_ground_truth(gt_file)
         _check_times(gt_file, gt[:, 0])
     return Recording(folder, K, size, frames, times, poses, gt)
 
@@ -159,7 +156,7 @@ def SaveRecording(folder: Path, K, size, times, poses, images=None, ground_truth
     if ground_truth is not None:
         with open(folder / "ground_truth.csv", "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["t", "x", "y", "z", "height"])
+            w.writerow(["t", "x", "y", "z", "height", "cx", "cy", "cz"])
             w.writerows(np.round(ground_truth, 6))
 
 
@@ -189,6 +186,23 @@ def _read_csv(path: Path, columns: list[str]) -> np.ndarray:
         return np.array(values, float).reshape(-1, len(columns))
 
 
+def _read_ground_truth(path: Path) -> np.ndarray:
+    """(N, 8) from either header (see the module docstring); a v1 file's x, y, z are the centroid:
+    its pelvis columns are NaN."""
+    with open(path, newline="") as f:
+        header = [h.strip() for h in next(csv.reader(f), [])]
+    v1 = header == ["t", "x", "y", "z", "height"]
+    values = _read_csv(path, header if v1 else ["t", "x", "y", "z", "height", "cx", "cy", "cz"])
+    if not np.all(np.isfinite(values)):
+        row = int(np.nonzero(~np.all(np.isfinite(values), axis=1))[0][0]) + 1
+        raise RecordingError(f"{path} row {row}: values must be finite")
+    if v1:
+        return np.column_stack(
+            [values[:, 0], np.full((len(values), 3), np.nan), values[:, 4], values[:, 1:4]]
+        )
+    return values
+
+
 def _is_number(text: str) -> bool:
     try:
         float(text)
@@ -197,29 +211,67 @@ def _is_number(text: str) -> bool:
         return False
 
 
-def _read_frames(folder: Path, frames: np.ndarray) -> list[np.ndarray]:
-    video = folder / "video.mp4"
-    if video.exists():
-        cap = cv2.VideoCapture(str(video))
-        images = []
-        while True:
-            ok, bgr = cap.read()
+class FrameSource:
+    """The recording's frames, decoded lazily: ``video.mp4`` read forward (a seek only when asked
+    for an earlier frame), or one image file per frame; only the last frame is kept."""
+
+    def __init__(self, folder: Path, frames: np.ndarray, size: tuple[int, int] | None = None):
+        self.folder, self.frames, self.size = Path(folder), np.asarray(frames), size
+        self.video = self.folder / "video.mp4"
+        self._cap = None
+        self._next = 0  # the video frame the next read() returns
+        self._last: tuple[int, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        if self.video.exists():
+            cap = cv2.VideoCapture(str(self.video))
+            n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            cap.release()
+            return n
+        return len(self.frames)
+
+    def image(self, i: int) -> np.ndarray:
+        n = int(self.frames[i])
+        if self._last is not None and self._last[0] == n:
+            return self._last[1]
+        rgb = self._video_frame(n) if self.video.exists() else self._file_frame(n)
+        if self.size is not None and (rgb.shape[1], rgb.shape[0]) != tuple(self.size):
+            where = self.video if self.video.exists() else self.folder / "frames"
+            raise RecordingError(
+                f"{where}: frame {n} is {rgb.shape[1]} x {rgb.shape[0]} px but camera.json says "
+                f"{self.size[0]} x {self.size[1]}"
+            )
+        self._last = (n, rgb)
+        return rgb
+
+    def _video_frame(self, n: int) -> np.ndarray:
+        if self._cap is None or n < self._next:
+            if self._cap is not None:
+                self._cap.release()
+            self._cap = cv2.VideoCapture(str(self.video))
+            self._next = 0
+            if n > 0:
+                self._cap.set(cv2.CAP_PROP_POS_FRAMES, n)
+                self._next = int(self._cap.get(cv2.CAP_PROP_POS_FRAMES))
+        bgr = None
+        while self._next <= n:
+            ok, bgr = self._cap.read()
             if not ok:
-                break
-            images.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-        if len(images) <= frames.max():
-            raise RecordingError(f"{video}: has {len(images)} frames, poses.csv needs {frames.max() + 1}")
-        return [images[i] for i in frames]
-    images = []
-    for n in frames:
+                raise RecordingError(
+                    f"{self.video}: ends after {self._next} frames; poses.csv asks for frame {n}"
+                )
+            self._next += 1
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    def _file_frame(self, n: int) -> np.ndarray:
         for ext in ("png", "jpg"):
-            path = folder / "frames" / f"{n:06d}.{ext}"
+            path = self.folder / "frames" / f"{n:06d}.{ext}"
             if path.exists():
-                images.append(cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB))
-                break
-        else:
-            raise RecordingError(f"{folder}/frames/{n:06d}.png (or .jpg) is missing")
-    return images
+                bgr = cv2.imread(str(path))
+                if bgr is None:
+                    raise RecordingError(f"{path}: not a readable image")
+                return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        raise RecordingError(f"{self.folder}/frames/{n:06d}.png (or .jpg) is missing")
 
 
 def _wxyz(R: RotationMatrix) -> list[float]:
@@ -337,16 +389,68 @@ def LocalizeRecording(folder, out: Path, mode: str = "crop", lifter_weights=None
     if localized.any():
         summary["first_localized_s"] = float(t[localized][0])
         summary["height_estimate_m"] = float(loc[localized][-1, 3])
+    else:
+        scale_state = scale.state_of(scale.GetMyContextFromRoot(simulator.get_context()))
+        summary["no_fix"] = no_fix_reasons(rec, scale, scale_state, summary["person_found_fraction"])
     if rec.ground_truth is not None and localized.any():
         gt = np.column_stack(
-            [np.interp(t, rec.ground_truth[:, 0], rec.ground_truth[:, k]) for k in range(1, 5)]
+            [np.interp(t, rec.ground_truth[:, 0], rec.ground_truth[:, k]) for k in range(1, 8)]
         )
-        error = np.linalg.norm(loc[localized, 0:3] - gt[localized, 0:3], axis=1)
-        summary["position_error_m"] = {"median": float(np.median(error)), "max": float(error.max())}
+        # The localizer estimates the pelvis: compared with the pelvis; with the joint centroid too
+        # (the only truth of a v1 file), as a second figure.
+        for key, columns in (("position_error_m", slice(0, 3)), ("error_vs_centroid_m", slice(4, 7))):
+            if np.all(np.isfinite(gt[localized, columns])):
+                error = np.linalg.norm(loc[localized, 0:3] - gt[localized, columns], axis=1)
+                summary[key] = {"median": float(np.median(error)), "max": float(error.max())}
         summary["height_true_m"] = float(gt[-1, 3])
     _plot(t, loc, rec, out / "localization.png")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def no_fix_reasons(rec: Recording, scale, state, person_found_fraction: float) -> dict:
+    """Why a recording gave no fix, in the order a user would check: detections, the scale
+    window's fill and spacing, the camera's travel, the windows' rejections (newest last, with
+    their values), and whether the camera poses look like a gimbal camera's (level, upright)."""
+    from ttl_drake.localization.scale_math import MIN_TRAVEL, camera_travel
+
+    cams = np.array([X.translation() for X in rec.poses])
+    spacing = scale.min_spacing
+    duration = float(rec.times[-1] - rec.times[0])
+    needed = (scale.window_size - 1) * spacing
+    reasons = []
+    if person_found_fraction < 0.5:
+        reasons.append(f"a person was found in only {100 * person_found_fraction:.0f} % of the frames")
+    if duration < needed:
+        reasons.append(
+            f"the recording spans {duration:.2f} s; a scale window needs {scale.window_size} poses at least "
+            f"{spacing:.3f} s apart ({needed:.2f} s) after the lifter's warm-up"
+        )
+    travel = camera_travel(cams)
+    if travel < MIN_TRAVEL:
+        reasons.append(
+            f"the camera moved only {travel:.2f} m in the whole recording (needs >= {MIN_TRAVEL} m)"
+        )
+    rejected = [(round(t, 3), reason) for t, _, _, valid, reason in state.history if not valid]
+    if rejected:
+        reasons.append(f"{len(rejected)} scale window(s) rejected, the last: {rejected[-1][1]}")
+    R = np.array([X.rotation().matrix() for X in rec.poses])
+    odd = float(np.mean((np.abs(R[:, 2, 0]) > 0.5) | (R[:, 2, 1] > 0)))
+    if odd > 0.5:
+        reasons.append(
+            f"in {100 * odd:.0f} % of the frames the camera is rolled > 30 deg or upside down: check the "
+            "quaternion order (qw, qx, qy, qz) and the camera frame (+z optical axis, +y image down)"
+        )
+    if not reasons:
+        reasons.append(f"no scale window accepted yet: {state.last_reason}")
+    return {
+        "reasons": reasons,
+        "window_fill": f"{len(state.window)} of {scale.window_size} poses",
+        "min_spacing_s": spacing,
+        "camera_travel_m": travel,
+        "last_rejections": rejected[-5:],
+        "poses_rejected": state.rejected_inputs,
+    }
 
 
 def _plot(t, loc, rec: Recording, filename: Path) -> None:
@@ -361,7 +465,10 @@ def _plot(t, loc, rec: Recording, filename: Path) -> None:
     ax[0].plot(cams[:, 0], cams[:, 1], "b", label="camera")
     ax[0].plot(loc[localized, 0], loc[localized, 1], "m.", label="subject (estimated)")
     if rec.ground_truth is not None:
-        ax[0].plot(rec.ground_truth[:, 1], rec.ground_truth[:, 2], "g", label="subject (truth)")
+        pelvis = np.isfinite(rec.ground_truth[0, 1])
+        x, y = (1, 2) if pelvis else (5, 6)
+        label = "subject's pelvis (truth)" if pelvis else "subject's joint centroid (truth)"
+        ax[0].plot(rec.ground_truth[:, x], rec.ground_truth[:, y], "g", label=label)
     ax[0].set_aspect("equal")
     ax[0].set(xlabel="x [m]", ylabel="y [m]", title="Top view")
     ax[0].legend()

@@ -190,6 +190,16 @@ def normalized_stature(P_hat: np.ndarray) -> float:
     return float(upright_stature(tree_lengths(np.asarray(P_hat, float))))
 
 
+MIN_TRAVEL = 0.2  # [m] of camera travel in a window (below it the baseline carries no scale)
+
+
+def camera_travel(T_w) -> float:
+    """How far the camera moved in a window: the largest distance between two of its positions (a
+    window that goes out and comes back has its whole baseline, not its first-to-last distance)."""
+    T = np.asarray(T_w, float)
+    return float(np.max(np.linalg.norm(T[:, None, :] - T[None, :, :], axis=-1))) if len(T) else 0.0
+
+
 def estimate_scale(
     R_w, T_hat, T_w, statures, method: str = "anchored", unit_std_statures=None
 ) -> ScaleEstimate:
@@ -211,11 +221,11 @@ def estimate_scale(
     variance = float(np.var(ratios / in_paper_units))
     uncertainty = float(np.std(ratios) / np.sqrt(max(len(ratios), 1)))
     height = float(alpha * np.median(statures)) if np.isfinite(alpha) else float("nan")
-    moved = np.linalg.norm(np.asarray(T_w)[-1] - np.asarray(T_w)[0])
+    moved = camera_travel(T_w)
     if not np.isfinite(alpha) or alpha <= 0:
         reason = "no scale: the camera did not move relative to the subject"
-    elif moved < 0.2:
-        reason = f"the camera moved only {moved:.2f} m in the window (needs >= 0.2 m)"
+    elif moved < MIN_TRAVEL:
+        reason = f"the camera moved only {moved:.2f} m in the window (needs >= {MIN_TRAVEL} m)"
     elif not HEIGHT_RANGE[0] <= height <= HEIGHT_RANGE[1]:
         reason = f"height {height:.2f} m outside {HEIGHT_RANGE[0]}-{HEIGHT_RANGE[1]} m"
     elif variance > RATIO_VARIANCE_THRESHOLD:
