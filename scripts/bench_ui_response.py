@@ -62,7 +62,9 @@ def wait_status(url: str, predicate, timeout: float) -> dict:
 
 def post(url: str, action: str) -> None:
     body = json.dumps({"action": action, "clicked_at_ms": time.time() * 1e3}).encode()
-    request = urllib.request.Request(url + "command", data=body, headers={"Content-Type": "application/json"})
+    request = urllib.request.Request(
+        url + "command", data=body, headers={"Content-Type": "application/json", "X-TTL-Request": "1"}
+    )
     with urllib.request.urlopen(request, timeout=5) as reply:
         if not json.loads(reply.read())["accepted"]:
             raise RuntimeError("click refused")

@@ -156,6 +156,9 @@ def main(argv=None):
         workers=args.workers,
         desc="groups",
     )
+    for r in rows:
+        if r["error"]:
+            raise SystemExit(f"{r['group']}: the evaluation failed: {r['error']} (rerun to retry)")
     out = {}
     for label, path in weights:
         mine = {r["group"]: r for r in rows if r["weights"] == str(path.resolve())}

@@ -121,7 +121,12 @@ def main():
         f"{stats['trials']} trials ({stats['already_done']} already in {table_file}, {stats['ran']} run) "
         f"in {wall:.1f} s: {rate:.2f} trials/s"
     )
-    table = cell_table(rows)
+    failed = [r for r in rows if r["error"]]
+    if failed:
+        print(
+            f"{len(failed)} trials failed (kept in the table; a rerun runs them again), e.g. {failed[0]['error']}"
+        )
+    table = cell_table([r for r in rows if not r["error"]])
     (out / "results.json").write_text(
         json.dumps({"lifter": args.lifter, "trials": trials, "sweep": stats, "table": table}, indent=2)
     )

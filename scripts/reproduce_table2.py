@@ -232,6 +232,9 @@ def main():
         workers=args.workers,
         desc="simulations",
     )
+    for r in rows:
+        if r["error"]:
+            raise SystemExit(f"{r['motion']}: the simulation failed: {r['error']} (rerun to retry)")
     results = {r["motion"]: r for r in rows}
     for motion, (_, asdv) in factors.items():
         results[motion]["true_asdv_mps"] = asdv

@@ -36,9 +36,15 @@ def main():
         desc="requests",
     )
     stats = run_sweep.last_stats
+    failed = [r for r in rows if r["error"]]
+    if failed:
+        print(
+            f"{len(failed)} requests raised (a failure of the planner, counted as violations): {failed[0]['error']}"
+        )
+    rows = [r for r in rows if not r["error"]]
     feasible = [r for r in rows if r["feasible"]]
     held = sum(bool(r["held"]) for r in rows if not r["feasible"])
-    violations = sum(int(r["violations"]) for r in rows)
+    violations = sum(int(r["violations"]) for r in rows) + len(failed)
     print(
         f"{len(rows)} requests ({stats['already_done']} from the table, {stats['ran']} run in "
         f"{stats['wall_s']:.1f} s): {len(feasible)} feasible, {len(rows) - len(feasible)} infeasible "

@@ -144,7 +144,7 @@ class Fly:
             return e.code, e.read()
 
     def post(self, body: dict, token: bool = True) -> tuple[int, dict]:
-        headers = {"Content-Type": "application/json"}
+        headers = {"Content-Type": "application/json", "X-TTL-Request": "1"}
         if token and self.token():
             headers["X-TTL-Token"] = self.token()
         request = urllib.request.Request(self.base() + "command", json.dumps(body).encode(), headers)

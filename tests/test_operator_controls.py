@@ -192,3 +192,77 @@ def test_the_links_stop_holds_at_once_and_a_stale_publish_cannot_undo_it():
     finally:
         emu.stop()
         link.close()
+
+
+def test_a_stop_with_an_engage_is_never_an_engage():
+    # In hold (after a Stop), Engage and Stop arrive before the same update: it stays in hold.
+    held = _step(_step(_engaged(), _snap(0.05), hold=1), _snap(0.1, mode="BRAKE"), hold=1)
+    both = _step(held, _snap(0.15, mode="BRAKE"), engage=1, hold=2)
+    assert both.phase == "hold" and both.mode_wanted is None and both.engagement == held.engagement
+    # ... and the Engage is consumed: the next update does not engage either.
+    assert _step(both, _snap(0.2, mode="BRAKE"), engage=1, hold=2).phase == "hold"
+    # Engage pressed while still connecting, then Stop: never engaged.
+    spec = MavlinkVehicle(engage_on_start=False)
+    sup = _step(Supervision(), _snap(0.0, connected=False), spec, engage=1)
+    sup = _step(sup, _snap(0.05, connected=False), spec, engage=1, hold=1)
+    for k in range(3):
+        sup = _step(sup, _snap(0.1 + 0.05 * k, mode="LOITER"), spec, engage=1, hold=1)
+        assert sup.phase == "hold" and sup.mode_wanted is None
+
+
+def test_stop_during_a_landing_holds_the_vehicle_where_it_is():
+    spec = MavlinkVehicle(allow_arming=True)
+    landing = _step(_step(_engaged(spec), _snap(0.05), spec, land=1), _snap(0.1, mode="LAND"), spec, land=1)
+    assert landing.landing and landing.hold_mode_reached
+    stopped = _step(landing, _snap(0.15, mode="LAND"), spec, land=1, hold=1)
+    assert not stopped.landing and stopped.mode_wanted == "BRAKE" and stopped.control
+
+
+def test_land_is_refused_once_the_vehicle_left_our_hold():
+    spec = MavlinkVehicle(allow_arming=True)
+    held = _step(_step(_engaged(spec), _snap(0.05), spec, hold=1), _snap(0.1, mode="BRAKE"), spec, hold=1)
+    # Released in BRAKE; another ground station puts it in GUIDED (ours by name, not by act).
+    moved = _step(held, _snap(0.15, mode="GUIDED"), spec, hold=1)
+    assert moved.left_hold
+    after = _step(moved, _snap(0.2, mode="GUIDED"), spec, hold=1, land=1)
+    assert not after.landing and after.mode_wanted is None and not after.control
+    # Back in BRAKE by someone else's doing: still not ours.
+    back = _step(after, _snap(0.25, mode="BRAKE"), spec, hold=1, land=2)
+    assert not back.landing and back.mode_wanted is None
+
+
+def test_the_links_stop_cancels_a_mode_change_still_waiting_for_its_ack_and_allows_a_landing():
+    import time
+
+    from mavlink_emulator import VehicleEmulator
+
+    from ttl_drake.hardware.mavlink_link import MavlinkLink
+
+    link = MavlinkLink("udpin:127.0.0.1:0", ack_timeout=0.5).start()
+    emu = VehicleEmulator(link.local_port, position_ned=(0, 0, -3), armed=True, mode="LOITER").start()
+    try:
+        assert link.wait_for(lambda s: s.connected and s.mode == "LOITER", 5)
+        time.sleep(0.5)  # the telemetry requests are answered
+        # The emulator drops the next command (our GUIDED): it waits for its ack, to be retried.
+        emu.drop_commands = 1
+        link.set_intents(mode="GUIDED", engagement=1)
+        deadline = time.monotonic() + 2
+        while (
+            "asking for mode GUIDED" not in [e for _, e in link.snapshot().events]
+            and time.monotonic() < deadline
+        ):
+            time.sleep(0.002)
+        time.sleep(0.05)  # sent (and dropped): awaiting its ack
+        assert link.operator_hold()
+        assert link.wait_for(lambda s: s.mode == "BRAKE", 2), emu.mode_history
+        time.sleep(0.8)  # past the GUIDED's ack timeout: no retry of it may arrive
+        assert emu.mode_history == ["LOITER", "BRAKE"] and not link.snapshot().takeover
+        # Land is still possible in the stopped engagement (never GUIDED again).
+        link.set_intents(mode="LAND", engagement=1)
+        assert link.wait_for(lambda s: s.mode == "LAND", 2), emu.mode_history
+        link.set_intents(mode="GUIDED", engagement=1)
+        time.sleep(0.5)
+        assert emu.mode_history == ["LOITER", "BRAKE", "LAND"]
+    finally:
+        emu.stop()
+        link.close()

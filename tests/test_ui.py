@@ -72,7 +72,7 @@ def _post(url, action):
     request = urllib.request.Request(
         url + "command",
         data=json.dumps({"action": action, "clicked_at_ms": 0}).encode(),
-        headers={"Content-Type": "application/json"},
+        headers={"Content-Type": "application/json", "X-TTL-Request": "1"},
     )
     with urllib.request.urlopen(request, timeout=5) as reply:
         return json.loads(reply.read())
@@ -192,19 +192,35 @@ def test_malformed_requests_get_a_clear_4xx_at_once_and_change_nothing(ui):
     _fix_inputs(ui, context, mapper)
     simulator = Simulator(ui, context)
     # Before the first published frame: the camera view says so (503), it does not hang.
-    status, _, _ = _raw(ui, b"GET /frame.jpg HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+    status, _, _ = _raw(ui, b"GET /frame.jpg HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n")
     assert status == 503
     simulator.AdvanceTo(0.05)
-    post = b"POST /command HTTP/1.1\r\nHost: x\r\nConnection: close\r\n"
+    post = (
+        b"POST /command HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n"
+        b"Content-Type: application/json\r\nX-TTL-Request: 1\r\n"
+    )
+    huge = b'{"action": "stop", "clicked_at_ms": 1' + b"0" * 400 + b"}"
     cases = [
         (post + b"Content-Length: -1\r\n\r\n", 400),  # used to block until the client left
         (post + b"\r\n", 411),
         (post + b"Content-Length: 100000\r\n\r\n", 413),
         (post + b"Content-Length: 9\r\n\r\n{action: ", 400),  # not JSON
         (post + b"Content-Length: 6\r\n\r\n[1, 2]", 400),  # not an object
-        (post + b'Content-Length: 18\r\n\r\n{"action": "land"}', 400),  # unknown action
-        (b"POST /nowhere HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\nConnection: close\r\n\r\n{}", 404),
-        (b"GET /nowhere HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", 404),
+        (post + b'Content-Length: 17\r\n\r\n{"action": "fly"}', 400),  # unknown action
+        (post + b'Content-Length: 18\r\n\r\n{"action": "land"}', 400),  # no vehicle in a simulation
+        (post + b"Content-Length: %d\r\n\r\n%s" % (len(huge), huge), 400),  # float() overflows
+        # Without our header (a form or a "simple" cross-site request) or from a renamed host.
+        (
+            b"POST /command HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 18\r\nConnection: close\r\n"
+            b'Content-Type: text/plain\r\n\r\n{"action": "stop"}',
+            403,
+        ),
+        (b"GET /status.json HTTP/1.1\r\nHost: evil.example:8000\r\nConnection: close\r\n\r\n", 403),
+        (
+            b"POST /nowhere HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 2\r\nConnection: close\r\n\r\n{}",
+            404,
+        ),
+        (b"GET /nowhere HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n", 404),
     ]
     for request, code in cases:
         status, body, seconds = _raw(ui, request)
@@ -233,7 +249,12 @@ def test_the_page_is_served_on_loopback_by_default(ui):
     assert ui.url.startswith("http://127.0.0.1:")
     with pytest.raises(urllib.error.HTTPError) as error:
         urllib.request.urlopen(
-            urllib.request.Request(ui.url + "command", data=b'{"action": "fly"}'), timeout=5
+            urllib.request.Request(
+                ui.url + "command",
+                data=b'{"action": "fly"}',
+                headers={"Content-Type": "application/json", "X-TTL-Request": "1"},
+            ),
+            timeout=5,
         )
     assert error.value.code == 400
 
@@ -320,7 +341,11 @@ def test_the_operators_commands_are_checked_before_anything_changes(tmp_path):
         simulator.AdvanceTo(0.05)
 
         def post(body):
-            request = urllib.request.Request(dut.url + "command", json.dumps(body).encode())
+            request = urllib.request.Request(
+                dut.url + "command",
+                json.dumps(body).encode(),
+                {"Content-Type": "application/json", "X-TTL-Request": "1"},
+            )
             try:
                 with urllib.request.urlopen(request, timeout=5) as reply:
                     return reply.status, json.loads(reply.read())

@@ -107,6 +107,8 @@ def fly(
             if ui is not None:
                 from ttl_drake.simulate import planning_responses
 
+                ui.stop_recording()  # a segment still open belongs in the summary
+
                 # Each command's response: from the latched command (diagram time, real time here)
                 # to the start of the trajectory it caused, as in the simulation's summary.
                 timing = dict(

@@ -11,6 +11,8 @@ metrics), so an interrupted sweep resumes where it stopped and a finished one re
   nodes need this package installed: ``pip install -e .[sweeps]``).
 * Deterministic per seed whatever the number of workers: a trial sees only its config (each worker
   runs with one torch thread), and the table is sorted by ``trial_id`` when read.
+* A trial that raises (or whose worker dies) is a row with its ``error``; the sweep goes on, and
+  the next resume runs it again. ``None`` is stored as an empty cell and read back as "".
 * A worker runs ``setup(*setup_args)`` once (loading a network, say) and passes what it returns to
   every trial as ``context``. ``paths`` go first on the workers' ``sys.path`` (a script's folder,
   for a trial function defined in a script; on a cluster, the same checkout on every node).
@@ -30,6 +32,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 TRIAL_ID = "trial_id"
+ERROR = "error"  # the column of a trial that raised (run again on the next resume)
 
 
 def trial_id(config: dict) -> str:
@@ -46,14 +49,20 @@ def resolve(path: str) -> Callable:
 
 
 def read_table(table: str | Path) -> list[dict]:
-    """The table's rows (values parsed back to numbers where they are numbers), sorted by trial id."""
+    """The table's rows (values parsed back to numbers where they are numbers), one per trial id
+    (the last written: a trial that failed and ran again), sorted by trial id. A line cut short
+    by a killed sweep is left out."""
     table = Path(table)
     if not table.exists():
         return []
+    rows = {}
     with table.open(newline="") as f:
-        # (The trial id stays text: a hex id of digits only, or like "12e4...", is not a number.)
-        rows = [{k: v if k == TRIAL_ID else _parse(v) for k, v in row.items()} for row in csv.DictReader(f)]
-    return sorted(rows, key=lambda r: r[TRIAL_ID])
+        for row in csv.DictReader(f):
+            if None in row.values() or None in row:
+                continue  # incomplete (or overlong) line
+            # (The trial id stays text: a hex id of digits only, or like "12e4...", is not a number.)
+            rows[row[TRIAL_ID]] = {k: v if k == TRIAL_ID else _parse(v) for k, v in row.items()}
+    return [rows[k] for k in sorted(rows)]
 
 
 def _parse(value: str):
@@ -77,10 +86,12 @@ class _Worker:
         self.trial = resolve(trial)
         self.context = resolve(setup)(*setup_args) if setup else None
 
-    def run(self, config: dict) -> tuple[str, dict, float]:
-        start = time.perf_counter()
-        metrics = self.trial(config, self.context)
-        return trial_id(config), metrics, time.perf_counter() - start
+    def run(self, config: dict) -> dict:
+        """The trial's metrics, or ``{"error": ...}`` if it raised (the sweep goes on)."""
+        try:
+            return self.trial(dict(config), self.context)
+        except Exception as e:  # one trial's failure is a row of the table, not the end of the sweep
+            return {ERROR: f"{type(e).__name__}: {e}"}
 
 
 def run_sweep(
@@ -107,34 +118,56 @@ def run_sweep(
     for config in configs:
         _check_config(config)
         by_id[trial_id(config)] = dict(config)
-    done = {r[TRIAL_ID] for r in read_table(table)}
-    todo = [c for i, c in by_id.items() if i not in done]
-    stats = {"trials": len(by_id), "already_done": len(by_id) - len(todo), "ran": 0, "wall_s": 0.0}
+    done = {r[TRIAL_ID] for r in read_table(table) if not r.get(ERROR)}
+    todo = [i for i in by_id if i not in done]
+    stats = {
+        "trials": len(by_id),
+        "already_done": len(by_id) - len(todo),
+        "ran": 0,
+        "errors": 0,
+        "wall_s": 0.0,
+    }
     start = time.perf_counter()
     if todo:
         _init_ray(address, workers)
         n = max(1, min(len(todo), int(ray.cluster_resources().get("CPU", 1))))
         actor = ray.remote(num_cpus=1)(_Worker)
         paths = tuple(str(Path(p).resolve()) for p in paths)
-        pool = [actor.remote(trial, setup, tuple(setup_args), paths) for _ in range(n)]
+
+        def new_worker():
+            return actor.remote(trial, setup, tuple(setup_args), paths)
+
+        pool = [new_worker() for _ in range(n)]
         pending, queue = {}, list(todo)
         for a in pool:
             if queue:
-                pending[a.run.remote(queue.pop())] = a
+                tid = queue.pop()
+                pending[a.run.remote(by_id[tid])] = (a, tid)
         bar = tqdm(total=len(todo), unit="trial", desc=desc, disable=not progress, file=sys.stderr)
-        with _Appender(table) as out:
-            while pending:
-                ready, _ = ray.wait(list(pending), num_returns=1)
-                a = pending.pop(ready[0])
-                tid, metrics, _seconds = ray.get(ready[0])
-                out.write({**by_id[tid], TRIAL_ID: tid, **metrics})
-                stats["ran"] += 1
-                bar.update()
-                if queue:
-                    pending[a.run.remote(queue.pop())] = a
-        bar.close()
-        for a in pool:
-            ray.kill(a)
+        try:
+            with _Appender(table) as out:
+                while pending:
+                    ready, _ = ray.wait(list(pending), num_returns=1)
+                    a, tid = pending.pop(ready[0])
+                    try:
+                        metrics = ray.get(ready[0])
+                    except ray.exceptions.RayError as e:  # the worker died (or its setup failed)
+                        metrics = {ERROR: f"{type(e).__name__}: {str(e).splitlines()[0]}"}
+                        ray.kill(a)
+                        pool.remove(a)
+                        a = new_worker()
+                        pool.append(a)
+                    stats["errors"] += bool(metrics.get(ERROR))
+                    out.write({**by_id[tid], TRIAL_ID: tid, ERROR: "", **metrics})
+                    stats["ran"] += 1
+                    bar.update()
+                    if queue:
+                        tid = queue.pop()
+                        pending[a.run.remote(by_id[tid])] = (a, tid)
+        finally:
+            bar.close()
+            for a in pool:
+                ray.kill(a)
     stats["wall_s"] = time.perf_counter() - start
     run_sweep.last_stats = stats
     wanted = set(by_id)
@@ -168,12 +201,16 @@ def _init_ray(address: str | None, workers: int | None) -> None:
 
 
 class _Appender:
-    """Appends result rows to the CSV table, one flushed line each (a killed sweep keeps them)."""
+    """Appends result rows to the CSV table, one flushed line each (a killed sweep keeps them); a
+    row with columns the table lacks rewrites it with them (an error row first, metrics later)."""
 
     def __init__(self, table: Path):
         self.table = table
         self.columns: list[str] | None = None
         if table.exists() and table.stat().st_size:
+            text = table.read_text()
+            if not text.endswith("\n"):  # a line cut short by a killed sweep: dropped
+                table.write_text(text[: text.rfind("\n") + 1])
             with table.open(newline="") as f:
                 self.columns = next(csv.reader(f), None)
 
@@ -185,9 +222,17 @@ class _Appender:
         if self.columns is None:
             self.columns = list(row)
             csv.writer(self.file).writerow(self.columns)
-        missing = set(row) - set(self.columns)
-        if missing:
-            raise ValueError(f"{self.table}: new columns {sorted(missing)} (a table from another sweep?)")
+        new = [c for c in row if c not in self.columns]
+        if new:
+            self.file.close()
+            old = read_table(self.table)
+            self.columns += new
+            with self.table.open("w", newline="") as f:
+                writer = csv.writer(f)
+                writer.writerow(self.columns)
+                for r in old:
+                    writer.writerow([_cell(r.get(c)) for c in self.columns])
+            self.file = self.table.open("a", newline="")
         csv.writer(self.file).writerow([_cell(row.get(c)) for c in self.columns])
         self.file.flush()
 
@@ -196,6 +241,8 @@ class _Appender:
 
 
 def _cell(value):
+    if hasattr(value, "item"):  # a numpy scalar
+        value = value.item()
     if isinstance(value, float):
         return repr(value)  # round-trips exactly
     return "" if value is None else value

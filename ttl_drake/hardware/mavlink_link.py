@@ -63,6 +63,7 @@ from ttl_drake.hardware.mavlink_protocol import (
     DRY_RUN_ALLOWED_COMMANDS,
     GIMBAL_MANAGER_FLAGS_EARTH_LOCKED,
     HOLD_MODE,
+    LAND_MODE,
     NON_VEHICLE_TYPES,
     REBOOT_JUMP_MS,
     TYPE_MASK_FULL,
@@ -346,6 +347,7 @@ class MavlinkLink:
         self._takeover_at: float | None = None
         # The operator's Stop (operator_hold): the engagement it stopped and the mode it asked for.
         self._operator_hold: tuple[int, str] | None = None
+        self._modes_asked: set[str] = set()  # asked for in this engagement (a late one is ours)
         self._mode_request: str | None = None  # asked for, not yet shown by the HEARTBEAT
         self._mode_requested_at = 0.0
         self._mode_next_try = 0.0
@@ -607,10 +609,14 @@ class MavlinkLink:
                 self._takeoff_done, self._takeoff_next_try = False, 0.0
                 self._mode_request = None
                 self._operator_hold = None
+                self._modes_asked = set()
+            keep_mode = False
             if self._operator_hold is not None and self._operator_hold[0] == engagement:
-                # Stopped by the operator: in this engagement nothing but the hold mode (a publish
-                # computed before the Stop must not ask for GUIDED, arm or take off again).
-                mode, arm, takeoff_altitude = self._operator_hold[1], False, None
+                # Stopped by the operator: in this engagement nothing but holding or landing. A
+                # publish computed before the Stop must not ask for GUIDED, arm or take off again:
+                # any other mode leaves what is being asked for as it is.
+                keep_mode = mode not in (self._operator_hold[1], LAND_MODE.get(self._autopilot))
+                arm, takeoff_altitude = False, None
             if self._takeover or not control:
                 if self._in_control:
                     self._event(now, "control released" if not self._takeover else "control ended")
@@ -621,7 +627,9 @@ class MavlinkLink:
             if not self._in_control:
                 self._event(now, f"control taken (engagement {engagement})")
             self._in_control = True
-            if mode is None:
+            if keep_mode:
+                pass
+            elif mode is None:
                 self._mode_request = None
             elif mode != self._heard_mode and mode != self._mode_request:
                 self._mode_request, self._mode_requested_at = mode, now
@@ -646,11 +654,24 @@ class MavlinkLink:
             self._operator_hold = (self._engagement, hold)
             self._stream_target = None
             self._want_armed, self._want_takeoff = False, None
-            if hold != self._heard_mode and hold != self._mode_request:
+            # Nothing asked before the Stop may still go out: queued mode, arming and takeoff
+            # commands are dropped and those awaiting their ack are given up (no more retries).
+            acting = {
+                mavlink.MAV_CMD_DO_SET_MODE,
+                mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                mavlink.MAV_CMD_NAV_TAKEOFF,
+            }
+            self._queue = deque(tx for tx in self._queue if tx.command not in acting)
+            for command in acting & set(self._inflight):
+                self._finish(self._inflight[command], None, "cancelled by the operator's stop")
+            if hold != self._heard_mode:
                 self._mode_request, self._mode_requested_at = hold, now
                 self._mode_next_try, self._mode_backoff = 0.0, 0.5
             self._event(now, f"operator stop: asking for mode {hold}")
             return True
+
+    def _stopped(self) -> bool:
+        return self._operator_hold is not None and self._operator_hold[0] == self._engagement
 
     def release(self) -> None:
         """Ask nothing more of the vehicle (the end of a run, a hold reached)."""
@@ -697,8 +718,7 @@ class MavlinkLink:
                 self.would_send.append(message_fields(self.position_target_message(*target)))
                 self._counters["dry_run_suppressed"] += 1
                 return False
-            stopped = self._operator_hold is not None and self._operator_hold[0] == self._engagement
-            if not self._in_control or self._takeover or stopped:
+            if not self._in_control or self._takeover or self._stopped():
                 self._stream_target = None
                 return False
             self._stream_target = (*target, self._clock())
@@ -887,6 +907,14 @@ class MavlinkLink:
             self._event(now, f"mode {previous_mode} -> {mode}")
             if mode == self._mode_request:
                 self._mode_request = None  # reached: never asked again in this engagement
+            elif self._stopped() and mode in self._modes_asked:
+                # Our own request from before the operator's Stop, arriving late: not the pilot's;
+                # ask for the hold mode again.
+                self._event(
+                    now, f"mode {mode} (asked before the stop) arrived late: asking for the hold again"
+                )
+                self._mode_request, self._mode_requested_at = self._operator_hold[1], now
+                self._mode_next_try = 0.0
             elif self._in_control:
                 during = (
                     " (seen after a link loss)" if self._lost_at is not None and not self._connected else ""
@@ -1057,6 +1085,7 @@ class MavlinkLink:
                 self._last_error = f"mode {want}: {result.describe()}"
 
         self._event(now, f"asking for mode {want}")
+        self._modes_asked.add(want)
         self._queue.append(
             _Transaction(mavlink.MAV_CMD_DO_SET_MODE, params, self._retries, self._ack_timeout, done, want)
         )

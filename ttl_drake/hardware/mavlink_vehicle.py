@@ -384,6 +384,8 @@ class Supervision:
     hold_seen: int = 0  # RequestHold() calls consumed
     land_seen: int = 0  # RequestLand() calls consumed
     landing: bool = False  # the hold is the operator's landing: ask for LAND_MODE, not HOLD_MODE
+    land_asked: bool = False  # we asked for the landing mode in this engagement (so it is ours)
+    left_hold: bool = False  # the vehicle left the mode we held it in (someone else's doing)
     engaging_since: float = math.nan  # wall clock
     engage_point: np.ndarray | None = None  # where engaging started (PX4 streams a hover there)
     takeoff_needed: bool = False
@@ -458,8 +460,10 @@ def supervise(
     engage_now = engage_requests > sup.engage_seen
     hold_now = hold_requests > sup.hold_seen
     land_now = land_requests > sup.land_seen
-    if sup.phase != "connecting":
+    if sup.phase != "connecting" or hold_now or land_now:
         s = dataclasses.replace(s, engage_seen=engage_requests)
+    if hold_now or land_now:
+        engage_now = False  # the most cautious request wins: an Engage with a Stop is dropped
     s = dataclasses.replace(s, hold_seen=hold_requests, land_seen=land_requests)
     ours = snap.engagement == sup.engagement and sup.engagement > 0
 
@@ -500,8 +504,13 @@ def supervise(
         and spec.allow_arming
         and sup.took_control
         and snap.connected
-        and snap.mode in (offboard, hold_mode)
         and not (ours and snap.takeover)
+        and (
+            (sup.phase in ("engaging", "engaged") and snap.mode == offboard)
+            # Held by us and never moved out of that mode since (another station's GUIDED or the
+            # pilot's choice of the same mode after it is not ours to land).
+            or (sup.phase == "hold" and sup.command_hold and not sup.left_hold and snap.mode == hold_mode)
+        )
     ):
         s = dataclasses.replace(
             s,
@@ -510,8 +519,9 @@ def supervise(
             command_hold=True,
             hold_mode_reached=False,
             landing=True,
+            land_asked=True,
         )
-    elif hold_now and sup.phase in ("connecting", "engaging", "engaged"):
+    elif hold_now and (sup.phase in ("connecting", "engaging", "engaged") or sup.landing):
         # Before we ever engaged there is nothing to ask of the vehicle: just never engage on
         # our own (engage_on_start) until the operator says so.
         s = dataclasses.replace(
@@ -520,6 +530,7 @@ def supervise(
             reason="operator: stop (hold); hold until RequestEngage()",
             command_hold=True,
             hold_mode_reached=False,
+            landing=False,
         )
     elif sup.phase == "connecting" and snap.connected and tele.good:
         if spec.engage_on_start:
@@ -551,6 +562,8 @@ def supervise(
             took_control=True,
             command_hold=True,
             landing=False,
+            land_asked=False,
+            left_hold=False,
         )
     limits = SafetyLimits.FromSpec(spec, s.origin_xy or (0.0, 0.0))
     current, yaw, velocity = tele.state[0:3], float(tele.state[5]), tele.state[6:9]
@@ -597,7 +610,10 @@ def supervise(
     if s.phase == "hold":
         s = dataclasses.replace(s, control=False)
         wanted = LAND_MODE.get(ap) if s.landing else hold_mode
-        ask_from = (offboard, hold_mode) if s.landing else (offboard,)
+        # Our modes: the flying one, and the hold and landing modes once we asked for a landing.
+        ask_from = (offboard, hold_mode, LAND_MODE.get(ap)) if s.land_asked else (offboard,)
+        if s.hold_mode_reached and s.command_hold and snap.connected and snap.mode != wanted:
+            s = dataclasses.replace(s, left_hold=True)
         if s.took_control and s.command_hold and snap.connected and not s.hold_mode_reached:
             if snap.mode in ask_from and snap.mode != wanted and not (ours and snap.takeover):
                 s = dataclasses.replace(s, mode_wanted=wanted, control=True)

@@ -153,7 +153,7 @@ function send(action, extra) {
   const body = Object.assign({ action: action, client: CLIENT, clicked_at_ms: Date.now() }, extra || {});
   return fetch(url("command"), {
     method: "POST",
-    headers: { "Content-Type": "application/json", "X-TTL-Token": TOKEN },
+    headers: { "Content-Type": "application/json", "X-TTL-Token": TOKEN, "X-TTL-Request": "1" },
     body: JSON.stringify(body),
   }).then((r) => r.json()).then((reply) => {
     if (!reply.accepted) { set("message", reply.message, "warn"); }

@@ -327,9 +327,17 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _authorized(self, shared: _Shared) -> bool:
         """With a token (a non-loopback --host), every request must carry it: ``?token=`` or the
-        ``X-TTL-Token`` header. Compared in constant time."""
+        ``X-TTL-Token`` header, compared in constant time. Without one (loopback), the Host must be
+        a loopback name: a page elsewhere that renames its host to 127.0.0.1 (DNS rebinding) is
+        refused."""
         if shared.token is None:
-            return True
+            host = urlsplit("//" + self.headers.get("Host", "")).hostname or ""
+            if host in LOOPBACK_HOSTS:
+                return True
+            self._json(
+                {"accepted": False, "message": f"Host {host!r} is not this machine"}, HTTPStatus.FORBIDDEN
+            )
+            return False
         given = self.headers.get("X-TTL-Token") or _query(self.path).get("token", "")
         if hmac.compare_digest(given.encode(), shared.token.encode()):
             return True
@@ -368,6 +376,14 @@ class _Handler(BaseHTTPRequestHandler):
             self._send(HTTPStatus.NOT_FOUND, b"not found", "text/plain")
 
     def _read_body(self) -> dict:
+        # A command is JSON with our own header: a form or a "simple" request from another site
+        # (which a browser sends without asking) cannot carry it, so it cannot command the drone.
+        if self.headers.get("X-TTL-Request") != "1" or not self.headers.get("Content-Type", "").startswith(
+            "application/json"
+        ):
+            raise _RefusedError(
+                HTTPStatus.FORBIDDEN, "a command needs Content-Type: application/json and X-TTL-Request: 1"
+            )
         # Read exactly the announced body, never "until the client leaves": a missing, negative or
         # huge Content-Length is refused before anything is read.
         try:
@@ -414,7 +430,7 @@ class _Handler(BaseHTTPRequestHandler):
             raise _RefusedError(HTTPStatus.BAD_REQUEST, "client must be a string of at most 64 characters")
         try:
             clicked = float(body.get("clicked_at_ms", "nan")) / 1e3
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise _RefusedError(HTTPStatus.BAD_REQUEST, "clicked_at_ms must be a number") from None
         index, name = -1, ""
         if action == "shot":
@@ -622,6 +638,13 @@ class ThroughTheLensUI(LeafSystem):
         """Simulated time of each latched command (for the planning summary's ``responses``)."""
         return [c["sim_time"] for c in self.command_log]
 
+    def stop_recording(self) -> None:
+        """Closes a segment still being recorded (the end of a run); call from the simulation's
+        thread once it stopped."""
+        with self._shared.lock:
+            self._shared.recording = False
+        self._close_segment()
+
     def close(self) -> None:
         """Stops the page's server (the preview's Meshcat stops when this system is deleted)."""
         self._server.shutdown()
@@ -702,6 +725,9 @@ class ThroughTheLensUI(LeafSystem):
                 self._message = "no view to save yet"
                 return
             with self._shared.lock:
+                if len(self._shared.shots) >= MAX_SHOTS:  # (several saves queued at once)
+                    self._message = f"{MAX_SHOTS} shots saved already"
+                    return
                 name = click.name or f"Shot {len(self._shared.shots) + 1}"
                 shot = {"name": name, "azimuth_deg": view[0], "elevation_deg": view[1], "distance": view[2]}
                 self._shared.shots.append(shot)
