@@ -123,9 +123,7 @@ def main():
     )
     failed = [r for r in rows if r["error"]]
     if failed:
-        print(
-            f"{len(failed)} trials failed (kept in the table; a rerun runs them again), e.g. {failed[0]['error']}"
-        )
+        print(f"{len(failed)} trials failed (a rerun runs them again), e.g. {failed[0]['error']}")
     table = cell_table([r for r in rows if not r["error"]])
     (out / "results.json").write_text(
         json.dumps({"lifter": args.lifter, "trials": trials, "sweep": stats, "table": table}, indent=2)

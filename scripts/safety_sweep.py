@@ -38,9 +38,7 @@ def main():
     stats = run_sweep.last_stats
     failed = [r for r in rows if r["error"]]
     if failed:
-        print(
-            f"{len(failed)} requests raised (a failure of the planner, counted as violations): {failed[0]['error']}"
-        )
+        print(f"{len(failed)} requests raised (counted as violations), e.g. {failed[0]['error']}")
     rows = [r for r in rows if not r["error"]]
     feasible = [r for r in rows if r["feasible"]]
     held = sum(bool(r["held"]) for r in rows if not r["feasible"])
