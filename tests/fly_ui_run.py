@@ -90,6 +90,15 @@ class Vehicle:
         with self.sitl.observer._lock:
             return [(t, m) for t, m, _ in self.sitl.observer.modes]
 
+    def position_W(self) -> np.ndarray:
+        """The vehicle's position (W = ENU of the local NED origin) from its own state / telemetry."""
+        if self.kind == "emulator":
+            with self.emu._lock:
+                n, e, d = self.emu.p
+        else:
+            n, e, d = self.sitl.observer.table()[-1, 1:4]
+        return np.array([e, n, -d])
+
     def status(self) -> dict:
         """What the page should show, from the vehicle's side."""
         if self.kind == "emulator":
@@ -291,6 +300,20 @@ def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
         page.wait_for_selector("#shots button.shot", timeout=5_000)
         _orbit(page, frame, AWAY_DEG)
         report["shot_command"] = click_until_flown(page, fly, "#shots button.shot", report, "shot_attempts")
+
+        # Drone's view: the preview camera goes where the real one is, about the estimated subject
+        # in frame o (the vehicle's own position; the camera is ~10 cm from it).
+        page.click("#drone-view")
+        s, p_vehicle = fly.status(), vehicle.position_W()  # at the click (the estimate moves on)
+        time.sleep(1.0)
+        heading = s["frame_heading"]
+        rel = p_vehicle - np.array(s["subject_position_W"])
+        c, n = np.cos(-heading), np.sin(-heading)
+        expected = np.array([c * rel[0] - n * rel[1], n * rel[0] + c * rel[1], rel[2]])
+        report["drone_view"] = {
+            "preview_camera_o": _preview_camera(frame).tolist(),
+            "vehicle_o": expected.tolist(),
+        }
 
         # Record a segment of about two seconds.
         page.click("#record")

@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 
 from ttl_drake.ui.browser import CHROMIUM
@@ -45,7 +46,7 @@ def _run(kind: str) -> tuple[dict, Path]:
     shutil.rmtree(out, ignore_errors=True)
     env = dict(os.environ)
     command = [sys.executable, str(RUNNER), kind, str(out)]
-    if shutil.which("unshare") and os.geteuid() == 0:
+    if shutil.which("unshare") and shutil.which("ip") and os.geteuid() == 0:
         command = ["unshare", "-n", *command]
         env["TTL_UI_NETNS"] = "1"
         env["TTL_SITL_NETNS"] = "1"
@@ -97,6 +98,12 @@ def test_fly_with_the_ui(vehicle):
     assert recalled["mode"] == "view" and recalled["shot"] == shot["name"]
     assert recalled["azimuth_deg"] == pytest.approx(shot["azimuth_deg"], abs=1e-6)
     assert recalled["distance"] == pytest.approx(shot["distance"], abs=1e-6)
+
+    # Drone's view: the preview camera is where the vehicle is, about the estimated subject (the
+    # camera is 10 cm from the vehicle's centre, and the estimate of a dancing subject moves by a
+    # few decimetres between the click and its status read; a wrong frame would be metres off).
+    view = r["drone_view"]
+    assert np.linalg.norm(np.subtract(view["preview_camera_o"], view["vehicle_o"])) <= 0.5, view
 
     # The recorded segment: a video of about the two seconds between Record and Stop recording.
     segment = r["segment"]

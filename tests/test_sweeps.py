@@ -43,7 +43,7 @@ def flaky_trial(config: dict, context=None) -> dict:
 def _sweep(seeds, table: Path, workers: int, trial: str = SAFETY, env: dict | None = None) -> dict:
     folder = str(Path(__file__).parent)
     command = [sys.executable, "-c", SCRIPT, json.dumps(seeds), str(table), str(workers), trial, folder]
-    if shutil.which("unshare") and os.geteuid() == 0:
+    if shutil.which("unshare") and shutil.which("ip") and os.geteuid() == 0:
         command = ["unshare", "-n", "sh", "-c", 'ip link set lo up && exec "$@"', "sh", *command]
     result = subprocess.run(
         command, capture_output=True, text=True, timeout=300, env={**os.environ, **(env or {})}

@@ -310,11 +310,16 @@ def _query(path: str) -> dict[str, str]:
 class _Handler(BaseHTTPRequestHandler):
     server_version = "ttl_drake-ui"
     timeout = 5.0  # a client that stops sending mid-request loses its thread, not the server
+    # Keep-alive: the page's polls and commands reuse their connections (and handler threads), so a
+    # Stop does not wait for a new connection to be accepted and a thread to start.
+    protocol_version = "HTTP/1.1"
 
     def log_message(self, format, *args):
         pass  # one line per polled frame would drown the terminal
 
     def _send(self, code, body: bytes, content_type: str) -> None:
+        if code >= 400:
+            self.close_connection = True  # a refused request's unread body must not become the next
         self.send_response(code)
         self.send_header("Content-Type", content_type)
         self.send_header("Content-Length", str(len(body)))
