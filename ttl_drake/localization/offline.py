@@ -213,7 +213,9 @@ def _is_number(text: str) -> bool:
 
 class FrameSource:
     """The recording's frames, decoded lazily: ``video.mp4`` read forward (a seek only when asked
-    for an earlier frame), or one image file per frame; only the last frame is kept."""
+    for an earlier frame), or one image file per frame; only the last frame is kept, in buffers
+    reused from frame to frame (a new 6 MB array per 1080p frame fragments the heap: RSS grows).
+    The array ``image`` returns is overwritten by the next call."""
 
     def __init__(self, folder: Path, frames: np.ndarray, size: tuple[int, int] | None = None):
         self.folder, self.frames, self.size = Path(folder), np.asarray(frames), size
@@ -221,6 +223,8 @@ class FrameSource:
         self._cap = None
         self._next = 0  # the video frame the next read() returns
         self._last: tuple[int, np.ndarray] | None = None
+        self._bgr: np.ndarray | None = None
+        self._rgb: np.ndarray | None = None
 
     def __len__(self) -> int:
         if self.video.exists():
@@ -253,15 +257,16 @@ class FrameSource:
             if n > 0:
                 self._cap.set(cv2.CAP_PROP_POS_FRAMES, n)
                 self._next = int(self._cap.get(cv2.CAP_PROP_POS_FRAMES))
-        bgr = None
         while self._next <= n:
-            ok, bgr = self._cap.read()
+            ok, bgr = self._cap.read(self._bgr)
             if not ok:
                 raise RecordingError(
                     f"{self.video}: ends after {self._next} frames; poses.csv asks for frame {n}"
                 )
+            self._bgr = bgr
             self._next += 1
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        self._rgb = cv2.cvtColor(self._bgr, cv2.COLOR_BGR2RGB, dst=self._rgb)
+        return self._rgb
 
     def _file_frame(self, n: int) -> np.ndarray:
         for ext in ("png", "jpg"):
@@ -315,10 +320,12 @@ class RecordingPlayer(LeafSystem):
             )
         )
         rgb = self._rec.image(i)
-        image = ImageRgba8U(rgb.shape[1], rgb.shape[0])
+        # Into the output's own image (no new 8 MB buffer a frame).
+        image = output.get_mutable_value()
+        if (image.width(), image.height()) != (rgb.shape[1], rgb.shape[0]):
+            image.resize(rgb.shape[1], rgb.shape[0])
         image.mutable_data[:, :, :3] = rgb
         image.mutable_data[:, :, 3] = 255
-        output.set_value(image)
 
     def _calc_history(self, context, output):
         output.set_value(self._history)
