@@ -153,6 +153,11 @@ def test_a_recording_without_a_fix_says_why(tmp_path, capsys):
     assert summary["localized_fraction"] == 0.0
     reasons = summary["no_fix"]["reasons"]
     assert reasons[0] == "a person was found in only 0 % of the frames"
-    assert reasons[1].startswith("the recording spans 0.23 s; a scale window needs 15 poses at least 0.129 s")
+    # At 60 fps every 2nd frame is used (the lifter's 1/30 s spacing): 8 frames, where the lifter's
+    # window and a scale window need 10 + 15.
+    assert reasons[1] == (
+        "the recording has 8 frames to use (every 2nd of 15); a first fix needs at least 25: 10 for the "
+        "lifter's window, then 15 poses for a scale window"
+    )
     assert summary["no_fix"]["camera_travel_m"] == pytest.approx(5.6)
     assert "no fix. Why:" in capsys.readouterr().err

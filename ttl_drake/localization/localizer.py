@@ -108,6 +108,11 @@ class ScaleEstimator(LeafSystem):
     camera hardly moved is rejected and slides on by one frame (paper). Accepted windows keep
     refining the estimate: their alphas are averaged, weighted by the squared camera travel
     (more motion, more information; the travel is the window positions' spread, camera_travel).
+
+    With ``min_step`` [m] a frame also joins the window, sooner than the time spacing, once the
+    camera has moved that far since the window's last frame: windows by baseline, so a short,
+    fast or high-rate recording fills them (offline localization; the live loop's manoeuvre is
+    planned for the time spacing).
     """
 
     def __init__(
@@ -118,11 +123,13 @@ class ScaleEstimator(LeafSystem):
         window_duration: float = 2.0,
         method: str = "anchored",
         offset: float = 0.0,
+        min_step: float | None = None,
     ):
         super().__init__()
         self._K = np.asarray(K, float)
         self._window_size = window_size
         self._min_spacing = 0.9 * window_duration / (window_size - 1)
+        self._min_step = min_step
         self._method = method
         self._pose = self.DeclareAbstractInputPort("pose_3d_normalized", AbstractValue.Make(Skeleton3d()))
         self._history = self.DeclareAbstractInputPort(
@@ -146,18 +153,34 @@ class ScaleEstimator(LeafSystem):
 
     @property
     def min_spacing(self) -> float:
-        """The least time between two poses of a window [s]."""
+        """The least time between two poses of a window [s] (unless min_step is met)."""
         return self._min_spacing
+
+    @property
+    def min_step(self) -> float | None:
+        """Camera travel [m] after which a pose joins the window sooner than min_spacing."""
+        return self._min_step
+
+    def _too_soon(self, pose, window: tuple[Observation, ...], history: PoseHistory) -> bool:
+        """Whether the pose comes too soon after the window's last frame: neither the time
+        spacing nor (with min_step) the camera's travel since that frame is reached."""
+        if not window or pose.time >= window[-1].time + self._min_spacing:
+            return False
+        if self._min_step is None:
+            return True
+        X_WC = history.at(pose.time)
+        return X_WC is None or bool(np.linalg.norm(X_WC.translation() - window[-1].p_WC) < self._min_step)
 
     def _update(self, context, state):
         s: ScaleState = context.get_abstract_state(self._state).get_value()
         pose = self._pose.Eval(context)
         if not pose.time > s.last_input_time:
             return  # nothing new
-        if s.window and pose.time < s.window[-1].time + self._min_spacing:
-            return  # too soon after the window's last frame for its spacing: wait for a later one
+        history = self._history.Eval(context)
+        if self._too_soon(pose, s.window, history):
+            return  # wait for a later frame
         s = replace(s, last_input_time=pose.time)
-        obs, reason = observe(pose, self._history.Eval(context), self._K)
+        obs, reason = observe(pose, history, self._K)
         if obs is None:
             s = replace(s, rejected_inputs=s.rejected_inputs + 1, last_reason=reason)
             state.get_mutable_abstract_state(self._state).set_value(s)

@@ -3,10 +3,18 @@
 A recording is a folder:
 
 * ``camera.json``: ``{"width": W, "height": H, "fx": .., "fy": .., "cx": .., "cy": ..}`` (pixels;
-  (cx, cy) the principal point with (0, 0) the centre of the top-left pixel).
+  (cx, cy) the principal point with (0, 0) the centre of the top-left pixel). Format v2 adds,
+  each optional:
+
+  - ``"distortion": {"model": "opencv", "coefficients": [k1, k2, p1, p2(, k3)]}`` (OpenCV's
+    radial-tangential model) or ``{"model": "fisheye", "coefficients": [k1, k2, k3, k4]}``;
+  - ``"time_offset_s": d``: the pose on a row of poses.csv is the camera's at ``t + d`` (a
+    navigation pose that lags the video by -d); each frame then gets the pose interpolated at its
+    own capture time ``t``.
 * ``poses.csv``: header ``frame,t,x,y,z,qw,qx,qy,qz``: per frame its capture time [s] and the
   camera pose in world (z up), with the camera frame of Drake: +z along the optical axis, +x
   right, +y down in the image. From a drone: navigation pose composed with the gimbal angles.
+  Format v2: ``frame,t,x,y,z,qw,qx,qy,qz,fx,fy,cx,cy``, the intrinsics of each frame (a zoom).
 * the frames: ``frames/%06d.png`` (or .jpg) numbered by ``frame``, or one ``video.mp4`` whose
   n-th frame is frame n.
 * optionally ``ground_truth.csv``: ``t,x,y,z,height,cx,cy,cz``: the subject's pelvis (mid-hip,
@@ -15,14 +23,19 @@ A recording is a folder:
   compared as the centroid it is.
 
 The same LeafSystems as the live diagram run over it (detector, lifter, scale estimator,
-localizer), on the recording's own clock.
+localizer). They run on a frame clock: the n-th frame used is shown at ``t0 + n * period``
+whatever its capture time (jittered timestamps neither drop nor repeat frames), its pose is its
+own capture-time pose, and the outputs are reported at the frames' capture times. Above 45 fps
+every k-th frame is used (k = round(fps / 30)): the lifter was trained on 1/30-1/5 s spacing.
+Detected joints are undistorted and mapped to camera.json's intrinsics (``FrameIntrinsics``)
+before the lifter, so every later stage sees one ideal pinhole camera.
 """
 
 from __future__ import annotations
 
 import csv
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -36,26 +49,39 @@ from pydrake.systems.sensors import ImageRgba8U
 from tqdm import tqdm
 
 from ttl_drake.localization.camera_pose_history import PoseHistory
-from ttl_drake.localization.localizer import LOC_SIZE, ScaleEstimator, SubjectLocalizer
+from ttl_drake.localization.localizer import LOC_FIX_TIME, LOC_SIZE, ScaleEstimator, SubjectLocalizer
+from ttl_drake.localization.scale_math import MIN_TRAVEL, camera_travel
 from ttl_drake.perception.detector import SkeletonDetector2D
 from ttl_drake.perception.lifter import PoseLifter
 from ttl_drake.perception.messages import Skeleton2d
 from ttl_drake.recording import AbstractLogger
+
+# Offline, a frame joins the scale window once the camera has moved this far since the window's
+# last frame, even if it is sooner than the window's time spacing: any frame rate and a short,
+# fast clip fill a window by baseline (15 frames: at least 0.84 m of travel per window).
+OFFLINE_WINDOW_STEP = 0.06  # [m]
 
 
 class RecordingError(ValueError):
     """A recording folder that cannot be read; the message names the file and the problem."""
 
 
+DISTORTION_SIZES = {"opencv": (4, 5), "fisheye": (4,)}
+
+
 @dataclass
 class Recording:
     folder: Path
-    K: np.ndarray
+    K: np.ndarray  # camera.json's intrinsics: the reference pinhole camera of every stage
     size: tuple[int, int]
     frames: np.ndarray  # frame numbers
-    times: np.ndarray
-    poses: list[RigidTransform]
+    times: np.ndarray  # capture times
+    poses: list[RigidTransform | None]  # camera pose at each frame's capture (None: outside the track)
     ground_truth: np.ndarray | None  # (N, 8): t, pelvis x y z, height, centroid x y z (NaN if unknown)
+    frame_K: np.ndarray | None = None  # (N, 3, 3) per-frame intrinsics (v2), None: K for all
+    distortion_model: str | None = None  # "opencv" or "fisheye" (v2), None: no distortion
+    distortion: np.ndarray | None = None
+    time_offset_s: float = 0.0
 
     def image(self, i: int) -> np.ndarray:
         """RGB uint8 of the i-th frame, decoded when asked for (one frame in memory at a time:
@@ -66,32 +92,91 @@ class Recording:
 
 
 def LoadRecording(folder: str | Path) -> Recording:
-    """Reads and checks a recording folder; a ``RecordingError`` names the file, the row and the
-    problem (nothing is half-read)."""
+    """Reads and checks a recording folder (v1 or v2, see the module docstring); a
+    ``RecordingError`` names the file, the row and the problem (nothing is half-read)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise RecordingError(f"recording folder not found: {folder}")
-    K, size = _read_camera(folder / "camera.json")
-    rows = _read_csv(folder / "poses.csv", ["frame", "t", "x", "y", "z", "qw", "qx", "qy", "qz"])
+    camera = _read_camera(folder / "camera.json")
+    K, size = camera["K"], camera["size"]
+    path = folder / "poses.csv"
+    columns = ["frame", "t", "x", "y", "z", "qw", "qx", "qy", "qz"]
+    if _header(path)[len(columns) :] == ["fx", "fy", "cx", "cy"]:
+        columns += ["fx", "fy", "cx", "cy"]
+    rows = _read_csv(path, columns)
     if len(rows) < 2:
-        raise RecordingError(f"{folder}/poses.csv: needs at least 2 frames")
-    frames, times = _check_frames(folder / "poses.csv", rows[:, 0]), rows[:, 1]
-    _check_times(folder / "poses.csv", times)
-    poses = []
+        raise RecordingError(f"{path}: needs at least 2 frames")
+    frames, times = _check_frames(path, rows[:, 0]), rows[:, 1]
+    _check_times(path, times)
     for i, r in enumerate(rows):
-        q = r[5:9]
-        if not np.all(np.isfinite(r[2:9])) or abs(np.linalg.norm(q) - 1) > 1e-3:
-            raise RecordingError(f"{folder}/poses.csv row {i + 1}: not a finite pose with a unit quaternion")
-        poses.append(RigidTransform(RotationMatrix(_quat_to_matrix(q)), r[2:5]))
+        if not np.all(np.isfinite(r[2:9])):
+            raise RecordingError(f"{path} row {i + 1}: the pose must be finite, got {list(r[2:9])}")
+        norm = np.linalg.norm(r[5:9])
+        if abs(norm - 1) > 1e-3:
+            raise RecordingError(
+                f"{path} row {i + 1}: quaternion (qw, qx, qy, qz) = {list(r[5:9])} has norm {norm:.4f}, not 1"
+            )
+    frame_K = None
+    if len(columns) == 13:
+        fx, fy, cx, cy = rows[:, 9:13].T
+        bad = ~(np.isfinite(rows[:, 9:13]).all(axis=1) & (fx > 0) & (fy > 0))
+        if bad.any():
+            i = int(np.nonzero(bad)[0][0])
+            raise RecordingError(
+                f"{path} row {i + 1}: fx, fy must be positive and cx, cy finite, got {list(rows[i, 9:13])}"
+            )
+        frame_K = np.zeros((len(rows), 3, 3))
+        frame_K[:, 0, 0], frame_K[:, 1, 1], frame_K[:, 0, 2], frame_K[:, 1, 2] = fx, fy, cx, cy
+        frame_K[:, 2, 2] = 1.0
+    poses = _poses_at_capture(times, rows[:, 2:9], camera["time_offset_s"])
     gt_file = folder / "ground_truth.csv"
     gt = None
     if gt_file.exists():
         gt = _read_ground_truth(gt_file)
         _check_times(gt_file, gt[:, 0])
-    return Recording(folder, K, size, frames, times, poses, gt)
+    return Recording(
+        folder,
+        K,
+        size,
+        frames,
+        times,
+        poses,
+        gt,
+        frame_K,
+        camera["distortion_model"],
+        camera["distortion"],
+        camera["time_offset_s"],
+    )
 
 
-def _read_camera(path: Path) -> tuple[np.ndarray, tuple[int, int]]:
+def _poses_at_capture(times: np.ndarray, pose_rows: np.ndarray, offset: float) -> list[RigidTransform | None]:
+    """Each frame's camera pose at its capture time. The rows' poses are the camera's at
+    ``times + offset``: with an offset they are a track, interpolated (position linearly, rotation
+    by slerp) at the capture times; a frame outside the track has no pose (None)."""
+    rotations = [RotationMatrix(_quat_to_matrix(q)) for q in pose_rows[:, 3:7]]
+    if offset == 0.0:
+        return [RigidTransform(R, p) for R, p in zip(rotations, pose_rows[:, 0:3], strict=True)]
+    from pydrake.trajectories import PiecewisePolynomial, PiecewiseQuaternionSlerp
+
+    track_t = times + offset
+    position = PiecewisePolynomial.FirstOrderHold(track_t, pose_rows[:, 0:3].T)
+    rotation = PiecewiseQuaternionSlerp(list(track_t), [R.ToQuaternion() for R in rotations])
+    return [
+        RigidTransform(rotation.orientation(t), position.value(t).ravel())
+        if track_t[0] - 1e-9 <= t <= track_t[-1] + 1e-9
+        else None
+        for t in times
+    ]
+
+
+def _header(path: Path) -> list[str]:
+    if not path.exists():
+        raise RecordingError(f"{path} is missing")
+    with open(path, newline="") as f:
+        return [h.strip() for h in next(csv.reader(f), [])]
+
+
+def _read_camera(path: Path) -> dict:
     try:
         cam = json.loads(path.read_text())
         fx, fy, cx, cy = (float(cam[k]) for k in ("fx", "fy", "cx", "cy"))
@@ -104,7 +189,35 @@ def _read_camera(path: Path) -> tuple[np.ndarray, tuple[int, int]]:
         raise RecordingError(f"{path}: width and height must be positive integers, got {width} x {height}")
     if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
         raise RecordingError(f"{path}: fx, fy must be positive and cx, cy finite, got {fx}, {fy}, {cx}, {cy}")
-    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), (width, height)
+    model, coefficients = None, None
+    if cam.get("distortion") is not None:
+        d = cam["distortion"]
+        sizes = DISTORTION_SIZES.get(d.get("model") if isinstance(d, dict) else None)
+        if sizes is None:
+            raise RecordingError(
+                f'{path}: distortion must be {{"model": "opencv" or "fisheye", "coefficients": [...]}}, '
+                f"got {d}"
+            )
+        model = d["model"]
+        try:
+            coefficients = np.array(d.get("coefficients"), float)
+        except (TypeError, ValueError) as e:
+            raise RecordingError(f"{path}: distortion coefficients must be numbers ({e})") from e
+        if coefficients.ndim != 1 or len(coefficients) not in sizes or not np.isfinite(coefficients).all():
+            names = {"opencv": "k1, k2, p1, p2[, k3]", "fisheye": "k1, k2, k3, k4"}[model]
+            raise RecordingError(
+                f"{path}: {model} distortion needs {names} as finite numbers, got {d.get('coefficients')}"
+            )
+    offset = cam.get("time_offset_s", 0.0)
+    if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not np.isfinite(offset):
+        raise RecordingError(f"{path}: time_offset_s must be a finite number of seconds, got {offset!r}")
+    return {
+        "K": np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]),
+        "size": (width, height),
+        "distortion_model": model,
+        "distortion": coefficients,
+        "time_offset_s": float(offset),
+    }
 
 
 def _check_frames(path: Path, ids: np.ndarray) -> np.ndarray:
@@ -189,8 +302,7 @@ def _read_csv(path: Path, columns: list[str]) -> np.ndarray:
 def _read_ground_truth(path: Path) -> np.ndarray:
     """(N, 8) from either header (see the module docstring); a v1 file's x, y, z are the centroid:
     its pelvis columns are NaN."""
-    with open(path, newline="") as f:
-        header = [h.strip() for h in next(csv.reader(f), [])]
+    header = _header(path)
     v1 = header == ["t", "x", "y", "z", "height"]
     values = _read_csv(path, header if v1 else ["t", "x", "y", "z", "height", "cx", "cy", "cz"])
     if not np.all(np.isfinite(values)):
@@ -290,19 +402,48 @@ def _quat_to_matrix(q) -> np.ndarray:
     return RotationMatrix(Quaternion(np.asarray(q) / np.linalg.norm(q))).matrix()
 
 
-class RecordingPlayer(LeafSystem):
-    """Plays a recording: the frame captured at or before t, and the whole pose history."""
+def frame_stride(times: np.ndarray) -> int:
+    """Every k-th frame is used: k = round(fps / 30) above 45 fps (the lifter was trained on
+    frames 1/30 to 1/5 s apart; a 60 fps sequence is motion at half speed to it)."""
+    fps = 1.0 / float(np.median(np.diff(times)))
+    return max(1, int(round(fps / 30.0))) if fps > 45.0 else 1
 
-    def __init__(self, recording: Recording):
+
+class FrameClock:
+    """The frame clock of an offline run: used frame n (recording index ``used[n]``) is shown at
+    ``t0 + n * period``, so every frame is seen once whatever the jitter of its timestamp."""
+
+    def __init__(self, times: np.ndarray, stride: int):
+        self.used = np.arange(0, len(times), stride)
+        capture = np.asarray(times, float)[self.used]
+        self.capture_times = capture
+        self.period = float(np.median(np.diff(capture))) if len(capture) > 1 else 1.0 / 30.0
+        self.t0 = float(capture[0])
+        self.times = self.t0 + self.period * np.arange(len(capture))
+
+    def index(self, t: float) -> int:
+        """The used frame shown at frame-clock time t (the last one at or before t)."""
+        n = int(np.floor((t - self.t0) / self.period + 1e-6))
+        return int(np.clip(n, 0, len(self.used) - 1))
+
+    def capture_time(self, t: float) -> float:
+        return float(self.capture_times[self.index(t)])
+
+
+class RecordingPlayer(LeafSystem):
+    """Plays a recording on its frame clock: the image of the frame shown at t, and the camera
+    pose of every used frame at its frame-clock time (its own capture-time pose)."""
+
+    def __init__(self, recording: Recording, clock: FrameClock):
         super().__init__()
-        self._rec = recording
-        rows = np.array(
-            [
-                [t, *X.rotation().matrix().ravel(), *X.translation()]
-                for t, X in zip(recording.times, recording.poses, strict=True)
-            ]
-        )
-        self._history = PoseHistory(rows)
+        self._rec, self._clock = recording, clock
+        nan_pose = np.full(12, np.nan)
+        rows = []
+        for t, i in zip(clock.times, clock.used, strict=True):
+            X = recording.poses[i]
+            pose = nan_pose if X is None else [*X.rotation().matrix().ravel(), *X.translation()]
+            rows.append([t, *pose])
+        self._history = PoseHistory(np.array(rows))
         self.DeclareAbstractOutputPort(
             "color_image", lambda: AbstractValue.Make(ImageRgba8U()), self._calc_image, {self.time_ticket()}
         )
@@ -314,12 +455,7 @@ class RecordingPlayer(LeafSystem):
         )
 
     def _calc_image(self, context, output):
-        i = int(
-            np.clip(
-                np.searchsorted(self._rec.times, context.get_time() + 1e-9) - 1, 0, len(self._rec.times) - 1
-            )
-        )
-        rgb = self._rec.image(i)
+        rgb = self._rec.image(int(self._clock.used[self._clock.index(context.get_time())]))
         # Into the output's own image (no new 8 MB buffer a frame).
         image = output.get_mutable_value()
         if (image.width(), image.height()) != (rgb.shape[1], rgb.shape[0]):
@@ -331,28 +467,84 @@ class RecordingPlayer(LeafSystem):
         output.set_value(self._history)
 
 
+class FrameIntrinsics(LeafSystem):
+    """Detected joints in the recording's reference camera: undistorted (OpenCV or fisheye
+    model) and moved from the frame's own intrinsics (a zoom) to camera.json's K, so the lifter,
+    the scale estimator and the localizer all see one ideal pinhole camera.
+
+    .. pydrake_system::
+
+        name: FrameIntrinsics
+        input_ports:
+        - joints_2d
+        output_ports:
+        - joints_2d
+    """
+
+    def __init__(self, recording: Recording, clock: FrameClock):
+        super().__init__()
+        self._rec, self._clock = recording, clock
+        self._in = self.DeclareAbstractInputPort("joints_2d", AbstractValue.Make(Skeleton2d()))
+        self.DeclareAbstractOutputPort("joints_2d", lambda: AbstractValue.Make(Skeleton2d()), self._calc)
+
+    def _calc(self, context, output):
+        skeleton = self._in.Eval(context)
+        if not np.isfinite(skeleton.time):
+            output.set_value(skeleton)
+            return
+        i = int(self._clock.used[self._clock.index(skeleton.time)])
+        K_frame = self._rec.K if self._rec.frame_K is None else self._rec.frame_K[i]
+        output.set_value(replace(skeleton, uv=to_reference_camera(skeleton.uv, K_frame, self._rec)))
+
+
+def to_reference_camera(uv: np.ndarray, K_frame: np.ndarray, rec: Recording) -> np.ndarray:
+    """Pixels of a frame with intrinsics ``K_frame`` and the recording's distortion, as pixels of
+    an undistorted camera with the recording's K (NaN rows stay NaN)."""
+    uv = np.asarray(uv, float)
+    out = uv.copy()
+    ok = np.all(np.isfinite(uv), axis=1)
+    if not ok.any():
+        return out
+    points = uv[ok].reshape(-1, 1, 2)
+    if rec.distortion_model == "opencv":
+        out[ok] = cv2.undistortPoints(points, K_frame, rec.distortion, P=rec.K).reshape(-1, 2)
+    elif rec.distortion_model == "fisheye":
+        out[ok] = cv2.fisheye.undistortPoints(points, K_frame, rec.distortion, P=rec.K).reshape(-1, 2)
+    else:
+        H = rec.K @ np.linalg.inv(K_frame)  # affine: the two cameras differ in focal length and centre
+        out[ok] = uv[ok] @ H[:2, :2].T + H[:2, 2]
+    return out
+
+
 def LocalizeRecording(folder, out: Path, mode: str = "crop", lifter_weights=None, progress=True) -> dict:
     """Runs detection, lifting, scale estimation and localization over a recording; writes
-    ``localization.csv`` (t, x, y, z, height, status) and ``localization.png`` into ``out``."""
+    ``localization.csv`` (t, x, y, z, height, status; t the frames' capture times) and
+    ``localization.png`` into ``out``."""
     rec = LoadRecording(folder)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    period = float(np.median(np.diff(rec.times)))
-    t0 = float(rec.times[0])
+    stride = frame_stride(rec.times)
+    clock = FrameClock(rec.times, stride)
+    period, t0 = clock.period, clock.t0
     builder = DiagramBuilder()
-    player = builder.AddNamedSystem("recording", RecordingPlayer(rec))
+    player = builder.AddNamedSystem("recording", RecordingPlayer(rec, clock))
     # Scale the processing size with the recording's aspect (the paper's 304 px wide frames).
     processing = (304, max(16, int(round(304 * rec.size[1] / rec.size[0]))))
     detector = builder.AddNamedSystem("detector", SkeletonDetector2D(period, mode, processing, offset=t0))
+    intrinsics = builder.AddNamedSystem("frame_intrinsics", FrameIntrinsics(rec, clock))
     lifter = builder.AddNamedSystem(
         "lifter", PoseLifter(lifter_weights, period=period, offset=t0 + 0.3 * period)
     )
-    scale = builder.AddNamedSystem("scale_estimator", ScaleEstimator(rec.K, period, offset=t0 + 0.5 * period))
+    scale = builder.AddNamedSystem(
+        "scale_estimator",
+        ScaleEstimator(rec.K, period, offset=t0 + 0.5 * period, min_step=OFFLINE_WINDOW_STEP),
+    )
     localizer = builder.AddNamedSystem(
         "subject_localizer", SubjectLocalizer(rec.K, period, offset=t0 + 0.7 * period)
     )
     builder.Connect(player.GetOutputPort("color_image"), detector.GetInputPort("color_image"))
-    builder.Connect(detector.GetOutputPort("joints_2d"), lifter.GetInputPort("joints_2d"))
+    builder.Connect(detector.GetOutputPort("joints_2d"), intrinsics.GetInputPort("joints_2d"))
+    builder.Connect(intrinsics.GetOutputPort("joints_2d"), lifter.GetInputPort("joints_2d"))
     for system in (scale, localizer):
         builder.Connect(lifter.GetOutputPort("pose_3d_normalized"), system.GetInputPort("pose_3d_normalized"))
         builder.Connect(
@@ -368,14 +560,22 @@ def LocalizeRecording(folder, out: Path, mode: str = "crop", lifter_weights=None
     simulator = Simulator(diagram)
     simulator.get_mutable_context().SetTime(t0)
     simulator.Initialize()
-    end = float(rec.times[-1]) + 0.9 * period
-    for t in tqdm(
-        np.arange(t0 + period, end + period, period), disable=not progress, unit="frame", mininterval=1.0
-    ):
+    end = float(clock.times[-1]) + 0.9 * period
+    steps = np.arange(t0 + period, end + period, period)
+    for t in tqdm(steps, disable=not progress, unit="frame", mininterval=1.0, desc="localize"):
         simulator.AdvanceTo(min(t, end))
     data = log.FindLog(simulator.get_context())
-    t, loc = data.sample_times(), data.data().T
+    loc = data.data().T
     assert loc.shape[1] == LOC_SIZE
+    # A row is reported at the capture time of the frame its fix came from (a fix is the
+    # subject where it was then), or, before the first fix, of the frame shown at the sample.
+    fix_time = loc[:, LOC_FIX_TIME]
+    t = np.array(
+        [
+            clock.capture_time(f if np.isfinite(f) else ti)
+            for f, ti in zip(fix_time, data.sample_times(), strict=True)
+        ]
+    )
     with open(out / "localization.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["t", "x", "y", "z", "height", "status"])
@@ -389,6 +589,8 @@ def LocalizeRecording(folder, out: Path, mode: str = "crop", lifter_weights=None
             )
     summary = {
         "frames": len(rec.times),
+        "frames_used": len(clock.used),
+        "frame_stride": stride,
         "person_found_fraction": float(np.mean([s.person_found for _, s in detections.samples])),
     }
     localized = loc[:, 4] == 1
@@ -398,7 +600,9 @@ def LocalizeRecording(folder, out: Path, mode: str = "crop", lifter_weights=None
         summary["height_estimate_m"] = float(loc[localized][-1, 3])
     else:
         scale_state = scale.state_of(scale.GetMyContextFromRoot(simulator.get_context()))
-        summary["no_fix"] = no_fix_reasons(rec, scale, scale_state, summary["person_found_fraction"])
+        summary["no_fix"] = no_fix_reasons(
+            rec, clock, lifter.model.window, scale, scale_state, summary["person_found_fraction"]
+        )
     if rec.ground_truth is not None and localized.any():
         gt = np.column_stack(
             [np.interp(t, rec.ground_truth[:, 0], rec.ground_truth[:, k]) for k in range(1, 8)]
@@ -415,25 +619,37 @@ def LocalizeRecording(folder, out: Path, mode: str = "crop", lifter_weights=None
     return summary
 
 
-def no_fix_reasons(rec: Recording, scale, state, person_found_fraction: float) -> dict:
-    """Why a recording gave no fix, in the order a user would check: detections, the scale
-    window's fill and spacing, the camera's travel, the windows' rejections (newest last, with
-    their values), and whether the camera poses look like a gimbal camera's (level, upright)."""
-    from ttl_drake.localization.scale_math import MIN_TRAVEL, camera_travel
-
-    cams = np.array([X.translation() for X in rec.poses])
-    spacing = scale.min_spacing
-    duration = float(rec.times[-1] - rec.times[0])
-    needed = (scale.window_size - 1) * spacing
-    reasons = []
-    if person_found_fraction < 0.5:
-        reasons.append(f"a person was found in only {100 * person_found_fraction:.0f} % of the frames")
-    if duration < needed:
-        reasons.append(
-            f"the recording spans {duration:.2f} s; a scale window needs {scale.window_size} poses at least "
-            f"{spacing:.3f} s apart ({needed:.2f} s) after the lifter's warm-up"
-        )
+def no_fix_reasons(rec: Recording, clock: FrameClock, lifter_window: int, scale, state, found: float) -> dict:
+    """Why a recording gave no fix, in the order a user would check: detections, enough frames
+    for the lifter's window and a scale window, the window's spacing (time or camera baseline),
+    the camera's travel, the windows' rejections (newest last, with their values), and whether
+    the camera poses look like a gimbal camera's (level, upright)."""
+    poses = [X for X in rec.poses if X is not None]
+    cams = np.array([X.translation() for X in poses]).reshape(-1, 3)
+    spacing, step, n = scale.min_spacing, scale.min_step, scale.window_size
+    duration = float(clock.capture_times[-1] - clock.capture_times[0])
     travel = camera_travel(cams)
+    reasons = []
+    if found < 0.5:
+        reasons.append(f"a person was found in only {100 * found:.0f} % of the frames")
+    if len(poses) < len(rec.poses):
+        reasons.append(
+            f"{len(rec.poses) - len(poses)} frame(s) have no camera pose: their capture time is outside "
+            f"the pose track shifted by time_offset_s = {rec.time_offset_s} s"
+        )
+    k = int(clock.used[1] - clock.used[0]) if len(clock.used) > 1 else 1
+    stride = f" (every {k}{ {2: 'nd', 3: 'rd'}.get(k, 'th') } of {len(rec.times)})" if k > 1 else ""
+    if len(clock.used) < lifter_window + n:
+        reasons.append(
+            f"the recording has {len(clock.used)} frames to use{stride}; a first fix needs at least "
+            f"{lifter_window + n}: {lifter_window} for the lifter's window, then {n} poses for a scale window"
+        )
+    elif duration < (n - 1) * spacing and travel < (n - 1) * (step or np.inf):
+        reasons.append(
+            f"the recording spans {duration:.2f} s with {travel:.2f} m of camera travel; a scale window "
+            f"needs {n} poses, each {spacing:.3f} s or {step} m of camera travel after the previous one, "
+            "after the lifter's warm-up"
+        )
     if travel < MIN_TRAVEL:
         reasons.append(
             f"the camera moved only {travel:.2f} m in the whole recording (needs >= {MIN_TRAVEL} m)"
@@ -441,8 +657,8 @@ def no_fix_reasons(rec: Recording, scale, state, person_found_fraction: float) -
     rejected = [(round(t, 3), reason) for t, _, _, valid, reason in state.history if not valid]
     if rejected:
         reasons.append(f"{len(rejected)} scale window(s) rejected, the last: {rejected[-1][1]}")
-    R = np.array([X.rotation().matrix() for X in rec.poses])
-    odd = float(np.mean((np.abs(R[:, 2, 0]) > 0.5) | (R[:, 2, 1] > 0)))
+    R = np.array([X.rotation().matrix() for X in poses]).reshape(-1, 3, 3)
+    odd = float(np.mean((np.abs(R[:, 2, 0]) > 0.5) | (R[:, 2, 1] > 0))) if len(R) else 0.0
     if odd > 0.5:
         reasons.append(
             f"in {100 * odd:.0f} % of the frames the camera is rolled > 30 deg or upside down: check the "
@@ -452,8 +668,9 @@ def no_fix_reasons(rec: Recording, scale, state, person_found_fraction: float) -
         reasons.append(f"no scale window accepted yet: {state.last_reason}")
     return {
         "reasons": reasons,
-        "window_fill": f"{len(state.window)} of {scale.window_size} poses",
+        "window_fill": f"{len(state.window)} of {n} poses",
         "min_spacing_s": spacing,
+        "min_step_m": step,
         "camera_travel_m": travel,
         "last_rejections": rejected[-5:],
         "poses_rejected": state.rejected_inputs,
@@ -467,7 +684,7 @@ def _plot(t, loc, rec: Recording, filename: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 2, figsize=(12, 5))
-    cams = np.array([X.translation() for X in rec.poses])
+    cams = np.array([X.translation() for X in rec.poses if X is not None]).reshape(-1, 3)
     localized = loc[:, 4] == 1
     ax[0].plot(cams[:, 0], cams[:, 1], "b", label="camera")
     ax[0].plot(loc[localized, 0], loc[localized, 1], "m.", label="subject (estimated)")
