@@ -1,18 +1,19 @@
 """Benchmark: `ttl-drake localize`'s memory does not grow with the recording's length.
 
-Writes synthetic 1080p 30 fps recordings (a moving gradient, camera poses on a line) of two lengths,
-localizes each in a subprocess and prints its peak RSS and run time per frame beside the target
-(<= 1.5 GB for a 10-minute 1080p video; before streaming every frame was in RAM: ~6 MB a frame,
-~55 GB for 5 minutes).
+Writes a synthetic 1080p 30 fps recording (a moving gradient, camera poses on a line), localizes
+it in a subprocess that samples its own RSS every second, and prints the peak RSS, the run time
+per frame and the RSS growth per frame over the steady part (after the first 20 % of the run:
+the detector's and the lifter's start-up allocations), extrapolated to a 10-minute video, beside
+the target (<= 1.5 GB; before streaming every frame was in RAM: ~6 MB a frame, ~55 GB for 5
+minutes).
 
-    python scripts/bench_localize_memory.py [--seconds 10 60] [--out runs/bench_memory]
+    python scripts/bench_localize_memory.py [--seconds 120] [--out runs/bench_memory]
 """
 
 import argparse
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -41,38 +42,76 @@ def write_recording(folder: Path, seconds: float) -> int:
     return n
 
 
+CHILD = """
+import json, sys, threading, time
+from ttl_drake.localization.offline import LocalizeRecording
+
+def rss_mb():
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) / 1e3 for line in f if line.startswith("VmRSS"))
+
+samples, done = [], threading.Event()
+def sample():
+    while not done.is_set():
+        samples.append((time.perf_counter(), rss_mb()))
+        time.sleep(1.0)
+
+threading.Thread(target=sample, daemon=True).start()
+start = time.perf_counter()
+LocalizeRecording(sys.argv[1], sys.argv[2], progress=False)
+end = time.perf_counter()
+done.set()
+print(json.dumps({"start": start, "end": end, "samples": samples}))
+"""
+
+
 def main():
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--seconds", type=float, nargs="+", default=[10.0, 60.0])
+    parser.add_argument("--seconds", type=float, default=120.0, help="length of the recording [s]")
     parser.add_argument("--out", type=Path, default=Path("runs/bench_memory"))
     args = parser.parse_args()
-    rows = []
-    for seconds in args.seconds:
-        folder = args.out / f"rec_{seconds:g}s"
-        n = write_recording(folder, seconds)
-        code = (
-            "import resource, sys, time; from ttl_drake.localization.offline import LocalizeRecording; "
-            "t = time.perf_counter(); LocalizeRecording(sys.argv[1], sys.argv[2], progress=False); "
-            "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
-        )
-        start = time.perf_counter()
-        result = subprocess.run(
-            [sys.executable, "-c", code, str(folder), str(folder / "localized")],
-            capture_output=True, text=True, check=True,
-        )  # fmt: skip
-        seconds_run, rss_kb = result.stdout.split()[-2:]
-        rows.append(
-            (seconds, n, float(rss_kb) / 1e6, 1000 * float(seconds_run) / n, time.perf_counter() - start)
-        )
-    print(f"{'recording':>12s} {'frames':>7s} {'peak RSS':>9s} {'per frame':>10s}   target <= {TARGET_GB} GB")
-    for seconds, n, gb, ms, _ in rows:
-        print(f"{seconds:10.0f} s {n:7d} {gb:7.2f} GB {ms:8.1f} ms")
-    growth = (rows[-1][2] - rows[0][2]) / max(rows[-1][1] - rows[0][1], 1) * 1e6
-    print(f"growth: {growth:.1f} kB per frame (a frame of 1080p RGB is 6220 kB)")
-    ten_minutes = rows[-1][2] + growth * 1e-6 * (600 * FPS - rows[-1][1])
-    print(f"extrapolated to 10 minutes: {ten_minutes:.2f} GB   target <= {TARGET_GB} GB")
+    folder = args.out / f"rec_{args.seconds:g}s"
+    n = write_recording(folder, args.seconds)
+    print(f"localizing {n} frames of 1080p ...", flush=True)
+    result = subprocess.run(
+        [sys.executable, "-c", CHILD, str(folder), str(folder / "localized")],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    run = json.loads(result.stdout.strip().splitlines()[-1])
+    t, mb = np.array(run["samples"]).T
+    seconds_per_frame = (run["end"] - run["start"]) / n
+    steady = (t >= run["start"] + 0.2 * (run["end"] - run["start"])) & (t <= run["end"])
+    slope_mb_per_s = np.polyfit(t[steady], mb[steady], 1)[0] if steady.sum() >= 3 else float("nan")
+    growth_kb = 1e3 * slope_mb_per_s * seconds_per_frame
+    peak_gb = mb.max() / 1e3
+    ten_minutes = peak_gb + growth_kb * 1e-6 * max(600 * FPS - n, 0)
+    frame = (t - run["start"]) / seconds_per_frame
+    np.savetxt(
+        args.out / "rss.csv", np.column_stack([frame, mb]), "%.1f", ",", header="frame,rss_mb", comments=""
+    )
+    _plot(frame, mb, n, args.out / "rss.png")
+    print(f"frames {n}, peak RSS {peak_gb:.2f} GB, {1000 * seconds_per_frame:.1f} ms per frame")
+    print(f"steady growth: {growth_kb:.1f} kB per frame (a frame of 1080p RGB is 6220 kB)")
+    print(f"extrapolated to 10 minutes (18000 frames): {ten_minutes:.2f} GB   target <= {TARGET_GB} GB")
+
+
+def _plot(frame, mb, n, filename: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(frame, mb / 1e3, "b")
+    ax.axhline(TARGET_GB, color="r", ls="--", label=f"target {TARGET_GB} GB (10 min)")
+    ax.axvline(n, color="k", ls=":", label="last frame")
+    ax.set(xlabel="frame", ylabel="RSS [GB]", title="ttl-drake localize, 1080p 30 fps")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(filename, dpi=90)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

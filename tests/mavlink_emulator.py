@@ -218,6 +218,12 @@ class VehicleEmulator:
         with self._lock:
             return dict(p=self.p.copy(), v=self.v.copy(), yaw=self.yaw, armed=self.armed, mode=self.mode)
 
+    def truth(self) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(time_boot [s], position NED, velocity NED, roll-pitch-yaw NED, gimbal [yaw NED, pitch]) now."""
+        with self._lock:
+            t = time.monotonic() - self._t0
+            return t, self.p.copy(), self.v.copy(), self.rpy.copy(), self.gimbal.copy()
+
     def send_raw(self, data: bytes) -> None:
         """Sends bytes as they are (garbage, truncated frames) in one datagram."""
         self._conn.write(data)

@@ -307,3 +307,12 @@ def test_a_frame_joins_the_scale_window_by_time_or_by_camera_baseline():
     # No navigation pose at that time: the baseline is unknown, so only the time rule can admit it.
     assert by_baseline._too_soon(Skeleton3d(time=0.5), window, PoseHistory(rows[:3])) is False
     assert by_baseline._too_soon(Skeleton3d(time=0.1), window, PoseHistory(rows[:3])) is True
+
+
+def test_a_frame_without_a_pose_does_not_take_its_neighbours_poses_with_it():
+    from ttl_drake.localization.camera_pose_history import PoseHistory
+
+    row = lambda t, y: [t, *np.eye(3).ravel(), 0.0, y, 2.0]  # noqa: E731
+    history = PoseHistory(np.array([row(0.0, 0.0), [0.1, *np.full(12, np.nan)], row(0.2, 0.4)]))
+    assert history.at(0.0).translation()[1] == 0.0 and history.at(0.2).translation()[1] == 0.4
+    assert history.at(0.1) is None and history.at(0.05) is None

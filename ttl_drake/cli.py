@@ -80,10 +80,38 @@ def _start_ui(scenario, args, out: Path, **kwargs):
 def _localize(args) -> int:
     from ttl_drake.localization.offline import LocalizeRecording, RecordingError
 
-    out = Path(args.out) if args.out else Path(args.recording) / "localized"
+    if (args.log is None) == (args.recording is None):
+        print(
+            "ttl-drake localize: give a RECORDING folder, or --log with --video, --camera, --time-offset",
+            file=sys.stderr,
+        )
+        return 2
+    recording = args.recording
     try:
+        if args.log is not None:
+            from ttl_drake.localization.flight_log import RecordingFromLog
+
+            missing = [
+                f"--{n.replace('_', '-')}"
+                for n in ("video", "camera", "time_offset")
+                if getattr(args, n) is None
+            ]
+            if missing:
+                print(f"ttl-drake localize --log also needs {', '.join(missing)}", file=sys.stderr)
+                return 2
+            log = Path(args.log)
+            args.out = args.out or str(log.parent / f"{log.stem}_localized")
+            recording = Path(args.out) / "recording"
+            info = RecordingFromLog(
+                log, args.video, args.camera, recording, args.time_offset, args.mount_offset, args.fps
+            )
+            print(
+                f"Camera poses from {log}: {info['frames_with_pose']} of {info['frames']} frames "
+                f"-> {recording}/"
+            )
+        out = Path(args.out) if args.out else Path(recording) / "localized"
         summary = LocalizeRecording(
-            args.recording, out, mode=args.mode, lifter_weights=args.lifter, progress=not args.quiet
+            recording, out, mode=args.mode, lifter_weights=args.lifter, progress=not args.quiet
         )
     except RecordingError as e:
         print(f"ttl-drake: invalid recording: {e}", file=sys.stderr)
@@ -196,8 +224,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_simulate)
     p = sub.add_parser("localize", help="localize the subject in a recording (frames + camera poses)")
-    p.add_argument("recording", help="recording folder (format: ttl_drake/localization/offline.py)")
+    p.add_argument(
+        "recording",
+        nargs="?",
+        default=None,
+        help="recording folder (format: ttl_drake/localization/offline.py)",
+    )
     p.add_argument("--out", default=None, help="output folder (default: RECORDING/localized)")
+    p.add_argument("--log", default=None, help="instead of a recording: a MAVLink telemetry log (.tlog)")
+    p.add_argument("--video", default=None, help="with --log: the camera's video file")
+    p.add_argument("--camera", default=None, help="with --log: camera.json (intrinsics, distortion)")
+    p.add_argument(
+        "--time-offset",
+        type=float,
+        default=None,
+        help="with --log: the autopilot's boot time [s] at the first frame",
+    )
+    p.add_argument(
+        "--fps", type=float, default=None, help="with --log: the video's frame rate (default: its own)"
+    )
+    p.add_argument(
+        "--mount-offset",
+        type=float,
+        nargs=3,
+        default=[0.06, 0.0, -0.08],
+        help="with --log: gimbal pivot in the body frame, x forward y left z up [m]",
+    )
     p.add_argument("--mode", choices=("crop", "downscale"), default="crop", help="detector input mode")
     p.add_argument("--lifter", default=None, help="lifter weights (default: models/lifter/lifter.pt)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -602,11 +602,12 @@ class HardwareDiagram:
 
 
 def MakeHardwareDiagram(
-    scenario: Scenario, *, video_filename=None, user_commands=None, link=None
+    scenario: Scenario, *, video_filename=None, user_commands=None, link=None, recording_folder=None
 ) -> HardwareDiagram:
     """The same pipeline as MakeSimDiagram with the vehicle block swapped for a MAVLink vehicle
     (``scenario.vehicle: !MavlinkVehicle``) and a real video source. Building it connects; nothing
-    is commanded until the diagram runs. Call ``Close()`` when done."""
+    is commanded until the diagram runs. ``recording_folder``: also write the clean camera frames
+    with the camera pose of each (``ttl-drake localize``'s format). Call ``Close()`` when done."""
     from pydrake.systems.primitives import Demultiplexer
 
     from ttl_drake.hardware.config import MavlinkVehicle
@@ -651,6 +652,8 @@ def MakeHardwareDiagram(
             intrinsic_matrix(info),
             (info.width(), info.height()),
             rendered and scenario.output.overlay_ground_truth,  # the truth exists only in SITL
+            scenario.output.video_codec,
+            recording_folder,
         ),
     )
     no_truth = builder.AddNamedSystem(

@@ -10,7 +10,11 @@ The run folder has the simulation's layout: ``camera.mp4`` (with the detected sk
 ``signals.npz`` (telemetry, setpoints, targets' engagement, gimbal, localization, plans, the link's
 phase), ``timeline.csv`` (mode, armed, link, control and failsafe events), ``flight.png`` and
 ``summary.json``, whose ``outcome`` says whether arming failed, the link was lost or the pilot took
-over (then the command exits non-zero).
+over (then the command exits non-zero). Also ``flight.tlog`` (every MAVLink message received) and
+``recording/`` (the clean frames with each one's camera pose from telemetry): ``ttl-drake localize
+RUN/recording`` localizes it again offline, and ``ttl-drake localize --log RUN/flight.tlog`` does
+so from the log (``summary.json``'s ``autopilot_boot_s_at_start`` is the time offset of the
+recording's clock).
 """
 
 from __future__ import annotations
@@ -73,7 +77,17 @@ def fly(
     # The link's thread must get the GIL back within a millisecond or two, not Python's default 5 ms
     # (the stream of position targets is timed by it).
     sys.setswitchinterval(0.001)
-    hw = MakeHardwareDiagram(scenario, video_filename=out / "camera.mp4", link=link, user_commands=ui)
+    if link is None and not scenario.vehicle.telemetry_log:
+        # Everything the vehicle sent, for the record and for `ttl-drake localize --log`.
+        vehicle_spec = dataclasses.replace(scenario.vehicle, telemetry_log=str(out / "flight.tlog"))
+        scenario = dataclasses.replace(scenario, vehicle=vehicle_spec)
+    hw = MakeHardwareDiagram(
+        scenario,
+        video_filename=out / "camera.mp4",
+        link=link,
+        user_commands=ui,
+        recording_folder=out / "recording",
+    )
     vehicle = hw.mavlink_vehicle
     summary: dict = {"connected_at_start": False}
     simulator, start = None, time.monotonic()
@@ -86,6 +100,7 @@ def fly(
         simulator.set_target_realtime_rate(1.0)
         simulator.Initialize()
         start = time.monotonic()
+        summary["autopilot_boot_s_at_start"] = _boot_time_at(vehicle.link.snapshot(), start)
         try:
             t = 0.0
             while t < scenario.duration:
@@ -129,6 +144,16 @@ def fly(
         if progress:
             print()
     return summary
+
+
+def _boot_time_at(snap, wall: float) -> float | None:
+    """The autopilot's boot time [s] at the monotonic time ``wall``, from the newest
+    LOCAL_POSITION_NED (its time_boot_ms and when it arrived; the link's latency is left in): the
+    clock of a telemetry log, so that diagram time t of the recording is boot time t + this."""
+    received = snap.messages.get("LOCAL_POSITION_NED")
+    if received is None:
+        return None
+    return round(received.msg.time_boot_ms / 1e3 + (wall - received.time), 4)
 
 
 def _progress_line(hw, context, t: float) -> str:

@@ -116,6 +116,8 @@ class CameraVideoWriter(LeafSystem):
         self._size = size
         self.camera_poses: list[RigidTransform] = []
         self.ground_truth: list[np.ndarray] = []
+        self._frames_written = 0
+        self._recorded: list[tuple[int, float]] = []  # (frame number, time) of each recorded pose
         self.DeclarePeriodicPublishEvent(1.0 / fps, 0.0, self._on_frame)
 
     @property
@@ -134,11 +136,16 @@ class CameraVideoWriter(LeafSystem):
         bgr = cv2.cvtColor(image.data, cv2.COLOR_RGBA2BGR)
         if self._clean is not None:
             self._clean.write(bgr)
-            self.camera_poses.append(RigidTransform(X_WC))
-            # The pelvis (what the localizer estimates), then the joint centroid.
-            self.ground_truth.append(
-                np.concatenate([[context.get_time()], sk.mid_hip(joints_W), joints_W.mean(axis=0)])
-            )
+            # A frame without a finite camera pose (no telemetry yet, on hardware) stays in the
+            # video but gets no row: nothing can be localized from it.
+            if np.all(np.isfinite(X_WC.GetAsMatrix4())):
+                self._recorded.append((self._frames_written, context.get_time()))
+                self.camera_poses.append(RigidTransform(X_WC))
+                # The pelvis (what the localizer estimates), then the joint centroid.
+                self.ground_truth.append(
+                    np.concatenate([[context.get_time()], sk.mid_hip(joints_W), joints_W.mean(axis=0)])
+                )
+            self._frames_written += 1
         if self._file is None:
             return
         if self._overlay_gt:
@@ -170,10 +177,13 @@ class CameraVideoWriter(LeafSystem):
             from ttl_drake.localization.offline import SaveRecording
 
             self._clean.close()
+            self._clean = None
+            if len(self._recorded) < 2:
+                return  # nothing to localize (no telemetry): the video alone stays
+            numbers, times = np.array(self._recorded).T
             g = np.array(self.ground_truth)
             gt = np.column_stack([g[:, :4], np.full(len(g), subject_height), g[:, 4:7]])
-            SaveRecording(self._recording, self._K, self._size, self.frame_times, self.camera_poses, None, gt)
-            self._clean = None
+            SaveRecording(self._recording, self._K, self._size, times, self.camera_poses, None, gt, numbers)
 
 
 def draw_detection(bgr: np.ndarray, detection: Skeleton2d) -> None:

@@ -82,6 +82,9 @@ class MavlinkVehicle:
     hold_mode: str = ""
     # Connect and read telemetry only; never send a mode change, arming, target or gimbal command.
     dry_run: bool = False
+    # A telemetry log (.tlog: every message received, each with its arrival time) to append to;
+    # empty: none. `ttl-drake fly` writes <run folder>/flight.tlog (`ttl-drake localize --log`).
+    telemetry_log: str = ""
 
 
 # The name the scenario's union tag uses is the class name; this alias reads better in code.

@@ -50,11 +50,13 @@ from __future__ import annotations
 
 import contextlib
 import socket
+import struct
 import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -270,6 +272,7 @@ class MavlinkLink:
         dry_run: bool = False,
         poll_period: float = 0.01,
         clock: Callable[[], float] = time.monotonic,
+        telemetry_log: str | Path | None = None,
     ):
         self.url = url
         self._ids = (int(source_system), int(source_component))
@@ -307,6 +310,11 @@ class MavlinkLink:
         self.dry_run = bool(dry_run)
         self._poll = poll_period
         self._clock = clock
+        # A .tlog (QGroundControl's and MAVProxy's format): each received message after its
+        # arrival time, big-endian uint64 microseconds since the epoch. Written here, not by
+        # pymavlink's setup_logfile, which its UDP connections ignore.
+        self._telemetry_log = Path(telemetry_log) if telemetry_log else None
+        self._telemetry_file = None
         # Builds message objects anywhere; packing (sequence, signing) happens in the thread's send.
         self._encoder = mavlink.MAVLink(None, srcSystem=self._ids[0], srcComponent=self._ids[1])
 
@@ -409,6 +417,7 @@ class MavlinkLink:
             stream_rate_hz=spec.stream_rate_hz,
             baud=spec.baud,
             dry_run=spec.dry_run,
+            telemetry_log=spec.telemetry_log or None,
         )
         kwargs.update(overrides)
         return cls(spec.url, **kwargs)
@@ -424,11 +433,14 @@ class MavlinkLink:
         return self
 
     def close(self) -> None:
-        """Stops the thread and closes the connection."""
+        """Stops the thread and closes the connection (and the telemetry log)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         self._drop_connection("closed")
+        if self._telemetry_file is not None:
+            self._telemetry_file.close()
+            self._telemetry_file = None
 
     def __enter__(self):
         return self.start()
@@ -474,6 +486,7 @@ class MavlinkLink:
         if conn is not None:
             with contextlib.suppress(Exception):
                 conn.close()
+
         with self._lock:
             self._conn_note = why
 
@@ -813,12 +826,26 @@ class MavlinkLink:
                 if getattr(conn, "dead", "") or not conn.select(0):
                     return
                 continue
+            if self._telemetry_log is not None and msg.get_type() != "BAD_DATA":
+                self._log_message(msg)
             try:
                 self._handle(msg, self._clock())
             except Exception as e:
                 with self._lock:
                     self._counters["handler_errors"] += 1
                     self._last_error = f"handling {msg.get_type()}: {type(e).__name__}: {e}"
+
+    def _log_message(self, msg) -> None:
+        try:
+            if self._telemetry_file is None:
+                self._telemetry_log.parent.mkdir(parents=True, exist_ok=True)
+                self._telemetry_file = open(self._telemetry_log, "ab")  # noqa: SIM115 (closed in close())
+            usec = int(time.time() * 1e6) & ~3  # pymavlink's tlog stamp
+            self._telemetry_file.write(struct.pack(">Q", usec) + msg.get_msgbuf())
+        except OSError as e:
+            with self._lock:
+                self._last_error = f"cannot write the telemetry log {self._telemetry_log}: {e}"
+            self._telemetry_log = None  # once: the flight goes on without it
 
     def _handle(self, msg, now: float) -> None:
         kind = msg.get_type()

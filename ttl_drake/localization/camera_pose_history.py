@@ -17,6 +17,27 @@ from pydrake.systems.framework import LeafSystem
 from ttl_drake.world.gimbal import STATE_SIZE, camera_pose
 
 
+def interpolate_poses(track_t, positions, rotations, query_t) -> list[RigidTransform | None]:
+    """Poses of a track (times, positions (N, 3), RotationMatrix list) at ``query_t``: position
+    linear, rotation by slerp; None outside the track."""
+    from pydrake.trajectories import PiecewisePolynomial, PiecewiseQuaternionSlerp
+
+    track_t = np.asarray(track_t, float)
+    if len(track_t) == 1:
+        return [
+            RigidTransform(rotations[0], positions[0]) if abs(t - track_t[0]) < 1e-9 else None
+            for t in query_t
+        ]
+    position = PiecewisePolynomial.FirstOrderHold(track_t, np.asarray(positions, float).T)
+    rotation = PiecewiseQuaternionSlerp(list(track_t), [R.ToQuaternion() for R in rotations])
+    return [
+        RigidTransform(rotation.orientation(t), position.value(t).ravel())
+        if track_t[0] - 1e-9 <= t <= track_t[-1] + 1e-9
+        else None
+        for t in query_t
+    ]
+
+
 class PoseHistory:
     """Timestamped camera poses (rows: t, R_WC row-major (9), p_WC (3)); newest last."""
 
@@ -37,7 +58,8 @@ class PoseHistory:
         i = int(np.clip(np.searchsorted(rows[:, 0], t), 1, len(rows) - 1)) if len(rows) > 1 else 0
         a, b = rows[max(i - 1, 0)], rows[i]
         w = 0.0 if b[0] <= a[0] else (t - a[0]) / (b[0] - a[0])
-        p = (1 - w) * a[10:13] + w * b[10:13]
+        # At a sample's own time only that sample counts (a NaN neighbour must not spoil it).
+        p = a[10:13] if w <= 0.0 else b[10:13] if w >= 1.0 else (1 - w) * a[10:13] + w * b[10:13]
         R = (a if w < 0.5 else b)[1:10].reshape(3, 3)
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(R))):
             return None

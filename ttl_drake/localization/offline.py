@@ -48,7 +48,7 @@ from pydrake.systems.primitives import LogVectorOutput
 from pydrake.systems.sensors import ImageRgba8U
 from tqdm import tqdm
 
-from ttl_drake.localization.camera_pose_history import PoseHistory
+from ttl_drake.localization.camera_pose_history import PoseHistory, interpolate_poses
 from ttl_drake.localization.localizer import LOC_FIX_TIME, LOC_SIZE, ScaleEstimator, SubjectLocalizer
 from ttl_drake.localization.scale_math import MIN_TRAVEL, camera_travel
 from ttl_drake.perception.detector import SkeletonDetector2D
@@ -151,22 +151,12 @@ def LoadRecording(folder: str | Path) -> Recording:
 
 def _poses_at_capture(times: np.ndarray, pose_rows: np.ndarray, offset: float) -> list[RigidTransform | None]:
     """Each frame's camera pose at its capture time. The rows' poses are the camera's at
-    ``times + offset``: with an offset they are a track, interpolated (position linearly, rotation
-    by slerp) at the capture times; a frame outside the track has no pose (None)."""
+    ``times + offset``: with an offset they are a track, interpolated at the capture times; a
+    frame outside the track has no pose (None)."""
     rotations = [RotationMatrix(_quat_to_matrix(q)) for q in pose_rows[:, 3:7]]
     if offset == 0.0:
         return [RigidTransform(R, p) for R, p in zip(rotations, pose_rows[:, 0:3], strict=True)]
-    from pydrake.trajectories import PiecewisePolynomial, PiecewiseQuaternionSlerp
-
-    track_t = times + offset
-    position = PiecewisePolynomial.FirstOrderHold(track_t, pose_rows[:, 0:3].T)
-    rotation = PiecewiseQuaternionSlerp(list(track_t), [R.ToQuaternion() for R in rotations])
-    return [
-        RigidTransform(rotation.orientation(t), position.value(t).ravel())
-        if track_t[0] - 1e-9 <= t <= track_t[-1] + 1e-9
-        else None
-        for t in times
-    ]
+    return interpolate_poses(times + offset, pose_rows[:, 0:3], rotations, times)
 
 
 def _header(path: Path) -> list[str]:
@@ -248,9 +238,12 @@ def _check_times(path: Path, times: np.ndarray) -> None:
         )
 
 
-def SaveRecording(folder: Path, K, size, times, poses, images=None, ground_truth=None) -> None:
+def SaveRecording(
+    folder: Path, K, size, times, poses, images=None, ground_truth=None, frame_numbers=None
+) -> None:
     """Writes a recording folder in the format above: frames as PNG from ``images``, or none
-    when the caller writes ``video.mp4`` itself."""
+    when the caller writes ``video.mp4`` itself; ``frame_numbers`` (default 0, 1, ...) name
+    each row's frame; ground truth only when it is known (finite)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "camera.json").write_text(
@@ -261,12 +254,13 @@ def SaveRecording(folder: Path, K, size, times, poses, images=None, ground_truth
     with open(folder / "poses.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["frame", "t", "x", "y", "z", "qw", "qx", "qy", "qz"])
-        for i, (t, X) in enumerate(zip(times, poses, strict=True)):
-            w.writerow([i, f"{t:.6f}", *np.round(X.translation(), 6), *np.round(_wxyz(X.rotation()), 9)])
+        numbers = range(len(times)) if frame_numbers is None else frame_numbers
+        for i, t, X in zip(numbers, times, poses, strict=True):
+            w.writerow([int(i), f"{t:.6f}", *np.round(X.translation(), 6), *np.round(_wxyz(X.rotation()), 9)])
     for i, rgb in enumerate(images or []):
         (folder / "frames").mkdir(exist_ok=True)
         cv2.imwrite(str(folder / "frames" / f"{i:06d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    if ground_truth is not None:
+    if ground_truth is not None and len(ground_truth) and np.all(np.isfinite(ground_truth)):
         with open(folder / "ground_truth.csv", "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["t", "x", "y", "z", "height", "cx", "cy", "cz"])

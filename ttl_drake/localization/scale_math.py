@@ -193,11 +193,22 @@ def normalized_stature(P_hat: np.ndarray) -> float:
 MIN_TRAVEL = 0.2  # [m] of camera travel in a window (below it the baseline carries no scale)
 
 
-def camera_travel(T_w) -> float:
+def camera_travel(T_w, chunk: int = 512) -> float:
     """How far the camera moved in a window: the largest distance between two of its positions (a
-    window that goes out and comes back has its whole baseline, not its first-to-last distance)."""
-    T = np.asarray(T_w, float)
-    return float(np.max(np.linalg.norm(T[:, None, :] - T[None, :, :], axis=-1))) if len(T) else 0.0
+    window that goes out and comes back has its whole baseline, not its first-to-last distance).
+    Rows are compared ``chunk`` at a time (|a - b|^2 = |a|^2 + |b|^2 - 2 a.b), so a whole
+    recording's 18000 positions need megabytes, not the N x N x 3 array (8 GB)."""
+    T = np.asarray(T_w, float).reshape(-1, 3)
+    if len(T) < 2:
+        return 0.0
+    T = T - T.mean(axis=0)  # centred: the Gram form loses no precision far from the origin
+    squared = np.einsum("ij,ij->i", T, T)
+    largest = 0.0
+    for start in range(0, len(T), chunk):
+        block = T[start : start + chunk]
+        d2 = squared[start : start + chunk, None] + squared[None, :] - 2.0 * block @ T.T
+        largest = max(largest, float(d2.max()))
+    return float(np.sqrt(max(largest, 0.0)))
 
 
 def estimate_scale(
