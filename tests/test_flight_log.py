@@ -12,6 +12,7 @@ import json
 import threading
 
 import numpy as np
+import pytest
 from test_hardware_diagram import _emulate_vehicle, _scenario, video  # noqa: F401  (fixture)
 
 from ttl_drake import cli
@@ -128,3 +129,31 @@ def test_a_log_without_the_pose_messages_is_named(tmp_path):
     except RecordingError as e:
         assert "too few: LOCAL_POSITION_NED, ATTITUDE_QUATERNION, GIMBAL_DEVICE_ATTITUDE_STATUS" in str(e)
     assert cli.main(["localize", "--log", str(path), "--video", "x.mp4", "--quiet"]) == 2
+
+
+def test_an_opencv_calibration_file_becomes_camera_json(tmp_path):
+    import cv2
+
+    from ttl_drake.localization.flight_log import camera_from_opencv_file
+
+    # As OpenCV's calibration sample writes it (cv2.FileStorage), values chosen by hand.
+    K = np.array([[912.5, 0.0, 641.2], [0.0, 910.1, 362.7], [0.0, 0.0, 1.0]])
+    D = np.array([[-0.31], [0.12], [0.0011], [-0.0004], [-0.02]])
+    path = tmp_path / "calibration.yaml"
+    store = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    store.write("image_width", 1280)
+    store.write("image_height", 720)
+    store.write("camera_matrix", K)
+    store.write("distortion_coefficients", D)
+    store.release()
+    camera = camera_from_opencv_file(path)
+    assert camera == {
+        "width": 1280, "height": 720, "fx": 912.5, "fy": 910.1, "cx": 641.2, "cy": 362.7,
+        "distortion": {"model": "opencv", "coefficients": [-0.31, 0.12, 0.0011, -0.0004, -0.02]},
+    }  # fmt: skip
+    broken = tmp_path / "broken.yaml"
+    store = cv2.FileStorage(str(broken), cv2.FILE_STORAGE_WRITE)
+    store.write("camera_matrix", K)
+    store.release()
+    with pytest.raises(RecordingError, match="needs image_width, image_height"):
+        camera_from_opencv_file(broken)

@@ -233,7 +233,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="output folder (default: RECORDING/localized)")
     p.add_argument("--log", default=None, help="instead of a recording: a MAVLink telemetry log (.tlog)")
     p.add_argument("--video", default=None, help="with --log: the camera's video file")
-    p.add_argument("--camera", default=None, help="with --log: camera.json (intrinsics, distortion)")
+    p.add_argument(
+        "--camera", default=None, help="with --log: camera.json, or an OpenCV calibration file (.yaml/.xml)"
+    )
     p.add_argument(
         "--time-offset",
         type=float,

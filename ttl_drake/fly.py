@@ -100,6 +100,7 @@ def fly(
         simulator.set_target_realtime_rate(1.0)
         simulator.Initialize()
         start = time.monotonic()
+        hw.video_writer.wall_clock_origin = start  # the recording's clock: boot time - this offset
         summary["autopilot_boot_s_at_start"] = _boot_time_at(vehicle.link.snapshot(), start)
         try:
             t = 0.0

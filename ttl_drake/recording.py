@@ -118,6 +118,10 @@ class CameraVideoWriter(LeafSystem):
         self.ground_truth: list[np.ndarray] = []
         self._frames_written = 0
         self._recorded: list[tuple[int, float]] = []  # (frame number, time) of each recorded pose
+        # On hardware the poses are live telemetry, read on the wall clock: the recording's
+        # times are then time.monotonic() - wall_clock_origin (a diagram that falls behind real
+        # time would otherwise stamp them late). None: the diagram's time (simulation).
+        self.wall_clock_origin: float | None = None
         self.DeclarePeriodicPublishEvent(1.0 / fps, 0.0, self._on_frame)
 
     @property
@@ -139,7 +143,9 @@ class CameraVideoWriter(LeafSystem):
             # A frame without a finite camera pose (no telemetry yet, on hardware) stays in the
             # video but gets no row: nothing can be localized from it.
             if np.all(np.isfinite(X_WC.GetAsMatrix4())):
-                self._recorded.append((self._frames_written, context.get_time()))
+                origin = self.wall_clock_origin
+                t = context.get_time() if origin is None else time.monotonic() - origin
+                self._recorded.append((self._frames_written, t))
                 self.camera_poses.append(RigidTransform(X_WC))
                 # The pelvis (what the localizer estimates), then the joint centroid.
                 self.ground_truth.append(

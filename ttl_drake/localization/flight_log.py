@@ -13,8 +13,8 @@ summary as ``autopilot_boot_s_at_start``; for another camera, from a clapperboar
 both, e.g. the take-off). ``RecordingFromLog`` writes the recording folder of
 ``localization/offline.py`` from it, so the same localizer runs.
 
-ArduPilot's DataFlash logs (.bin) are not read yet (their position, attitude and mount messages
-differ: XKF1 / ATT / MNT).
+An ArduPilot DataFlash log (``.bin``, the autopilot's own record on its SD card) works the same
+way from EKF3's XKF1 and the mount's MNT messages, on the same boot clock.
 """
 
 from __future__ import annotations
@@ -38,72 +38,115 @@ TRACK_TYPES = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "GIMBAL_DEVICE_ATTIT
 
 @dataclass
 class TelemetryTrack:
-    """The log's samples on the autopilot's boot clock [s], in the order received."""
+    """A log's pose samples on the autopilot's boot clock [s], in time order."""
 
     position_t: np.ndarray  # (N,)
     position_ned: np.ndarray  # (N, 3)
     velocity_ned: np.ndarray  # (N, 3)
     attitude_t: np.ndarray  # (M,)
     attitude_q: np.ndarray  # (M, 4) w, x, y, z (NED to FRD body)
-    body_rates: np.ndarray  # (M, 3) FRD
     gimbal_t: np.ndarray  # (G,)
-    gimbal_q: np.ndarray  # (G, 4)
-    gimbal_flags: np.ndarray  # (G,)
+    gimbal_angles: np.ndarray  # (G, 2) our [yaw (W), pitch (up)] [rad]
 
 
-def read_tlog(path: str | Path) -> TelemetryTrack:
-    """Reads the pose messages of a .tlog; a ``RecordingError`` names the file and what is missing."""
+def read_flight_log(path: str | Path) -> TelemetryTrack:
+    """A telemetry log (.tlog) or an ArduPilot DataFlash log (.bin), by its suffix."""
+    path = Path(path)
+    if path.suffix.lower() == ".bin":
+        return read_dataflash(path)
+    return read_tlog(path)
+
+
+def _open_log(path: Path):
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
 
-    path = Path(path)
     if not path.is_file():
-        raise RecordingError(f"telemetry log not found: {path}")
+        raise RecordingError(f"flight log not found: {path}")
     try:
-        log = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+        return mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
     except Exception as e:  # pymavlink raises whatever its reader hits
-        raise RecordingError(f"{path}: not a MAVLink telemetry log ({type(e).__name__}: {e})") from e
+        raise RecordingError(f"{path}: not a MAVLink or DataFlash log ({type(e).__name__}: {e})") from e
+
+
+def read_tlog(path: str | Path) -> TelemetryTrack:
+    """LOCAL_POSITION_NED, ATTITUDE_QUATERNION and GIMBAL_DEVICE_ATTITUDE_STATUS of a .tlog; a
+    ``RecordingError`` names the file and what is missing."""
+    path = Path(path)
+    log = _open_log(path)
     rows: dict[str, list] = {name: [] for name in TRACK_TYPES}
     while True:
         msg = log.recv_match(type=list(TRACK_TYPES))
         if msg is None:
             break
-        kind = msg.get_type()
+        kind, t = msg.get_type(), msg.time_boot_ms / 1e3
         if kind == "LOCAL_POSITION_NED":
-            rows[kind].append([msg.time_boot_ms / 1e3, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz])
+            rows[kind].append([t, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz])
         elif kind == "ATTITUDE_QUATERNION":
-            rows[kind].append(
+            rows[kind].append([t, msg.q1, msg.q2, msg.q3, msg.q4])
+        else:
+            rows[kind].append([t, *msg.q, msg.flags])
+    log.close()
+    _check_counts(path, rows)
+    pos, att, gim = (_in_time_order(np.array(rows[name], float)) for name in TRACK_TYPES)
+    # A vehicle-frame gimbal yaw needs the heading at the gimbal's sample.
+    heading = [
+        frames.rpy_world_from_ned_quaternion(_nearest(att[:, 0], att[:, 1:5], t))[2] for t in gim[:, 0]
+    ]
+    angles = np.array(
+        [
+            frames.gimbal_angles_from_device_quaternion(row[1:5], int(row[5]), frames.yaw_world_to_ned(h))
+            for row, h in zip(gim, heading, strict=True)
+        ]
+    )
+    return TelemetryTrack(pos[:, 0], pos[:, 1:4], pos[:, 4:7], att[:, 0], att[:, 1:5], gim[:, 0], angles)
+
+
+DATAFLASH_TYPES = ("XKF1", "MNT")
+
+
+def read_dataflash(path: str | Path) -> TelemetryTrack:
+    """An ArduPilot DataFlash log: EKF3 core 0's XKF1 (PN, PE, PD from the EKF origin, as
+    LOCAL_POSITION_NED; VN, VE, VD; Roll, Pitch, Yaw in degrees) and mount 0's MNT (actual Pitch,
+    up positive, and YawE, the earth-frame yaw, in degrees), on TimeUS (the boot clock)."""
+    path = Path(path)
+    log = _open_log(path)
+    rows: dict[str, list] = {name: [] for name in DATAFLASH_TYPES}
+    while True:
+        msg = log.recv_match(type=list(DATAFLASH_TYPES))
+        if msg is None:
+            break
+        if msg.get_type() == "XKF1" and int(msg.C) == 0:
+            rpy = np.radians([msg.Roll, msg.Pitch, msg.Yaw])
+            rows["XKF1"].append(
                 [
-                    msg.time_boot_ms / 1e3,
-                    msg.q1,
-                    msg.q2,
-                    msg.q3,
-                    msg.q4,
-                    msg.rollspeed,
-                    msg.pitchspeed,
-                    msg.yawspeed,
+                    msg.TimeUS / 1e6,
+                    msg.PN,
+                    msg.PE,
+                    msg.PD,
+                    msg.VN,
+                    msg.VE,
+                    msg.VD,
+                    *frames.ned_quaternion_from_euler(*rpy),
                 ]
             )
-        else:
-            rows[kind].append([msg.time_boot_ms / 1e3, *msg.q, msg.flags])
+        elif msg.get_type() == "MNT" and int(msg.I) == 0:
+            yaw_w = frames.yaw_ned_to_world(np.radians(msg.YawE))
+            rows["MNT"].append([msg.TimeUS / 1e6, yaw_w, np.radians(msg.Pitch)])
     log.close()
-    missing = [name for name in TRACK_TYPES if len(rows[name]) < 2]
+    _check_counts(path, rows)
+    ekf, mount = (_in_time_order(np.array(rows[name], float)) for name in DATAFLASH_TYPES)
+    return TelemetryTrack(
+        ekf[:, 0], ekf[:, 1:4], ekf[:, 4:7], ekf[:, 0], ekf[:, 7:11], mount[:, 0], mount[:, 1:3]
+    )
+
+
+def _check_counts(path: Path, rows: dict[str, list]) -> None:
+    missing = [name for name, r in rows.items() if len(r) < 2]
     if missing:
         raise RecordingError(
-            f"{path}: needs at least two of each of {', '.join(TRACK_TYPES)}; too few: {', '.join(missing)}"
+            f"{path}: needs at least two of each of {', '.join(rows)}; too few: {', '.join(missing)}"
         )
-    pos, att, gim = (_in_time_order(np.array(rows[name], float)) for name in TRACK_TYPES)
-    return TelemetryTrack(
-        pos[:, 0],
-        pos[:, 1:4],
-        pos[:, 4:7],
-        att[:, 0],
-        att[:, 1:5],
-        att[:, 5:8],
-        gim[:, 0],
-        gim[:, 1:5],
-        gim[:, 5],
-    )
 
 
 def _in_time_order(rows: np.ndarray) -> np.ndarray:
@@ -123,19 +166,7 @@ def camera_poses_at(track: TelemetryTrack, times: np.ndarray, mount_offset) -> l
         [RotationMatrix(frames.rotation_from_quaternion(q)) for q in track.attitude_q],
         times,
     )
-    # The gimbal's angles at its own samples (a vehicle-frame yaw needs the heading then), then
-    # linear in time with the yaw unwrapped.
-    heading = [
-        frames.rpy_world_from_ned_quaternion(_nearest(track.attitude_t, track.attitude_q, t))[2]
-        for t in track.gimbal_t
-    ]
-    angles = np.array(
-        [
-            frames.gimbal_angles_from_device_quaternion(q, int(f), frames.yaw_world_to_ned(h))
-            for q, f, h in zip(track.gimbal_q, track.gimbal_flags, heading, strict=True)
-        ]
-    )
-    angles[:, 0] = np.unwrap(angles[:, 0])
+    gimbal_yaw = np.unwrap(track.gimbal_angles[:, 0])  # linear in time the short way round
     start = max(track.position_t[0], track.attitude_t[0], track.gimbal_t[0])
     end = min(track.position_t[-1], track.attitude_t[-1], track.gimbal_t[-1])
     poses = []
@@ -146,11 +177,10 @@ def camera_poses_at(track: TelemetryTrack, times: np.ndarray, mount_offset) -> l
         p = [np.interp(t, track.position_t, track.position_ned[:, k]) for k in range(3)]
         v = [np.interp(t, track.position_t, track.velocity_ned[:, k]) for k in range(3)]
         q = frames.quaternion_from_rotation(X_body.rotation().matrix())
-        w = [np.interp(t, track.attitude_t, track.body_rates[:, k]) for k in range(3)]
-        state = frames.vehicle_state_from_ned(p, v, q, w)
+        state = frames.vehicle_state_from_ned(p, v, q, np.zeros(3))  # rates do not move the camera
         gimbal = [
-            frames.wrap_angle(np.interp(t, track.gimbal_t, angles[:, 0])),
-            np.interp(t, track.gimbal_t, angles[:, 1]),
+            frames.wrap_angle(np.interp(t, track.gimbal_t, gimbal_yaw)),
+            np.interp(t, track.gimbal_t, track.gimbal_angles[:, 1]),
         ]
         poses.append(camera_pose(state, np.array(gimbal), mount_offset))
     return poses
@@ -158,6 +188,60 @@ def camera_poses_at(track: TelemetryTrack, times: np.ndarray, mount_offset) -> l
 
 def _nearest(t_samples: np.ndarray, values: np.ndarray, t: float) -> np.ndarray:
     return values[int(np.argmin(np.abs(t_samples - t)))]
+
+
+OPENCV_SUFFIXES = (".yaml", ".yml", ".xml")
+
+
+def camera_from_opencv_file(path: str | Path) -> dict:
+    """camera.json's content from an OpenCV calibration file (what ``cv2.FileStorage`` writes,
+    e.g. OpenCV's calibration sample): ``image_width``, ``image_height``, ``camera_matrix`` and
+    ``distortion_coefficients`` (4 or 5: OpenCV's model; ``fisheye: 1`` or 4 coefficients under
+    ``D`` for the fisheye model)."""
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"{path} is missing")
+    try:
+        store = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except cv2.error as e:
+        raise RecordingError(f"{path}: not an OpenCV calibration file ({e})") from e
+
+    def first(*names):
+        for name in names:
+            node = store.getNode(name)
+            if not node.empty():
+                return node
+        return None
+
+    K_node = first("camera_matrix", "cameraMatrix", "K")
+    D_node = first("distortion_coefficients", "dist_coeffs", "distCoeffs", "D")
+    width, height = first("image_width", "width"), first("image_height", "height")
+    missing = [
+        name
+        for name, node in (("camera_matrix", K_node), ("image_width", width), ("image_height", height))
+        if node is None
+    ]
+    if missing:
+        raise RecordingError(f"{path}: an OpenCV calibration file needs {', '.join(missing)}")
+    K = K_node.mat()
+    if K is None or K.shape != (3, 3):
+        raise RecordingError(f"{path}: camera_matrix must be 3 x 3, got {None if K is None else K.shape}")
+    camera = {
+        "width": int(width.real()),
+        "height": int(height.real()),
+        "fx": float(K[0, 0]),
+        "fy": float(K[1, 1]),
+        "cx": float(K[0, 2]),
+        "cy": float(K[1, 2]),
+    }
+    if D_node is not None and D_node.mat() is not None:
+        D = [float(x) for x in D_node.mat().ravel()]
+        fisheye = first("fisheye")
+        is_fisheye = (fisheye is not None and fisheye.real() == 1) or (D_node.name() == "D" and len(D) == 4)
+        if any(D):
+            camera["distortion"] = {"model": "fisheye" if is_fisheye else "opencv", "coefficients": D}
+    store.release()
+    return camera
 
 
 def RecordingFromLog(
@@ -173,8 +257,16 @@ def RecordingFromLog(
     telemetry log: frame n at boot time ``time_offset + n / fps`` (fps: the video's own unless
     given). Frames outside the log's span are left out. Returns what it did."""
     video, camera, folder = Path(video), Path(camera), Path(folder)
-    cam = _read_camera(camera)  # checked before anything is written
-    track = read_tlog(log)
+    if camera.suffix.lower() in OPENCV_SUFFIXES:
+        camera_text = json.dumps(camera_from_opencv_file(camera), indent=2)
+    elif camera.is_file():
+        camera_text = camera.read_text()
+    else:
+        raise RecordingError(f"{camera} is missing")
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "camera.json").write_text(camera_text)
+    cam = _read_camera(folder / "camera.json")  # checked before anything else is written
+    track = read_flight_log(log)
     cap = cv2.VideoCapture(str(video))
     if not cap.isOpened():
         raise RecordingError(f"{video}: not a readable video")
@@ -191,7 +283,6 @@ def RecordingFromLog(
             f"{log}: covers boot time {track.position_t[0]:.2f}-{track.position_t[-1]:.2f} s, the video "
             f"{times[0]:.2f}-{times[-1]:.2f} s (time offset {time_offset} s): fewer than 2 frames overlap"
         )
-    folder.mkdir(parents=True, exist_ok=True)
     frames_used = np.nonzero(inside)[0]
     SaveRecording(
         folder,
@@ -202,7 +293,7 @@ def RecordingFromLog(
         frame_numbers=frames_used,
     )
     # camera.json as given (distortion, offsets), the video by a link (no copy of a long file).
-    (folder / "camera.json").write_text(camera.read_text())
+    (folder / "camera.json").write_text(camera_text)
     link = folder / "video.mp4"
     if link.exists() or link.is_symlink():
         link.unlink()
