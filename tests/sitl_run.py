@@ -323,6 +323,9 @@ def fly_case(case: str, kind: str, out: Path) -> dict:
         scenario = _scenario(autopilot, duration)
         if case == "arming_refused":
             scenario.vehicle.arming_timeout = 6.0
+        # The flight's telemetry log, as `ttl-drake fly` writes it (compared with the autopilot's
+        # own DataFlash log below).
+        scenario.vehicle.telemetry_log = str(out / "run" / "flight.tlog")
         link = MavlinkLink.FromSpec(scenario.vehicle)
         events: dict = {}
         actor = threading.Thread(
@@ -340,8 +343,49 @@ def fly_case(case: str, kind: str, out: Path) -> dict:
         raise
     finally:
         autopilot.stop()
+        if kind == "ardupilot" and case == "mission":
+            try:
+                report["logs"] = _compare_logs(out)
+            except Exception:
+                report["logs"] = {"error": traceback.format_exc()}
         (out / "report.json").write_text(json.dumps(report, indent=2, default=str))
     return report
+
+
+def _compare_logs(out: Path) -> dict:
+    """The camera poses from our telemetry log (what the link received) against those from the
+    autopilot's own DataFlash log (EKF3 XKF1 + MNT, written on its side) on the boot clock: two
+    records of one flight by two different writers."""
+    from ttl_drake.localization.flight_log import camera_poses_at, read_dataflash, read_tlog
+
+    bins = sorted((out / "logs").glob("*.BIN"), key=lambda f: f.stat().st_mtime)
+    if not bins:
+        return {"error": f"no DataFlash log in {out / 'logs'}"}
+    mount = np.array([0.06, 0.0, -0.08])
+    tlog, dataflash = read_tlog(out / "run" / "flight.tlog"), read_dataflash(bins[-1])
+    start = max(tlog.position_t[0], dataflash.position_t[0], tlog.gimbal_t[0], dataflash.gimbal_t[0]) + 1.0
+    end = min(tlog.position_t[-1], dataflash.position_t[-1], tlog.gimbal_t[-1], dataflash.gimbal_t[-1]) - 1.0
+    times = np.arange(start, end, 0.1)
+    a, b = camera_poses_at(tlog, times, mount), camera_poses_at(dataflash, times, mount)
+    pairs = [(x, y) for x, y in zip(a, b, strict=True) if x is not None and y is not None]
+    position = np.array([np.linalg.norm(x.translation() - y.translation()) for x, y in pairs])
+    angle = np.array(
+        [
+            np.degrees(
+                np.arccos(np.clip((np.trace(x.rotation().matrix().T @ y.rotation().matrix()) - 1) / 2, -1, 1))
+            )
+            for x, y in pairs
+        ]
+    )
+    travel = np.ptp(np.array([x.translation() for x, _ in pairs]), axis=0) if pairs else np.zeros(3)
+    return {
+        "dataflash": bins[-1].name,
+        "samples": len(pairs),
+        "span_s": round(float(end - start), 2),
+        "camera_travel_m": [round(float(v), 2) for v in travel],
+        "position_m": {"median": float(np.median(position)), "p95": float(np.percentile(position, 95))},
+        "attitude_deg": {"median": float(np.median(angle)), "p95": float(np.percentile(angle, 95))},
+    }
 
 
 def _act(case: str, autopilot: Autopilot, link: MavlinkLink, spec, events: dict) -> None:

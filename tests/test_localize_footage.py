@@ -30,7 +30,8 @@ perception: {detector: !ProjectedDetector {noise_px: 0.5}}
 flight: !ThroughTheLens {start_distance: 4.5}
 output: {video: false, recording: true}
 """
-DISTORTION = [-0.28, 0.09, 0.0012, -0.0008, -0.012]  # k1 k2 p1 p2 k3: a wide action camera's barrel
+DISTORTION = [-0.28, 0.09, 0.0012, -0.0008, -0.012]  # k1 k2 p1 p2 k3: a moderate barrel
+WIDE_LENS = [-0.42, 0.18, 0.0012, -0.0008, -0.03]  # a wide action camera's
 
 
 @pytest.fixture(scope="module")
@@ -123,14 +124,16 @@ def test_a_two_second_60_fps_clip_localizes(source, tmp_path):
     assert summary["position_error_m"]["median"] < 0.6 and abs(summary["height_estimate_m"] - 1.8) < 0.3
 
 
-def test_a_distorted_off_axis_recording_localizes_like_the_undistorted_one(source, tmp_path):
-    # The camera turned 25 deg so the subject is off-axis (distortion is zero at the principal
+def test_a_distorted_off_axis_recording_is_detected_as_the_undistorted_one(source, tmp_path):
+    # The camera turned 30 deg so the subject is off-axis (distortion is zero at the principal
     # point, where the gimbal keeps the subject): exact for a pinhole, the image warped by
-    # K R K^-1 and the pose turned with it. Then the lens: each distorted pixel shows the
+    # K R K^-1 and the pose turned with it. Then a wide lens: each distorted pixel shows the
     # undistorted image where its ray lands (OpenCV's undistortion of the pixel grid).
+    from ttl_drake.perception.detector import BlazePoseFrameDetector, blazepose_to_joints, landmark_box
+
     cam = source["rec"]
-    K, (w, h), D = cam.K, cam.size, np.array(DISTORTION)
-    R_CCturned = RotationMatrix.MakeYRotation(-np.radians(25.0))
+    K, (w, h), D = cam.K, cam.size, np.array(WIDE_LENS)
+    R_CCturned = RotationMatrix.MakeYRotation(-np.radians(30.0))
     H = K @ R_CCturned.matrix().T @ np.linalg.inv(K)
     grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1).reshape(-1, 1, 2).astype(np.float64)
     lens = cv2.undistortPoints(grid, K, D, P=K).reshape(h, w, 2).astype(np.float32)
@@ -147,15 +150,33 @@ def test_a_distorted_off_axis_recording_localizes_like_the_undistorted_one(sourc
     def distorted(bgr, n):
         return cv2.remap(turned(bgr, n), lens[..., 0], lens[..., 1], cv2.INTER_LINEAR)
 
-    reference = localize(
-        cut(source, tmp_path / "ref", indices, turned, pose_rows=poses), tmp_path / "ref_out"
-    )
-    lens_json = {"distortion": {"model": "opencv", "coefficients": DISTORTION}}
-    result = localize(cut(source, tmp_path / "rec", indices, distorted, lens_json, poses), tmp_path / "out")
-    # BlazePose and the lifter move the fix by ~15 cm for a mere 0.3 px resampling of the same
-    # frames (issue 11): the lens model itself is checked to 0.05 px below; here the whole run.
-    print("distorted:", same_fix(reference, result, 0.25), json.dumps(result[0]))
-    assert result[0]["position_error_m"]["median"] < 0.7
+    reference = cut(source, tmp_path / "ref", indices, turned, pose_rows=poses)
+    lens_json = {"distortion": {"model": "opencv", "coefficients": WIDE_LENS}}
+    folder = cut(source, tmp_path / "rec", indices, distorted, lens_json, poses)
+    # What the lifter is given: BlazePose on the distorted pixels, then FrameIntrinsics' mapping,
+    # against BlazePose on the undistorted ones (the subject's centre ~220 px off-axis, where
+    # this lens moves it by ~27 px and shrinks it by 13 %).
+    detector = BlazePoseFrameDetector("crop", (304, 171))
+    rec, ref = LoadRecording(folder), LoadRecording(reference)
+    seen, truth, boxes = [], [], [None, None]
+    for n in range(40):
+        for k, (r, out) in enumerate(((rec, seen), (ref, truth))):
+            d = detector.detect(r.image(n), boxes[k])
+            boxes[k] = landmark_box(d.landmarks)
+            out.append(blazepose_to_joints(d.landmarks, d.visibility)[0])
+    seen, truth = np.array(seen), np.array(truth)
+    corrected = np.array([to_reference_camera(uv, rec.K, rec) for uv in seen])
+    error, uncorrected = np.linalg.norm(corrected - truth, axis=-1), np.linalg.norm(seen - truth, axis=-1)
+    before, after = np.median(uncorrected), np.median(error)
+    print(f"distorted: joints {after:.2f} px median after the lens model, {before:.1f} before")
+    assert np.median(uncorrected) > 15.0  # the lens matters here
+    assert np.median(error) < 2.5 and np.percentile(error, 90) < 5.0
+    # And the whole run localizes. Its fix is not compared with the reference's: BlazePose moves
+    # joints ~1.4 px on any re-sampled image (0.46 px for a mere 0.3 px shift, no lens) and the
+    # lifter turns that into 13-35 cm (issue 11).
+    summary, _ = localize(folder, tmp_path / "out")
+    print("distorted run:", json.dumps(summary))
+    assert summary["localized_fraction"] > 0.2 and summary["position_error_m"]["median"] < 0.9
 
 
 def test_a_zoom_with_per_frame_intrinsics_gives_the_fixed_lens_fix(source, clean, tmp_path):

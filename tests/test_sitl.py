@@ -55,6 +55,13 @@ def test_takeoff_initialization_view_change_tracking_then_hold(autopilot, tmp_pa
     assert r["modes"][-1][1] in ("BRAKE", "AUTO.LOITER"), r["modes"]
     assert r["setpoint_interval_ms"]["p99"] <= 75, r["setpoint_interval_ms"]
     assert r["overshoot_m"] is not None and r["overshoot_m"] <= 0.5, r
+    if autopilot == "ardupilot":
+        # `ttl-drake localize --log`: our telemetry log and the autopilot's own DataFlash log give
+        # the same camera poses (EKF3 and the mount as streamed vs as logged on board).
+        logs = r["logs"]
+        assert "error" not in logs, logs
+        assert logs["samples"] > 200 and max(logs["camera_travel_m"]) > 1.0, logs
+        assert logs["position_m"]["median"] < 0.05 and logs["attitude_deg"]["median"] < 1.0, logs
 
 
 def test_a_pilot_mode_change_is_never_reverted(autopilot, tmp_path):
