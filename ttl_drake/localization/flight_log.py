@@ -30,7 +30,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 
 from ttl_drake.hardware import frames
 from ttl_drake.localization.camera_pose_history import interpolate_poses
-from ttl_drake.localization.offline import RecordingError, SaveRecording, _read_camera
+from ttl_drake.localization.offline import RecordingError, SaveRecording, read_camera
 from ttl_drake.world.gimbal import camera_pose
 
 TRACK_TYPES = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "GIMBAL_DEVICE_ATTITUDE_STATUS")
@@ -265,7 +265,7 @@ def RecordingFromLog(
         raise RecordingError(f"{camera} is missing")
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "camera.json").write_text(camera_text)
-    cam = _read_camera(folder / "camera.json")  # checked before anything else is written
+    cam = read_camera(folder / "camera.json")  # checked before anything else is written
     track = read_flight_log(log)
     cap = cv2.VideoCapture(str(video))
     if not cap.isOpened():

@@ -97,7 +97,7 @@ def LoadRecording(folder: str | Path) -> Recording:
     folder = Path(folder)
     if not folder.is_dir():
         raise RecordingError(f"recording folder not found: {folder}")
-    camera = _read_camera(folder / "camera.json")
+    camera = read_camera(folder / "camera.json")
     K, size = camera["K"], camera["size"]
     path = folder / "poses.csv"
     columns = ["frame", "t", "x", "y", "z", "qw", "qx", "qy", "qz"]
@@ -166,7 +166,9 @@ def _header(path: Path) -> list[str]:
         return [h.strip() for h in next(csv.reader(f), [])]
 
 
-def _read_camera(path: Path) -> dict:
+def read_camera(path: Path) -> dict:
+    """camera.json, checked: ``K``, ``size`` (w, h), ``distortion_model`` and ``distortion``
+    (None without a lens model), ``time_offset_s``; a ``RecordingError`` names what is wrong."""
     try:
         cam = json.loads(path.read_text())
         fx, fy, cx, cy = (float(cam[k]) for k in ("fx", "fy", "cx", "cy"))
