@@ -139,7 +139,11 @@ def fly(
                 }
             _write_timeline(out / "timeline.csv", summary["timeline"])
             plot_flight(signals, scenario, out / "flight.png")
-        hw.video_writer.close()
+        # Software in the loop renders a subject of known stature: the recording's ground truth.
+        from ttl_drake.hardware.diagram import RENDERED_VIDEO
+
+        rendered = scenario.vehicle.video == RENDERED_VIDEO
+        hw.video_writer.close(scenario.subject.height if rendered else float("nan"))
         hw.Close()
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
         if progress:
