@@ -53,16 +53,6 @@ def _wrap_deg(a):
     return (np.asarray(a) + 180.0) % 360.0 - 180.0
 
 
-def _three_to_drake(p):
-    return np.array([p[0], -p[2], p[1]])
-
-
-def _view_of(p):
-    p = np.asarray(p, float)
-    d = np.linalg.norm(p)
-    return float(np.degrees(np.arctan2(p[1], p[0]))), float(np.degrees(np.arcsin(p[2] / d))), float(d)
-
-
 class Vehicle:
     """The emulator or a SITL autopilot, with the URL for our link and its own record of modes
     (time.monotonic, mode): the emulator's state, or the autopilot's HEARTBEATs on a second port."""
@@ -192,29 +182,6 @@ class Fly:
         return self.proc.returncode
 
 
-def _preview_camera(frame) -> np.ndarray:
-    p = frame.evaluate(
-        "() => { const c = window.viewer.camera; c.updateMatrixWorld();"
-        " return c.getWorldPosition(c.position.clone()).toArray(); }"
-    )
-    return _three_to_drake(p)
-
-
-def _orbit(page, frame, degrees: float) -> None:
-    """Drag in the preview: three.js turns 360 deg per canvas height of horizontal drag, leftward
-    is counter-clockwise seen from above (+azimuth)."""
-    height = frame.evaluate("window.viewer.renderer.domElement.clientHeight")
-    box = page.locator("#preview").bounding_box()
-    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
-    dx = degrees / 360.0 * height
-    page.mouse.move(cx, cy)
-    page.mouse.down()
-    for k in range(1, 6):
-        page.mouse.move(cx - dx * k / 5, cy)
-    page.mouse.up()
-    time.sleep(0.4)
-
-
 def click_until_flown(page, fly: Fly, selector: str, report: dict, key: str, tries: int = 3) -> dict:
     """Clicks ``selector`` until the mapper answers with a new viewpoint request, as an operator
     would: a command given while the subject is lost is ignored (the page says so), so wait for it
@@ -242,7 +209,13 @@ def click_until_flown(page, fly: Fly, selector: str, report: dict, key: str, tri
 def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
     from playwright.sync_api import sync_playwright
 
-    from ttl_drake.ui.browser import CHROMIUM, CHROMIUM_ARGS
+    from ttl_drake.ui.browser import (
+        CHROMIUM,
+        CHROMIUM_ARGS,
+        orbit_preview,
+        preview_camera_position,
+        view_of,
+    )
 
     report["url_has_token"] = bool(fly.token())
     # Without the token (or with a wrong one) nothing is served and nothing is commanded.
@@ -276,12 +249,13 @@ def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
             time.sleep(0.2)
         frame.wait_for_function("window.viewer && window.viewer.camera", timeout=30_000)
         deadline = time.monotonic() + 10
-        while abs(_view_of(_preview_camera(frame))[0]) > 1.0 and time.monotonic() < deadline:
+        while abs(view_of(preview_camera_position(frame))[0]) > 1.0 and time.monotonic() < deadline:
             time.sleep(0.1)
 
         # Fly to a dragged view.
-        _orbit(page, frame, ORBIT_DEG)
-        az1, el1, d1 = _view_of(_preview_camera(frame))
+        orbit_preview(page, frame, ORBIT_DEG)
+        time.sleep(0.4)
+        az1, el1, d1 = view_of(preview_camera_position(frame))
         fly.wait_status(
             lambda s: s["virtual_camera"] and abs(_wrap_deg(s["virtual_camera"]["azimuth_deg"] - az1)) < 0.3,
             5,
@@ -298,7 +272,8 @@ def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
         s = fly.wait_status(lambda s: len(s["shots"]) == 1, 5, "the saved shot")
         report["shot"] = s["shots"][0]
         page.wait_for_selector("#shots button.shot", timeout=5_000)
-        _orbit(page, frame, AWAY_DEG)
+        orbit_preview(page, frame, AWAY_DEG)
+        time.sleep(0.4)
         report["shot_command"] = click_until_flown(page, fly, "#shots button.shot", report, "shot_attempts")
 
         # Drone's view: the preview camera goes where the real one is, about the estimated subject
@@ -311,7 +286,7 @@ def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
         c, n = np.cos(-heading), np.sin(-heading)
         expected = np.array([c * rel[0] - n * rel[1], n * rel[0] + c * rel[1], rel[2]])
         report["drone_view"] = {
-            "preview_camera_o": _preview_camera(frame).tolist(),
+            "preview_camera_o": preview_camera_position(frame).tolist(),
             "vehicle_o": expected.tolist(),
         }
 

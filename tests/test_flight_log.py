@@ -123,11 +123,11 @@ def test_a_log_without_the_pose_messages_is_named(tmp_path):
         msg.pack(encoder)
         log.write(b"\x00" * 8 + msg.get_msgbuf())
     log.close()
-    try:
+    with pytest.raises(
+        RecordingError,
+        match="too few: LOCAL_POSITION_NED, ATTITUDE_QUATERNION, GIMBAL_DEVICE_ATTITUDE_STATUS",
+    ):
         read_tlog(path)
-        raise AssertionError("no error")
-    except RecordingError as e:
-        assert "too few: LOCAL_POSITION_NED, ATTITUDE_QUATERNION, GIMBAL_DEVICE_ATTITUDE_STATUS" in str(e)
     assert cli.main(["localize", "--log", str(path), "--video", "x.mp4", "--quiet"]) == 2
 
 

@@ -7,6 +7,7 @@ reference is the clean 10 fps cut; each variant must give the same fix (the issu
 
 import json
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -22,14 +23,17 @@ from ttl_drake.localization.offline import (
 from ttl_drake.scenario import LoadScenario
 from ttl_drake.simulate import run_simulation
 
-SCENARIO = """
-duration: 8.0
-camera: {width: 640, height: 360, processing_width: 304, processing_height: 176, fps: 60}
-subject: {clip: walk, height: 1.8, path: !Standing {}}
-perception: {detector: !ProjectedDetector {noise_px: 0.5}}
-flight: !ThroughTheLens {start_distance: 4.5}
-output: {video: false, recording: true}
-"""
+# The README's example flight (a standing 1.8 m subject, the sideways manoeuvre), at 60 fps.
+EXAMPLE = Path(__file__).resolve().parents[1] / "diagrams" / "localize_example.yaml"
+
+
+def _scenario():
+    scenario = LoadScenario(EXAMPLE)
+    scenario.camera.fps = 60
+    scenario.duration = 8.0
+    return scenario
+
+
 DISTORTION = [-0.28, 0.09, 0.0012, -0.0008, -0.012]  # k1 k2 p1 p2 k3: a moderate barrel
 WIDE_LENS = [-0.42, 0.18, 0.0012, -0.0008, -0.03]  # a wide action camera's
 
@@ -37,7 +41,7 @@ WIDE_LENS = [-0.42, 0.18, 0.0012, -0.0008, -0.03]  # a wide action camera's
 @pytest.fixture(scope="module")
 def source(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim60")
-    run_simulation(LoadScenario(data=SCENARIO), out, progress=False)
+    run_simulation(_scenario(), out, progress=False)
     rec = LoadRecording(out / "recording")
     cap = cv2.VideoCapture(str(out / "recording" / "video.mp4"))
     frames = []

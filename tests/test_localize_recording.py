@@ -1,6 +1,7 @@
 """`ttl-drake localize`: a recording written by the simulation, localized offline with BlazePose."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,20 +11,20 @@ from ttl_drake.localization.offline import LoadRecording, LocalizeRecording, Rec
 from ttl_drake.scenario import LoadScenario
 from ttl_drake.simulate import run_simulation
 
-SCENARIO = """
-duration: 9.0
-camera: {width: 640, height: 360, processing_width: 304, processing_height: 176, fps: 10}
-subject: {clip: walk, height: 1.8, path: !Standing {}}
-perception: {detector: !ProjectedDetector {noise_px: 0.5}}
-flight: !ThroughTheLens {start_distance: 4.5}
-output: {video: false, recording: true}
-"""
+# The README's example flight (a standing 1.8 m subject, the sideways manoeuvre), at 10 fps.
+EXAMPLE = Path(__file__).resolve().parents[1] / "diagrams" / "localize_example.yaml"
+
+
+def _scenario():
+    scenario = LoadScenario(EXAMPLE)
+    scenario.camera.fps = 10
+    return scenario
 
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
-    run_simulation(LoadScenario(data=SCENARIO), out, progress=False)
+    run_simulation(_scenario(), out, progress=False)
     return out / "recording"
 
 

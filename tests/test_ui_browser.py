@@ -29,7 +29,13 @@ import pytest
 
 from ttl_drake.geometry import rotation_z
 from ttl_drake.scenario import LoadScenario
-from ttl_drake.ui.browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
+from ttl_drake.ui.browser import (  # noqa: E402
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    orbit_preview,
+    preview_camera_position,
+    view_of,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO = REPO / "diagrams" / "ui_demo.yaml"
@@ -49,18 +55,6 @@ pytestmark = pytest.mark.skipif(
 
 def _wrap_deg(a):
     return (np.asarray(a) + 180.0) % 360.0 - 180.0
-
-
-def _three_to_drake(p):
-    """three.js's y-up world to Drake's z-up one (Drake's Meshcat rotates its scene root by
-    +90 deg about x): Drake (x, y, z) = three (x, -z, y)."""
-    return np.array([p[0], -p[2], p[1]])
-
-
-def _view_of(p):
-    p = np.asarray(p, float)
-    d = np.linalg.norm(p)
-    return np.degrees(np.arctan2(p[1], p[0])), np.degrees(np.arcsin(p[2] / d)), d
 
 
 class _Sim:
@@ -141,15 +135,6 @@ def _wait_sim_time(sim, target, what, stall=20.0, cap=300.0):
         time.sleep(0.05)
 
 
-def _preview_camera(frame) -> np.ndarray:
-    """The three.js camera's world position in the preview, in Drake's frame (frame o)."""
-    p = frame.evaluate(
-        "() => { const c = window.viewer.camera; c.updateMatrixWorld();"
-        " return c.getWorldPosition(c.position.clone()).toArray(); }"
-    )
-    return _three_to_drake(p)
-
-
 def _camera_positions(signals, mount_offset):
     """The gimbal pivot (camera) position in world from the logged vehicle state (level flight)."""
     x = signals["vehicle_state"]
@@ -189,28 +174,19 @@ def test_fly_to_view_and_track_in_a_real_browser():
 
             # The preview starts at the real drone's view: frame o azimuth 0.
             deadline = time.monotonic() + 10
-            while abs(_view_of(_preview_camera(frame))[0]) > 1.0 and time.monotonic() < deadline:
+            while abs(view_of(preview_camera_position(frame))[0]) > 1.0 and time.monotonic() < deadline:
                 time.sleep(0.1)
-            az0, el0, d0 = _view_of(_preview_camera(frame))
+            az0, el0, d0 = view_of(preview_camera_position(frame))
             print(f"preview at the drone's view by sim time {_status(sim)['sim_time']:.2f} s: {az0, el0, d0}")
             assert abs(az0) <= 1.0, az0
 
-            # Orbit: three.js turns 360 deg per canvas height of horizontal drag; leftward moves
-            # the camera counter-clockwise seen from above (+azimuth). Then zoom out.
-            height = frame.evaluate("window.viewer.renderer.domElement.clientHeight")
-            box = page.locator("#preview").bounding_box()
-            cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
-            dx = ORBIT_DEG / 360.0 * height
-            page.mouse.move(cx, cy)
-            page.mouse.down()
-            for k in range(1, 6):
-                page.mouse.move(cx - dx * k / 5, cy)
-            page.mouse.up()
+            # Orbit (counter-clockwise seen from above: +azimuth), then zoom out.
+            orbit_preview(page, frame, ORBIT_DEG)
             for _ in range(WHEEL_NOTCHES):
                 page.mouse.wheel(0, 100)
                 time.sleep(0.1)
             time.sleep(0.3)
-            az1, el1, d1 = _view_of(_preview_camera(frame))
+            az1, el1, d1 = view_of(preview_camera_position(frame))
             assert _wrap_deg(az1 - az0) == pytest.approx(ORBIT_DEG, abs=1.5)
             assert d1 / d0 == pytest.approx(0.95**-WHEEL_NOTCHES, rel=0.01)
             assert el1 == pytest.approx(el0, abs=0.5)

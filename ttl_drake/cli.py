@@ -197,6 +197,18 @@ def _clips(args) -> int:
     return 0
 
 
+def _add_ui_arguments(p, what: str, served: str) -> None:
+    """--ui, --host, --port: the same for `simulate` and `fly`."""
+    p.add_argument("--ui", action="store_true", help=f"{what} (flight: !ThroughTheLens)")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help=f"address of the UI {served} (default 127.0.0.1; any other address needs the printed "
+        "access token)",
+    )
+    p.add_argument("--port", type=int, default=8000, help="port of the UI page (default 8000; 0: any free)")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ttl-drake", description="Through-the-lens drone filming on Drake.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -209,18 +221,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--meshcat", action="store_true", help="also show the scene in Meshcat (recording at the end)"
     )
-    p.add_argument(
-        "--ui",
-        action="store_true",
-        help="run in real time with the through-the-lens browser UI as the user (flight: !ThroughTheLens)",
+    _add_ui_arguments(
+        p, "run in real time with the through-the-lens browser UI as the user", "page and its Meshcat"
     )
-    p.add_argument(
-        "--host",
-        default="127.0.0.1",
-        help="address of the UI page and its Meshcat (default 127.0.0.1; any other address needs the "
-        "printed access token)",
-    )
-    p.add_argument("--port", type=int, default=8000, help="port of the UI page (default 8000; 0: any free)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_simulate)
     p = sub.add_parser("localize", help="localize the subject in a recording (frames + camera poses)")
@@ -231,7 +234,11 @@ def main(argv: list[str] | None = None) -> int:
         help="recording folder (format: ttl_drake/localization/offline.py)",
     )
     p.add_argument("--out", default=None, help="output folder (default: RECORDING/localized)")
-    p.add_argument("--log", default=None, help="instead of a recording: a MAVLink telemetry log (.tlog)")
+    p.add_argument(
+        "--log",
+        default=None,
+        help="instead of a recording: a MAVLink telemetry log (.tlog) or an ArduPilot DataFlash log (.bin)",
+    )
     p.add_argument("--video", default=None, help="with --log: the camera's video file")
     p.add_argument(
         "--camera", default=None, help="with --log: camera.json, or an OpenCV calibration file (.yaml/.xml)"
@@ -279,15 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=None)
     p.add_argument("--out", default=None, help="run folder (default: runs/flight)")
     p.add_argument("--wait", type=float, default=10.0, help="seconds to wait for telemetry")
-    p.add_argument(
-        "--ui", action="store_true", help="fly from the through-the-lens browser UI (flight: !ThroughTheLens)"
-    )
-    p.add_argument(
-        "--host",
-        default="127.0.0.1",
-        help="address of the UI (default 127.0.0.1; any other address needs the printed access token)",
-    )
-    p.add_argument("--port", type=int, default=8000, help="port of the UI page (default 8000; 0: any free)")
+    _add_ui_arguments(p, "fly from the through-the-lens browser UI", "page")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_fly)
     p = sub.add_parser("clips", help="list the motion clips (models/motions) with source and licence")

@@ -69,34 +69,29 @@ def _open_log(path: Path):
         raise RecordingError(f"{path}: not a MAVLink or DataFlash log ({type(e).__name__}: {e})") from e
 
 
+def _tlog_row(msg) -> list | None:
+    t = msg.time_boot_ms / 1e3
+    kind = msg.get_type()
+    if kind == "LOCAL_POSITION_NED":
+        return [t, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz]
+    if kind == "ATTITUDE_QUATERNION":
+        return [t, msg.q1, msg.q2, msg.q3, msg.q4]
+    return [t, *msg.q, msg.flags]
+
+
 def read_tlog(path: str | Path) -> TelemetryTrack:
     """LOCAL_POSITION_NED, ATTITUDE_QUATERNION and GIMBAL_DEVICE_ATTITUDE_STATUS of a .tlog; a
     ``RecordingError`` names the file and what is missing."""
-    path = Path(path)
-    log = _open_log(path)
-    rows: dict[str, list] = {name: [] for name in TRACK_TYPES}
-    while True:
-        msg = log.recv_match(type=list(TRACK_TYPES))
-        if msg is None:
-            break
-        kind, t = msg.get_type(), msg.time_boot_ms / 1e3
-        if kind == "LOCAL_POSITION_NED":
-            rows[kind].append([t, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz])
-        elif kind == "ATTITUDE_QUATERNION":
-            rows[kind].append([t, msg.q1, msg.q2, msg.q3, msg.q4])
-        else:
-            rows[kind].append([t, *msg.q, msg.flags])
-    log.close()
-    _check_counts(path, rows)
-    pos, att, gim = (_in_time_order(np.array(rows[name], float)) for name in TRACK_TYPES)
-    # A vehicle-frame gimbal yaw needs the heading at the gimbal's sample.
-    heading = [
-        frames.rpy_world_from_ned_quaternion(_nearest(att[:, 0], att[:, 1:5], t))[2] for t in gim[:, 0]
-    ]
+    pos, att, gim = _read_rows(Path(path), TRACK_TYPES, _tlog_row)
+    # A vehicle-frame gimbal yaw needs the heading at the gimbal's sample (the nearest attitude).
+    nearest = np.clip(np.searchsorted(att[:, 0], gim[:, 0]), 1, len(att) - 1)
+    nearest -= (gim[:, 0] - att[nearest - 1, 0]) < (att[nearest, 0] - gim[:, 0])
     angles = np.array(
         [
-            frames.gimbal_angles_from_device_quaternion(row[1:5], int(row[5]), frames.yaw_world_to_ned(h))
-            for row, h in zip(gim, heading, strict=True)
+            frames.gimbal_angles_from_device_quaternion(
+                row[1:5], int(row[5]), frames.yaw_world_to_ned(frames.rpy_world_from_ned_quaternion(q)[2])
+            )
+            for row, q in zip(gim, att[nearest, 1:5], strict=True)
         ]
     )
     return TelemetryTrack(pos[:, 0], pos[:, 1:4], pos[:, 4:7], att[:, 0], att[:, 1:5], gim[:, 0], angles)
@@ -105,48 +100,44 @@ def read_tlog(path: str | Path) -> TelemetryTrack:
 DATAFLASH_TYPES = ("XKF1", "MNT")
 
 
+def _dataflash_row(msg) -> list | None:
+    t = msg.TimeUS / 1e6
+    if msg.get_type() == "XKF1":
+        if int(msg.C) != 0:
+            return None  # EKF3's other cores
+        q = frames.ned_quaternion_from_euler(*np.radians([msg.Roll, msg.Pitch, msg.Yaw]))
+        return [t, msg.PN, msg.PE, msg.PD, msg.VN, msg.VE, msg.VD, *q]
+    if int(msg.I) != 0:
+        return None  # another mount
+    return [t, frames.yaw_ned_to_world(np.radians(msg.YawE)), np.radians(msg.Pitch)]
+
+
 def read_dataflash(path: str | Path) -> TelemetryTrack:
     """An ArduPilot DataFlash log: EKF3 core 0's XKF1 (PN, PE, PD from the EKF origin, as
     LOCAL_POSITION_NED; VN, VE, VD; Roll, Pitch, Yaw in degrees) and mount 0's MNT (actual Pitch,
     up positive, and YawE, the earth-frame yaw, in degrees), on TimeUS (the boot clock)."""
-    path = Path(path)
-    log = _open_log(path)
-    rows: dict[str, list] = {name: [] for name in DATAFLASH_TYPES}
-    while True:
-        msg = log.recv_match(type=list(DATAFLASH_TYPES))
-        if msg is None:
-            break
-        if msg.get_type() == "XKF1" and int(msg.C) == 0:
-            rpy = np.radians([msg.Roll, msg.Pitch, msg.Yaw])
-            rows["XKF1"].append(
-                [
-                    msg.TimeUS / 1e6,
-                    msg.PN,
-                    msg.PE,
-                    msg.PD,
-                    msg.VN,
-                    msg.VE,
-                    msg.VD,
-                    *frames.ned_quaternion_from_euler(*rpy),
-                ]
-            )
-        elif msg.get_type() == "MNT" and int(msg.I) == 0:
-            yaw_w = frames.yaw_ned_to_world(np.radians(msg.YawE))
-            rows["MNT"].append([msg.TimeUS / 1e6, yaw_w, np.radians(msg.Pitch)])
-    log.close()
-    _check_counts(path, rows)
-    ekf, mount = (_in_time_order(np.array(rows[name], float)) for name in DATAFLASH_TYPES)
+    ekf, mount = _read_rows(Path(path), DATAFLASH_TYPES, _dataflash_row)
     return TelemetryTrack(
         ekf[:, 0], ekf[:, 1:4], ekf[:, 4:7], ekf[:, 0], ekf[:, 7:11], mount[:, 0], mount[:, 1:3]
     )
 
 
-def _check_counts(path: Path, rows: dict[str, list]) -> None:
+def _read_rows(path: Path, types: tuple[str, ...], row_of) -> list[np.ndarray]:
+    """One array per message type, rows ``row_of(msg)`` (None: skipped) in time order; a
+    ``RecordingError`` if any type has fewer than two."""
+    log = _open_log(path)
+    rows: dict[str, list] = {name: [] for name in types}
+    while (msg := log.recv_match(type=list(types))) is not None:
+        row = row_of(msg)
+        if row is not None:
+            rows[msg.get_type()].append(row)
+    log.close()
     missing = [name for name, r in rows.items() if len(r) < 2]
     if missing:
         raise RecordingError(
-            f"{path}: needs at least two of each of {', '.join(rows)}; too few: {', '.join(missing)}"
+            f"{path}: needs at least two of each of {', '.join(types)}; too few: {', '.join(missing)}"
         )
+    return [_in_time_order(np.array(rows[name], float)) for name in types]
 
 
 def _in_time_order(rows: np.ndarray) -> np.ndarray:
@@ -166,28 +157,29 @@ def camera_poses_at(track: TelemetryTrack, times: np.ndarray, mount_offset) -> l
         [RotationMatrix(frames.rotation_from_quaternion(q)) for q in track.attitude_q],
         times,
     )
-    gimbal_yaw = np.unwrap(track.gimbal_angles[:, 0])  # linear in time the short way round
+
+    # Each stream linear in time at once (the gimbal's yaw unwrapped: the short way round).
+    def at(t_samples, values):
+        return np.column_stack([np.interp(times, t_samples, v) for v in np.asarray(values).T])
+
+    p_ned, v_ned = at(track.position_t, track.position_ned), at(track.position_t, track.velocity_ned)
+    gimbal = at(
+        track.gimbal_t, np.column_stack([np.unwrap(track.gimbal_angles[:, 0]), track.gimbal_angles[:, 1]])
+    )
     start = max(track.position_t[0], track.attitude_t[0], track.gimbal_t[0])
     end = min(track.position_t[-1], track.attitude_t[-1], track.gimbal_t[-1])
     poses = []
-    for t, X_body in zip(times, body, strict=True):
+    for i, (t, X_body) in enumerate(zip(times, body, strict=True)):
         if X_body is None or not start - 1e-9 <= t <= end + 1e-9:
             poses.append(None)
             continue
-        p = [np.interp(t, track.position_t, track.position_ned[:, k]) for k in range(3)]
-        v = [np.interp(t, track.position_t, track.velocity_ned[:, k]) for k in range(3)]
         q = frames.quaternion_from_rotation(X_body.rotation().matrix())
-        state = frames.vehicle_state_from_ned(p, v, q, np.zeros(3))  # rates do not move the camera
-        gimbal = [
-            frames.wrap_angle(np.interp(t, track.gimbal_t, gimbal_yaw)),
-            np.interp(t, track.gimbal_t, track.gimbal_angles[:, 1]),
-        ]
-        poses.append(camera_pose(state, np.array(gimbal), mount_offset))
+        state = frames.vehicle_state_from_ned(
+            p_ned[i], v_ned[i], q, np.zeros(3)
+        )  # rates do not move the camera
+        angles = np.array([frames.wrap_angle(gimbal[i, 0]), gimbal[i, 1]])
+        poses.append(camera_pose(state, angles, mount_offset))
     return poses
-
-
-def _nearest(t_samples: np.ndarray, values: np.ndarray, t: float) -> np.ndarray:
-    return values[int(np.argmin(np.abs(t_samples - t)))]
 
 
 OPENCV_SUFFIXES = (".yaml", ".yml", ".xml")
