@@ -66,7 +66,9 @@ def view_direction(p_C: np.ndarray) -> np.ndarray:
 
 
 def depth_ratios(model, data: dict, use_true_2d: bool) -> np.ndarray:
-    """(n,) pelvis depth of the lifted pose placed at the true stature over the true depth."""
+    """(n,) pelvis depth of the lifted pose placed at the true stature over the true depth, as
+    localization sees it: divided by the weights' ``depth_bias`` (``scripts/calibrate_lifter.py``,
+    measured on training windows; 1 for weights without one)."""
     pred = train_lifter.predict_last(model, data, use_true_2d)
     uv = (data["uv_true"] if use_true_2d else data["uv"])[:, -1] - np.array(train_lifter.CENTER)
     truth = sk.mid_hip(data["p_C"][:, -1])[:, 2]
@@ -74,7 +76,7 @@ def depth_ratios(model, data: dict, use_true_2d: bool) -> np.ndarray:
     for i in range(len(pred)):
         try:
             T = subject_reference(uv[i], pred[i], data["focal"][i], data["focal"][i]) * data["stature"][i]
-            out[i] = T[2] / truth[i]
+            out[i] = T[2] / truth[i] / getattr(model, "depth_bias", 1.0)
         except ValueError:
             pass  # no positive weak-perspective scale: counted as a failure below
     return out

@@ -32,7 +32,8 @@ import numpy as np
 CLIPS = ("walk", "run", "dance_a", "dance_b", "jump", "kick", "punch", "spin", "spinkick")
 DISTANCES = (3.0, 5.0, 7.0, 9.0, 11.0)
 FULL_DISTANCES = tuple(float(d) for d in range(3, 12))
-METHODS = ("anchored", "least_squares", "eq5")
+METHODS = ("errors_in_variables", "anchored", "least_squares", "eq5")  # scale_math.SCALE_METHODS
+DEFAULT_METHOD = "errors_in_variables"  # the ScaleEstimator's
 
 
 def trial_configs(fig: int, trials: int, distances, subjects) -> list[dict]:
@@ -150,10 +151,11 @@ def held_out_subjects(corpus: Path) -> list[tuple[str, str]]:
 
 def _print(table, fig):
     print(
-        "\nmedian localization error [m] (anchored / Eq. 4 least squares / Eq. 5), median |height error| [m]"
+        "\nmedian localization error [m] (errors in variables / anchored / Eq. 4 least squares / Eq. 5),"
+        " median |height error| [m]"
     )
     for row in table:
-        methods = [row[m] for m in ("anchored", "least_squares", "eq5")]
+        methods = [row[m] for m in METHODS]
         errors = " / ".join(f"{m['median_error_m']:.3f}" for m in methods)
         heights = " / ".join(f"{m['median_height_error_m']:.3f}" for m in methods)
         print(
@@ -162,10 +164,10 @@ def _print(table, fig):
         )
     if fig == 3:
         key = [r for r in table if r["displacement"] == 1.2 and r["nav_noise"] == 0.12]
-        near = max(r["anchored"]["median_error_m"] for r in key if r["distance"] <= 7)
-        far = [r["anchored"]["median_error_m"] for r in key if r["distance"] == 11][0]
-        h5 = [r["anchored"]["median_height_error_m"] for r in key if r["distance"] == 5][0]
-        print("\nTargets (1.2 m displacement, 0.12 m noise, static subject, anchored estimator):")
+        near = max(r[DEFAULT_METHOD]["median_error_m"] for r in key if r["distance"] <= 7)
+        far = [r[DEFAULT_METHOD]["median_error_m"] for r in key if r["distance"] == 11][0]
+        h5 = [r[DEFAULT_METHOD]["median_height_error_m"] for r in key if r["distance"] == 5][0]
+        print(f"\nTargets (1.2 m displacement, 0.12 m noise, static subject, {DEFAULT_METHOD}):")
         paper = "(paper: < 1.0 m within 7 m, real scenes)"
         print(f"  median error at 3-7 m: {near:.3f} m   target <= 0.3 m   {paper}")
         print(f"  median error at 11 m:  {far:.3f} m   target <= 0.6 m")
@@ -186,7 +188,7 @@ def _plot(table, fig, filename):
                 rows = [r for r in table if r["displacement"] == disp and r["nav_noise"] == noise]
                 ax.plot(
                     [r["distance"] for r in rows],
-                    [r["anchored"]["median_error_m"] for r in rows],
+                    [r[DEFAULT_METHOD]["median_error_m"] for r in rows],
                     "o-",
                     label=f"noise {noise:.2f} m",
                 )
@@ -199,7 +201,7 @@ def _plot(table, fig, filename):
             rows = [r for r in table if r["moving_radius"] == radius]
             ax.plot(
                 [r["distance"] for r in rows],
-                [r["anchored"]["median_error_m"] for r in rows],
+                [r[DEFAULT_METHOD]["median_error_m"] for r in rows],
                 "o-",
                 label=f"radius {radius} m",
             )

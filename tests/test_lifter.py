@@ -222,6 +222,7 @@ def test_pose_lifter_system(shipped):
         assert not feed(det).valid, f"valid after only {k + 1} detections"
     pose = feed(dets[W - 1])
     assert pose.valid and pose.time == pytest.approx(dets[W - 1].time)
+    assert pose.depth_bias == shipped.depth_bias  # localization divides by the weights' own
     np.testing.assert_allclose(pose.joints.mean(axis=0), 0.0, atol=1e-9)
     # One frame of a held-out clip: a looser bound than the averages above.
     assert scaled_mpjpe(pose.joints, p_C[W - 1]) < 0.110
@@ -258,3 +259,22 @@ def test_pose_lifter_gap_restarts_window(shipped):
     port.FixValue(context, late[W - 1])
     sim.AdvanceTo(late[W - 1].time + 1.0 / rate - 1e-4)
     assert out.Eval(context).valid
+
+
+def test_depth_bias_travels_with_the_weights(tmp_path):
+    # Older files have none (1.0); a stored one is read back; an implausible one is refused.
+    path = tmp_path / "lifter.pt"
+    model = Seq2SeqLifter(hidden_size=16)
+    save_lifter(model, path)
+    assert load_lifter(path).depth_bias == 1.0
+    data = torch.load(path, weights_only=True)
+    del data["config"]["depth_bias"]
+    torch.save(data, path)
+    assert load_lifter(path).depth_bias == 1.0
+    model.depth_bias = 1.039
+    save_lifter(model, path)
+    assert load_lifter(path).depth_bias == pytest.approx(1.039)
+    data["config"]["depth_bias"] = 3.0
+    torch.save(data, path)
+    with pytest.raises(ValueError, match="depth_bias"):
+        load_lifter(path)

@@ -134,3 +134,31 @@ def test_localizer_waits_for_a_valid_scale():
     context = _run(dut, poses, history, no_scale)
     loc = dut.GetOutputPort("localization").Eval(context)
     assert loc[LOC_STATUS] == LocalizationStatus.INITIALIZING
+
+
+def test_depth_bias_corrects_the_height_and_leaves_the_place_alone():
+    # A lifter whose pose sits c too far per metre of stature (Skeleton3d.depth_bias = c): the
+    # reference point is divided by c, so the camera baseline over its change (alpha) grows by c,
+    # and alpha x reference, the subject's place, is unchanged (Eq. 6).
+    c = 1.04
+    poses, history, pelvis = _views(height=1.75)
+    biased = [
+        Skeleton3d(joints=p.joints, valid=True, time=p.time, source=p.source, depth_bias=c) for p in poses
+    ]
+    heights = []
+    for run in (poses, biased):
+        dut = ScaleEstimator(K, PERIOD)
+        heights.append(dut.GetOutputPort("scale").Eval(_run(dut, run, history))[SCALE_HEIGHT])
+    assert heights[1] == pytest.approx(c * heights[0], rel=1e-6)
+    places = []
+    for run, height in zip((poses, biased), heights, strict=True):
+        dut = SubjectLocalizer(K, PERIOD)
+
+        def fix_scale(context, dut=dut, height=height):
+            dut.GetInputPort("scale").FixValue(context, [height, height, 1.0, 0.0, 1.0])
+
+        places.append(
+            dut.GetOutputPort("localization").Eval(_run(dut, run, history, fix_scale))[LOC_POSITION]
+        )
+    np.testing.assert_allclose(places[1], places[0], atol=1e-6)
+    assert np.linalg.norm(places[0] - pelvis) < 0.05

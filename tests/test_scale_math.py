@@ -9,6 +9,7 @@ from ttl_drake.localization.scale_math import (
     normalized_stature,
     scale_anchored,
     scale_eq5,
+    scale_errors_in_variables,
     scale_least_squares,
     scale_ratios,
     scale_with_smoothness,
@@ -89,7 +90,9 @@ def test_flipped_pose_is_rejected():
         weak_perspective_translation(-_project(P_C), sk.normalize_pose(P_C), F, F)
 
 
-@pytest.mark.parametrize("estimator", [scale_anchored, scale_least_squares, scale_eq5])
+@pytest.mark.parametrize(
+    "estimator", [scale_errors_in_variables, scale_anchored, scale_least_squares, scale_eq5]
+)
 def test_exact_scale_and_position_from_noise_free_weak_projections(estimator):
     R_w, T_hat, T_w, _, alpha_true, centre = _sideways_frames(5.0, weak=True)
     alpha = estimator(R_w, T_hat, T_w)
@@ -164,7 +167,9 @@ def test_no_camera_motion_invalidates_the_window():
 def test_noisy_ratios_fail_the_variance_check():
     R_w, T_hat, T_w, statures, _, _ = _sideways_frames(5.0, nav_noise=0.6, seed=3)
     assert np.var(scale_ratios(R_w, T_hat, T_w)) > 0.4
-    est = estimate_scale(R_w, T_hat, T_w, statures)
+    # The ratio variance is the window's, whatever the estimator; anchored's alpha here is in the
+    # height range, so the variance is what rejects the window.
+    est = estimate_scale(R_w, T_hat, T_w, statures, method="anchored")
     assert not est.valid and "variance" in est.reason
     # A clean window passes the same check.
     R_w, T_hat, T_w, statures, _, _ = _sideways_frames(5.0, nav_noise=0.02, px_noise=1.0, seed=3)
@@ -180,6 +185,49 @@ def test_anchored_beats_per_step_estimators_under_pixel_noise():
     medians = {f.__name__: np.median(e) for f, e in errors.items()}
     assert medians["scale_anchored"] < 0.05
     assert medians["scale_anchored"] < min(medians["scale_least_squares"], medians["scale_eq5"])
+
+
+def _with_depth_noise(T_hat, share, rng):
+    """Each frame's reference point moved along its camera ray by share x its range (the lifted
+    pose's depth error: T_hat = gamma (x, y, 1) scales as a whole with the depth gamma)."""
+    return T_hat * (1.0 + rng.normal(0, share, (len(T_hat), 1)))
+
+
+def test_depth_noise_biases_the_anchored_scale_low_by_the_attenuation_factor():
+    # Errors in the regressor q_t = R_t T_hat_t shrink least squares by S / (S + N): S the signal's
+    # sum of squares about its mean, N the noise's, (n - 1) x its per-frame variance (worked by
+    # hand from E[sum |q - q_bar|^2]). The errors-in-variables estimate has no such bias.
+    ratios = {"anchored": [], "eiv": [], "predicted": []}
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        R_w, T_hat, T_w, _, alpha_true, _ = _sideways_frames(5.0, weak=True, seed=seed)
+        q_clean = np.einsum("tij,tj->ti", R_w, T_hat)
+        signal = np.sum((q_clean - q_clean.mean(axis=0)) ** 2)
+        noise = (len(T_hat) - 1) * np.mean(np.sum(q_clean**2, axis=1)) * 0.05**2
+        noisy = _with_depth_noise(T_hat, 0.05, rng)
+        T_nav = T_w + rng.normal(0, 0.04, T_w.shape)
+        ratios["anchored"].append(scale_anchored(R_w, noisy, T_nav) / alpha_true)
+        ratios["eiv"].append(scale_errors_in_variables(R_w, noisy, T_nav, nav_sigma=0.04) / alpha_true)
+        ratios["predicted"].append(signal / (signal + noise))
+    median = {k: float(np.median(v)) for k, v in ratios.items()}
+    assert median["predicted"] < 0.85  # the case matters: a 1.2 m baseline at 5 m
+    assert median["anchored"] == pytest.approx(median["predicted"], abs=0.04)
+    assert median["eiv"] == pytest.approx(1.0, abs=0.03)
+
+
+def test_errors_in_variables_tolerates_misjudged_noise():
+    # Twice the depth noise it assumes (10 % against 5 %), and no navigation noise where it
+    # assumes 0.04 m: it errs low by about a tenth (under-weighting the regressor's noise), where
+    # least squares loses two thirds.
+    eiv, anchored = [], []
+    for seed in range(40):
+        rng = np.random.default_rng(100 + seed)
+        R_w, T_hat, T_w, _, alpha_true, _ = _sideways_frames(5.0, weak=True, seed=seed)
+        noisy = _with_depth_noise(T_hat, 0.10, rng)
+        eiv.append(scale_errors_in_variables(R_w, noisy, T_w, nav_sigma=0.04) / alpha_true)
+        anchored.append(scale_anchored(R_w, noisy, T_w) / alpha_true)
+    assert 0.85 < np.median(eiv) < 1.0
+    assert np.median(anchored) < 0.4
 
 
 def test_camera_travel_is_the_windows_spread_not_its_first_to_last_distance():

@@ -44,6 +44,7 @@ from ttl_drake.control.tracking_controller import TrackingController, Trajectory
 from ttl_drake.geometry import rotation_z
 from ttl_drake.localization.camera_pose_history import CameraPoseHistory
 from ttl_drake.localization.localizer import LOC_SIZE, SCALE_SIZE, ScaleEstimator, SubjectLocalizer
+from ttl_drake.localization.scale_math import DEFAULT_NAV_SIGMA
 from ttl_drake.localization.subject_filter import SubjectStateEstimator
 from ttl_drake.motion.human_motion import HumanMotion
 from ttl_drake.perception.detector import ProjectedKeypointDetector, SkeletonDetector2D
@@ -288,6 +289,9 @@ def _AddPipeline(
             loc_spec.window_duration,
             loc_spec.method,
             times["scale"][0],
+            # The scale estimator weighs the navigation's noise: the simulated noise when there
+            # is any, else what a GNSS/EKF position is good for between frames.
+            nav_sigma=max(loc_spec.nav_noise_std, DEFAULT_NAV_SIGMA),
         ),
     )
     builder.Connect(pose_3d, scale.GetInputPort("pose_3d_normalized"))

@@ -18,6 +18,7 @@ from pydrake.common.yaml import yaml_load, yaml_load_typed
 from pydrake.systems.analysis import SimulatorConfig
 
 from ttl_drake.hardware.config import CheckMavlinkVehicle, MavlinkVehicle
+from ttl_drake.localization.scale_math import SCALE_METHODS
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "diagrams" / "default.yaml"
 
@@ -235,8 +236,10 @@ class LocalizationSpec:
     # Frames per scale window and the window's time span (paper: 15 frames in 2 s).
     window_size: int = _bounded(15, 3, 200)
     window_duration: float = _bounded(2.0, 0.2, 30.0)
-    # "anchored" (Eq. 4 over the whole window), "least_squares" (Eq. 4) or "eq5".
-    method: str = "anchored"
+    # "errors_in_variables" (Eq. 1 for a standing subject, with the noise of the lifted depth and
+    # of the navigation: unbiased), "anchored" (Eq. 4 over the whole window, biased low by the
+    # depth noise), "least_squares" (Eq. 4) or "eq5" (the paper's ratio mean).
+    method: str = "errors_in_variables"
     # Standard deviation of the navigation position noise [m] (paper Fig. 3: 0-0.12).
     nav_noise_std: float = _bounded(0.0, 0.0, 5.0)
     # Rate of the navigation estimate [s].
@@ -417,8 +420,8 @@ def _check_rules(s: Scenario):
     detector = s.perception.detector
     if isinstance(detector, BlazePoseDetector) and detector.mode not in ("crop", "downscale"):
         yield f"perception.detector.mode = {detector.mode!r} must be 'crop' or 'downscale'"
-    if s.localization.method not in ("anchored", "least_squares", "eq5"):
-        yield f"localization.method = {s.localization.method!r} must be 'anchored', 'least_squares' or 'eq5'"
+    if s.localization.method not in SCALE_METHODS:
+        yield f"localization.method = {s.localization.method!r} must be one of {', '.join(SCALE_METHODS)}"
     if s.budget.preset not in ("paper", "measured", "custom"):
         yield f"budget.preset = {s.budget.preset!r} must be 'paper', 'measured' or 'custom'"
     if s.budget.preset == "custom":

@@ -19,7 +19,9 @@ import numpy as np
 from ttl_drake import skeleton as sk
 from ttl_drake.geometry import rotation_z
 from ttl_drake.localization.scale_math import (
+    DEFAULT_NAV_SIGMA,
     SCALE_METHODS,
+    scale_of,
     subject_position,
     subject_reference,
 )
@@ -89,11 +91,14 @@ def run_trial(trial: Trial, lifter=None) -> dict:
 
         windows = np.stack([uv[k - window + 1 : k + 1] for k in range(window - 1, n)])
         P_hat = lift_windows(lifter, windows)
-    T_hat = np.array([subject_reference(u - [CX, CY], P, F, F) for u, P in zip(uv[last], P_hat, strict=True)])
+    depth_bias = 1.0 if lifter is None else lifter.depth_bias  # Skeleton3d.depth_bias
+    T_hat = np.array(
+        [subject_reference(u - [CX, CY], P, F, F) / depth_bias for u, P in zip(uv[last], P_hat, strict=True)]
+    )
     R_w, T_w = np.array(R_w)[last], np.array(T_w)[last]
     results = {}
-    for name, method in SCALE_METHODS.items():
-        alpha = method(R_w, T_hat, T_w)
+    for name in SCALE_METHODS:
+        alpha = scale_of(name, R_w, T_hat, T_w, max(trial.nav_noise, DEFAULT_NAV_SIGMA))
         p = subject_position(alpha, R_w[-1], T_hat[-1], T_w[-1])
         results[name] = (
             float(np.linalg.norm(p - centres[-1])),

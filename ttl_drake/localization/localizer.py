@@ -17,6 +17,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ttl_drake.localization.camera_pose_history import PoseHistory
 from ttl_drake.localization.scale_math import (
+    DEFAULT_NAV_SIGMA,
     camera_travel,
     estimate_scale,
     normalized_stature,
@@ -68,7 +69,7 @@ def observe(pose: Skeleton3d, history: PoseHistory, K: np.ndarray) -> tuple[Obse
         return None, f"no finite navigation pose at t = {pose.time:.3f} s"
     p_v = skeleton.uv - K[:2, 2]
     try:
-        T_hat = subject_reference(p_v, pose.joints, K[0, 0], K[1, 1])
+        T_hat = subject_reference(p_v, pose.joints, K[0, 0], K[1, 1]) / pose.depth_bias
     except ValueError as e:
         return None, str(e)
     stature = normalized_stature(pose.joints)
@@ -121,9 +122,10 @@ class ScaleEstimator(LeafSystem):
         period: float,
         window_size: int = 15,
         window_duration: float = 2.0,
-        method: str = "anchored",
+        method: str = "errors_in_variables",
         offset: float = 0.0,
         min_step: float | None = None,
+        nav_sigma: float = DEFAULT_NAV_SIGMA,
     ):
         super().__init__()
         self._K = np.asarray(K, float)
@@ -131,6 +133,7 @@ class ScaleEstimator(LeafSystem):
         self._min_spacing = 0.9 * window_duration / (window_size - 1)
         self._min_step = min_step
         self._method = method
+        self._nav_sigma = nav_sigma
         self._pose = self.DeclareAbstractInputPort("pose_3d_normalized", AbstractValue.Make(Skeleton3d()))
         self._history = self.DeclareAbstractInputPort(
             "camera_pose_history", AbstractValue.Make(PoseHistory())
@@ -197,7 +200,13 @@ class ScaleEstimator(LeafSystem):
         T_hat = np.array([o.T_hat for o in window])
         T_w = np.array([o.p_WC for o in window])
         est = estimate_scale(
-            R, T_hat, T_w, np.ones(len(window)), self._method, [o.unit_std_stature for o in window]
+            R,
+            T_hat,
+            T_w,
+            np.ones(len(window)),
+            self._method,
+            [o.unit_std_stature for o in window],
+            self._nav_sigma,
         )
         record = (window[-1].time, est.alpha, est.height, est.valid, est.reason)
         if not est.valid:

@@ -101,6 +101,9 @@ class Seq2SeqLifter(nn.Module):
         self.num_layers = int(num_layers)
         self.use_observed_mask = bool(use_observed_mask)
         self.decoder_sees_2d = bool(decoder_sees_2d)
+        # Measured after training on training windows (scripts/calibrate_lifter.py), not learned:
+        # the pelvis depth ratio of the lifted pose at the true stature (Skeleton3d.depth_bias).
+        self.depth_bias = 1.0
         in_size = NUM_JOINTS * 2 + (NUM_JOINTS if self.use_observed_mask else 0)
         out_size = NUM_JOINTS * 3
         self.encoder = nn.LSTM(in_size, hidden_size, num_layers, batch_first=True)
@@ -179,7 +182,12 @@ def lift_window(
 
 def save_lifter(model: Seq2SeqLifter, path: str | Path, training: dict | None = None) -> None:
     """Writes ``{"config": ..., "state_dict": ...}`` (float32 tensors, plain-type config)."""
-    config = dict(model.config(), joint_names=list(JOINT_NAMES), training=dict(training or {}))
+    config = dict(
+        model.config(),
+        joint_names=list(JOINT_NAMES),
+        training=dict(training or {}),
+        depth_bias=float(model.depth_bias),
+    )
     state = {k: v.detach().to(torch.float32).clone() for k, v in model.state_dict().items()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -220,6 +228,9 @@ def load_lifter(path: str | Path | None = None) -> Seq2SeqLifter:
         raise ValueError(
             f"lifter weights {path}: tensors do not match the config {model.config()}: {e}"
         ) from e
+    model.depth_bias = float(config.get("depth_bias", 1.0))
+    if not 0.5 < model.depth_bias < 2.0:
+        raise ValueError(f"lifter weights {path}: depth_bias {model.depth_bias} outside 0.5-2")
     model.eval()
     return model
 
@@ -374,8 +385,20 @@ class PoseLifter(LeafSystem):
         if accepted and new_memory.times.size == self._window:
             joints = lift_window(self._model, new_memory.uv, new_memory.observed)
             # The detection travels with its pose: localization needs the pair (Eq. 2-3).
-            pose = Skeleton3d(joints=joints, valid=True, time=float(new_memory.times[-1]), source=detection)
+            pose = Skeleton3d(
+                joints=joints,
+                valid=True,
+                time=float(new_memory.times[-1]),
+                source=detection,
+                depth_bias=self._model.depth_bias,
+            )
         elif new_memory.times.size < self._window and pose.valid:
             # The window was cleared (too many misses, or a gap): the old pose no longer holds.
-            pose = Skeleton3d(joints=pose.joints, valid=False, time=pose.time, source=pose.source)
+            pose = Skeleton3d(
+                joints=pose.joints,
+                valid=False,
+                time=pose.time,
+                source=pose.source,
+                depth_bias=pose.depth_bias,
+            )
         state.get_mutable_abstract_state(self._pose_index).set_value(pose)

@@ -47,9 +47,14 @@ class Skeleton3d:
         valid: False until the lifter has a full window of complete 2D skeletons.
         time: capture time of the newest 2D skeleton it was lifted from [s].
         source: that newest 2D skeleton (localization needs the pair, Eq. 2-3).
+        depth_bias: the lifter's measured pelvis depth ratio (its pose placed at the true
+            stature, over the truth; ``scripts/calibrate_lifter.py``): the lifted bones come out
+            short against the pose's spread, so its depth per metre of stature is too far by
+            this factor, and localization divides it out. 1 for a true pose.
     """
 
     joints: np.ndarray = field(default_factory=lambda: _nan((NUM_JOINTS, 3)))
     valid: bool = False
     time: float = float("nan")
     source: Skeleton2d | None = None
+    depth_bias: float = 1.0
