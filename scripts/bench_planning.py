@@ -162,19 +162,36 @@ def main() -> None:
     plan_clarabel_ms, plan_clarabel = _median_ms(
         lambda: plan_min_snap(waypoints, start, 0.0, solver="clarabel"), repeats
     )
+    cached_ms, _ = _median_ms(lambda: solve_min_snap(durations, waypoints, start, solver=clarabel), repeats)
+    # A replan in flight: the drone already moving (0.6 m/s along, 0.3 m/s sideways, accelerating),
+    # so each stretch of the feasibility loop needs a new solve.
+    moving = np.array([[-0.1, 0.6, 0.3, 0.2], [0.3, 0.2, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    moving_ms, plan_moving = _median_ms(
+        lambda: plan_min_snap(waypoints, moving, 0.0, solver="clarabel"), repeats
+    )
 
     rows = [
         ("solve_min_snap: MathematicalProgram + Solve (documented path)", program_ms),
         ("  of which: numpy Q, A (min_snap_qp + kron)", parts[0]),
         ("  of which: building the MathematicalProgram", parts[1]),
         (f"  of which: Solve -> {solver_name} ({num_vars} vars, {num_rows} equalities)", parts[2]),
-        ("  (for comparison: the same program given to ClarabelSolver().Solve, sparse IPM)", clarabel_ms),
+        ("  (for comparison: a fresh program given to ClarabelSolver().Solve, sparse IPM)", clarabel_ms),
+        ("solve_min_snap + ClarabelSolver: the cached program updated and solved", cached_ms),
         ("solve_min_snap_kkt: numpy KKT fast path (same QP)", fast_ms),
         (f"plan_min_snap, program path ({plan.iterations} solves + checks + PiecewisePolynomial)", plan_ms),
-        (f"plan_min_snap, program + Clarabel ({plan_clarabel.iterations} solves + ...)", plan_clarabel_ms),
+        (
+            f"plan_min_snap, program + Clarabel, the planner's default, from rest ({plan_clarabel.iterations}"
+            " timings, one solve: a stretch from rest keeps the solution)",
+            plan_clarabel_ms,
+        ),
         (
             f"plan_min_snap, KKT path ({plan_fast.iterations} solves + checks + PiecewisePolynomial)",
             plan_fast_ms,
+        ),
+        (
+            f"plan_min_snap, program + Clarabel, from a moving start ({plan_moving.iterations} timings,"
+            " a solve each)",
+            moving_ms,
         ),
     ]
     peer = _minsnap_trajectories(waypoints, durations, start)
@@ -184,9 +201,17 @@ def main() -> None:
         version = importlib.metadata.version("minsnap-trajectories")
         rows.append((f"minsnap-trajectories {version} generate_trajectory (closed-form)", peer_ms))
 
-    print(f"\n{'measurement':<88} {'ours ms':>9} {'target':>7} {'paper':>7}")
+    print(f"\n{'measurement':<100} {'ours ms':>9} {'target':>7} {'paper':>7}")
     for label, value in rows:
-        print(f"{label:<88} {value:9.3f} {TARGET_MS:7.1f} {PAPER_MS:7.2f}")
+        print(f"{label:<100} {value:9.3f} {TARGET_MS:7.1f} {PAPER_MS:7.2f}")
+    if peer is not None:
+        for label, value in (("from rest", plan_clarabel_ms), ("from a moving start", moving_ms)):
+            target = "meets" if value <= TARGET_MS else "misses"
+            peer_verdict = "faster" if value < peer_ms else "slower"
+            print(
+                f"planner's full plan {label}: {value:.3f} ms: {target} the target {TARGET_MS} ms;"
+                f" {peer_verdict} than the peer's single solve ({peer_ms:.3f} ms, x{peer_ms / value:.1f})"
+            )
 
     ours = trajectory_from_coefficients(coefficients, durations)
     times = np.linspace(0.0, durations.sum(), 400)

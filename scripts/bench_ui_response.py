@@ -10,7 +10,7 @@ view" --clicks times. For each click:
 * latched -> trajectory: simulated time from the latched command to the start of the trajectory it
   caused (the run summary's planning ``responses``: mapper and planner periods and latencies),
 
-and their sum, printed beside the target (<= 50 ms) and the paper's (~300 ms). Without Chromium
+and their sum, printed beside the target (<= 33 ms, issue 12) and the paper's (~300 ms). Without Chromium
 (or with --http) the clicks are posted by plain HTTP instead, from the moment of the post.
 
     python scripts/bench_ui_response.py [--clicks 8] [--preset measured] [--http]
@@ -32,9 +32,10 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+from ttl_drake.diagrams import COMMAND_POLL_PERIOD  # noqa: E402
 from ttl_drake.ui.browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
 
-TARGET_S, PAPER_S = 0.050, 0.300
+TARGET_S, PAPER_S = 0.033, 0.300
 SPACING = 2.0  # simulated seconds between clicks
 # The status the script waits on is refreshed at camera frames, and the pipeline runs once per
 # frame: a random pause before each click keeps the clicks from locking to one phase of the frame.
@@ -173,8 +174,9 @@ def main():
             f"  (target <= {1e3 * TARGET_S:.0f} ms; paper ~{1e3 * PAPER_S:.0f} ms)"
         )
     print(
-        "latched->traj is the pipeline in simulated time: the viewpoint mapper's next once-per-frame update"
-        " (0-33 ms at 30 fps) + its latency + the planner's latency (measured preset)"
+        "latched->traj is the pipeline in simulated time: the mapper's and the planner's command polls"
+        f" ({1e3 * COMMAND_POLL_PERIOD:.0f} ms each, no wait for a camera frame) + the mapper's latency"
+        " + the planner's latency (the preset's)"
     )
 
 

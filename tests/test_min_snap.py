@@ -529,3 +529,42 @@ def test_planner_holds_when_the_request_is_infeasible():
     np.testing.assert_allclose(
         trajectory.value(0.0).ravel(), hover_trajectory([4.0, 0.0, 2.0], math.pi, 0.0).value(0.0).ravel()
     )
+
+
+def _coefficients_at(durations, waypoints, start):
+    return solve_min_snap_kkt(durations, waypoints, start)
+
+
+def test_cached_programs_answer_each_layout_like_a_fresh_solve():
+    # One program per layout, updated per call: alternating layouts (10 segments from rest, 3
+    # segments from a moving start, a knot without a waypoint) and numbers must never leak from
+    # one call into the next. The reference is the independent numpy KKT solve.
+    from pydrake.solvers import ClarabelSolver
+
+    rng = np.random.default_rng(4)
+    for trial in range(6):
+        m = (10, 3, 4)[trial % 3]
+        waypoints = np.cumsum(rng.normal(0, 1.0, (m + 1, 4)), axis=0)
+        start = np.zeros((3, 4)) if m == 10 else rng.normal(0, 0.5, (3, 4))
+        if m == 4:
+            waypoints[2] = np.nan
+        durations = rng.uniform(0.5, 2.0, m)
+        ours, cost, _ = solve_min_snap(durations, waypoints, start, solver=ClarabelSolver())
+        reference, reference_cost = _coefficients_at(durations, waypoints, start)
+        np.testing.assert_allclose(ours, reference, atol=1e-6 * np.abs(reference).max())
+        assert cost == pytest.approx(reference_cost, rel=1e-6)
+
+
+def test_a_stretch_from_rest_reuses_the_first_solution_exactly():
+    # From rest the stretched problem's solution in normalized time is the first one (Q, A and
+    # the right-hand side are unchanged): the plan must equal a solve at its final times.
+    waypoints = np.array([[0, 0, 2, 0], [3, 0, 2, 0], [6, 1, 3, 0.5]], float)
+    result = plan_min_snap(waypoints, np.zeros((3, 4)), solver="clarabel")
+    assert result.iterations > 1  # the case needs stretching
+    reference, reference_cost = solve_min_snap_kkt(result.segment_times, waypoints, np.zeros((3, 4)))
+    expected = trajectory_from_coefficients(reference, result.segment_times)
+    times = np.linspace(0, result.segment_times.sum(), 50)
+    np.testing.assert_allclose(
+        result.trajectory.vector_values(times), expected.vector_values(times), atol=1e-6
+    )
+    assert result.cost == pytest.approx(reference_cost, rel=1e-6)

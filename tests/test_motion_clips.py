@@ -284,3 +284,16 @@ def test_runtime_does_not_import_pybullet():
     repo = Path(__file__).resolve().parents[1]
     out = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_a_walk_can_start_after_standing_still():
+    # Stands at the first waypoint until start_s, then covers speed x (t - start_s) of the path.
+    from ttl_drake.motion.clips import load_clip
+    from ttl_drake.motion.human_motion import RootPath
+    from ttl_drake.scenario import WalkPath
+
+    path = RootPath(WalkPath(waypoints=[[0.0, 0.0], [10.0, 0.0]], speed=0.5, start_s=4.0), load_clip("walk"))
+    for t in (0.0, 2.0, 4.0):
+        np.testing.assert_allclose(path.position_and_heading(t)[0], [0.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(path.position_and_heading(6.0)[0], [1.0, 0.0, 0.0], atol=1e-12)
+    assert path.position_and_heading(1.0)[1] == pytest.approx(0.0)  # facing along the path

@@ -293,6 +293,13 @@ def test_planning_responses_pair_each_command_with_its_own_trajectory():
         {"command_time": 1.0, "request": 5, "response_s": 0.35},
         {"command_time": 3.15, "request": 6, "response_s": 0.3},
     ]
+    # With the plan's own start time logged (the planner polls faster than the log samples):
+    # request 5 was planned at 1.12 s and flew from 1.17 s, request 6 from 3.21 s.
+    starts = np.where(active == 5, 1.17, np.where(active == 6, 3.21, np.nan))
+    assert planning_responses(dict(signals, plan_status_start_time=starts)) == [
+        {"command_time": 1.0, "request": 5, "response_s": 0.17},
+        {"command_time": 3.15, "request": 6, "response_s": 0.06},
+    ]
 
 
 def test_vehicle_status_lines_and_banners_by_hand():

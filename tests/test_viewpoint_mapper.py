@@ -18,13 +18,13 @@ SUBJECT = np.array([0.0, 0.0, 0.95])
 CAMERA = np.array([5.0, 0.0, 2.0])  # east of the subject, looking west
 
 
-def _setup(localized=True, nav_ok=True, command=None):
+def _setup(localized=True, nav_ok=True, command=None, **mapper):
     R = camera_rotation(*look_angles(CAMERA, SUBJECT)).matrix()
     p = CAMERA if nav_ok else np.full(3, np.nan)
     history = PoseHistory().appended(0.0, R, p, 100).appended(50.0, R, p, 100)
     body = retarget_height(load_clip("walk"), 1.8).positions[0]
     pose = Skeleton3d(joints=sk.normalize_pose((body - CAMERA) @ R), valid=True, time=0.0)
-    dut = ViewpointMapper(period=0.1, fov_y=FOV, init_start=0.0)
+    dut = ViewpointMapper(**{"period": 0.1, "fov_y": FOV, "init_start": 0.0, **mapper})
     context = dut.CreateDefaultContext()
     status = LocalizationStatus.LOCALIZED if localized else LocalizationStatus.INITIALIZING
     dut.GetInputPort("localization").FixValue(context, [*SUBJECT, 1.8, status, 0.0])
@@ -166,3 +166,60 @@ def test_tracking_moves_the_view_with_the_subject():
     assert np.linalg.norm(last.camera_position_W - (first.camera_position_W + step)) <= 0.15 + 1e-6
     assert np.cos(last.camera_yaw - first.camera_yaw) == pytest.approx(1.0)
     np.testing.assert_allclose(last.subject_position_W, SUBJECT + step)
+
+
+def _published_at(dut, context, command, until):
+    """Fixes ``command`` at 1.03 s (between the 0.1 s frames) and returns the time its request first
+    shows on ``viewpoint_request`` (stepping 1 ms), and that request."""
+    simulator = Simulator(dut, context)
+    simulator.AdvanceTo(1.03)
+    before = dut.GetOutputPort("viewpoint_request").Eval(context).request_id
+    dut.GetInputPort("user_command").FixValue(context, command)
+    for t in np.arange(1.031, until, 0.001):
+        simulator.AdvanceTo(t)
+        request = dut.GetOutputPort("viewpoint_request").Eval(context)
+        if request.request_id != before:
+            return t, request
+    return None, None
+
+
+def test_a_command_between_frames_is_applied_at_once_and_published_after_the_latency():
+    view = UserCommand("view", azimuth_deg=90.0, command_id=0)
+    # Frame updates only: the command waits for the next frame (1.1 s).
+    dut, context = _setup()
+    t, _ = _published_at(dut, context, view, 1.2)
+    assert t == pytest.approx(1.1, abs=1.5e-3)
+    # Polled every 2 ms with a 10 ms stage latency: issued at the first poll from 1.03 s on (1.03
+    # itself, a poll instant: Drake runs its events at the start of the next step), published at
+    # the first poll 10 ms later (1.04), never before.
+    dut, context = _setup(command_period=0.002, latency=0.01)
+    t, request = _published_at(dut, context, view, 1.2)
+    assert 1.04 - 1e-6 <= t <= 1.042 + 1e-6
+    assert request.time == pytest.approx(1.03, abs=1e-9)
+    d = CAMERA - SUBJECT  # the same Eq. 7 view as from a frame update (worked out by hand above)
+    np.testing.assert_allclose(
+        request.camera_position_W, SUBJECT + [0.0, np.hypot(d[0], d[1]), d[2]], atol=1e-6
+    )
+
+
+def test_the_command_poll_leaves_the_frame_filters_alone():
+    # Tracking's velocity filter and the heading filter run on the frame period only: the same
+    # run with and without the 2 ms poll ends in the same filter state.
+    states = []
+    for mapper in ({}, {"command_period": 0.002}):
+        dut, context = _setup(command=UserCommand("track", command_id=0), **mapper)
+        simulator = Simulator(dut, context)
+        for k in range(1, 8):
+            shifted = [*(SUBJECT + [0.1 * k, 0.0, 0.0]), 1.8, LocalizationStatus.LOCALIZED, 0.1 * k]
+            dut.GetInputPort("localization").FixValue(context, shifted)
+            simulator.AdvanceTo(0.1 * k + 0.05)
+        states.append(dut.GetOutputPort("mapper_state").Eval(context))
+    assert states[0].mode == states[1].mode == "tracking"
+    np.testing.assert_allclose(states[1].target_velocity_W, states[0].target_velocity_W, atol=1e-12)
+    assert states[1].subject_heading == pytest.approx(states[0].subject_heading, abs=1e-12)
+    assert states[1].request.request_id == states[0].request.request_id
+
+
+def test_a_latency_without_a_poll_is_refused():
+    with pytest.raises(ValueError, match="command_period"):
+        ViewpointMapper(period=0.1, fov_y=FOV, latency=0.01)

@@ -51,7 +51,7 @@ from ttl_drake.perception.detector import ProjectedKeypointDetector, SkeletonDet
 from ttl_drake.perception.lifter import PoseLifter
 from ttl_drake.perception.messages import Skeleton2d, Skeleton3d
 from ttl_drake.planning.commands import ScriptedUserCommands
-from ttl_drake.planning.messages import PlanStatus, ViewpointRequest
+from ttl_drake.planning.messages import PlanStatus
 from ttl_drake.planning.min_snap import KinematicLimits
 from ttl_drake.planning.orbit import orbit_trajectory
 from ttl_drake.planning.planner import PlannerConfig, TrajectoryPlanner
@@ -163,6 +163,11 @@ def _log_abstract(builder, name, port, model, period, offset) -> AbstractLogger:
     logger = builder.AddNamedSystem(f"log_{name}", AbstractLogger(AbstractValue.Make(model), period, offset))
     builder.Connect(port, logger.get_input_port())
     return logger
+
+
+# How often the viewpoint mapper and the planner look for a new user command and a new request
+# [s]: a click is planned within a few milliseconds instead of waiting for the next camera frame.
+COMMAND_POLL_PERIOD = 0.002
 
 
 def _release(builder, name, port, period, offset, model=None, size=None):
@@ -365,6 +370,8 @@ def _AddPipeline(
                 f.tracking_replan_distance,
                 offset=times["viewpoint"][0],
                 mount_offset=scenario.gimbal.mount_offset,
+                command_period=COMMAND_POLL_PERIOD,
+                latency=budgets.viewpoint.latency,
             ),
         )
         builder.Connect(commands.GetOutputPort("user_command"), mapper.GetInputPort("user_command"))
@@ -375,14 +382,8 @@ def _AddPipeline(
         builder.Connect(subject, mapper.GetInputPort("localization"))
         builder.Connect(pose_3d, mapper.GetInputPort("pose_3d_normalized"))
         builder.Connect(history.get_output_port(), mapper.GetInputPort("camera_pose_history"))
-        request = _release(
-            builder,
-            "viewpoint",
-            mapper.GetOutputPort("viewpoint_request"),
-            budgets.viewpoint.period,
-            times["viewpoint"][1],
-            AbstractValue.Make(ViewpointRequest()),
-        )
+        # The mapper publishes each request its latency after issuing it (it polls for commands).
+        request = mapper.GetOutputPort("viewpoint_request")
         config = PlannerConfig(
             limits=KinematicLimits(
                 max_speed=f.max_speed, max_acceleration=f.max_acceleration, min_altitude=f.min_altitude
@@ -391,8 +392,13 @@ def _AddPipeline(
         )
         planner = builder.AddNamedSystem(
             "trajectory_planner",
+            # Checked for new requests every poll, not once a frame: a user's command is planned
+            # when it arrives (the plan still takes the planning latency).
             TrajectoryPlanner(
-                budgets.planning.period, config, budgets.planning.latency, offset=times["planning"][0]
+                COMMAND_POLL_PERIOD,
+                config,
+                budgets.planning.latency,
+                offset=times["planning"][0] % COMMAND_POLL_PERIOD + 0.5 * COMMAND_POLL_PERIOD,
             ),
         )
         builder.Connect(request, planner.GetInputPort("viewpoint_request"))

@@ -113,6 +113,9 @@ class WalkPath:
     speed: float = _bounded(0.0, 0.0, 5.0)
     # Return to the first waypoint and repeat.
     closed: bool = False
+    # Stand at the first waypoint (the clip playing in place, facing along the path) until this
+    # time [s], then walk: the paper starts the initialization while the subject is fairly static.
+    start_s: float = _bounded(0.0, 0.0, 3600.0)
 
 
 @dataclass(kw_only=True)

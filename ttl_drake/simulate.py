@@ -140,6 +140,7 @@ def _abstract_signals(name: str, samples) -> dict[str, np.ndarray]:
         out[f"{name}_last_request"] = np.array([v.last_request_id for v in values])
         out[f"{name}_feasible"] = np.array([v.feasible for v in values], bool)
         out[f"{name}_reason"] = np.array([v.reason for v in values])
+        out[f"{name}_start_time"] = np.array([v.start_time for v in values], float)
     elif name == "mapper_state":
         out[f"{name}_mode"] = np.array([v.mode for v in values])
         out[f"{name}_request_id"] = np.array([v.request.request_id for v in values])
@@ -247,7 +248,9 @@ def planning_responses(s: dict[str, np.ndarray]) -> list[dict]:
     """For each user command: when it was given, and when the trajectory it caused took effect.
 
     A command changes the mapper's note at its update; the request it issues becomes the planner's
-    active request at a planner update, and the plan takes effect ``planning latency`` later.
+    active request at a planner update, and the plan takes effect ``planning latency`` later: at
+    the status's own ``start_time`` where logged (the logs sample the status once a frame, later
+    than the planner's poll made the plan), else at the log sample plus the latency.
     """
     out = []
     t_map, ids = s["mapper_state_t"], s["mapper_state_request_id"]
@@ -269,6 +272,9 @@ def planning_responses(s: dict[str, np.ndarray]) -> list[dict]:
         if not len(effective):
             continue
         start = float(t_plan[effective[0]]) + latency
+        starts = s.get("plan_status_start_time")
+        if starts is not None and np.isfinite(starts[effective[0]]):
+            start = float(starts[effective[0]])
         out.append(
             {"command_time": _r(command_time), "request": int(rid), "response_s": _r(start - command_time)}
         )

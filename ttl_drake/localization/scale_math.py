@@ -174,7 +174,7 @@ def scale_errors_in_variables(
     minimizing sum_t r_t^T C_t^-1 r_t over P (a weighted mean) and alpha is the maximum-likelihood
     estimate of the functional model (each frame's true q_t a nuisance parameter), which is
     consistent where least squares is not. alpha is searched on a log grid about the anchored
-    estimate, then by golden section.
+    estimate, refined by finer grids.
     """
     q = np.einsum("tij,tj->ti", np.asarray(R_w, float), np.asarray(T_hat, float))
     T = np.asarray(T_w, float)
@@ -183,28 +183,37 @@ def scale_errors_in_variables(
         return alpha0
     ranges2 = np.einsum("ti,ti->t", q, q)
     u = q / np.sqrt(ranges2)[:, None]
-    uu = u[:, :, None] * u[:, None, :]
-    shape = along**2 * uu + across**2 * (np.eye(3) - uu)  # per unit of squared range
-    nav = max(nav_sigma, 1e-6) ** 2 * np.eye(3)
+    along_ray = u[:, :, None] * u[:, None, :]  # u u^T
+    nav = max(nav_sigma, 1e-6) ** 2
 
-    def cost(alpha: float) -> float:
-        W = np.linalg.inv((alpha * alpha * ranges2)[:, None, None] * shape + nav)
-        r = alpha * q + T
-        P = np.linalg.solve(W.sum(axis=0), np.einsum("tij,tj->i", W, r))
-        r = r - P
-        return float(np.einsum("ti,tij,tj->", r, W, r))
+    def costs(alphas: np.ndarray) -> np.ndarray:
+        # C_t has the eigenvalue (alpha |q_t| along)^2 + nav^2 along the ray u_t and the across one
+        # on the plane across it, so C_t^-1 = u u^T / l_along + (I - u u^T) / l_across and every
+        # term below is written with dot products along u_t, no 3 x 3 matrix per frame.
+        squared_range = alphas[:, None] ** 2 * ranges2  # (G, T)
+        w_along = 1.0 / (squared_range * along**2 + nav)
+        w_across = 1.0 / (squared_range * across**2 + nav)
+        r = alphas[:, None, None] * q + T  # (G, T, 3) residuals before P
+        r_along = np.einsum("gti,ti->gt", r, u)
+        Wr = w_across[..., None] * r + ((w_along - w_across) * r_along)[..., None] * u
+        W_sum = np.einsum("gt,tij->gij", w_along - w_across, along_ray) + w_across.sum(axis=1)[
+            :, None, None
+        ] * np.eye(3)
+        P = np.linalg.solve(W_sum, Wr.sum(axis=1)[..., None])[..., 0]  # (G, 3)
+        e = r - P[:, None, :]
+        e_along = np.einsum("gti,ti->gt", e, u)
+        e2 = np.einsum("gti,gti->gt", e, e)
+        return np.sum(w_along * e_along**2 + w_across * (e2 - e_along**2), axis=1)
 
-    grid = alpha0 * np.exp(np.linspace(-1.0, 1.0, 41))
-    k = int(np.argmin([cost(a) for a in grid]))
-    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
-    golden = (np.sqrt(5.0) - 1.0) / 2.0
-    for _ in range(45):  # the bracket (10 % of alpha) shrinks to 1e-11 of alpha
-        a, b = hi - golden * (hi - lo), lo + golden * (hi - lo)
-        if cost(a) < cost(b):
-            hi = b
-        else:
-            lo = a
-    return float(0.5 * (lo + hi))
+    # A log grid about the anchored estimate (alpha0 e^-1 to alpha0 e), then grids ever finer
+    # about the best point, each a vectorized evaluation: every round shrinks the bracket 40-fold,
+    # so six leave alpha within 1e-10 of the minimum.
+    log_alpha, half_width = np.log(alpha0), 1.0
+    for _ in range(6):
+        grid = log_alpha + np.linspace(-half_width, half_width, 81)
+        log_alpha = grid[int(np.argmin(costs(np.exp(grid))))]
+        half_width /= 40.0
+    return float(np.exp(log_alpha))
 
 
 SCALE_METHODS = {

@@ -32,7 +32,7 @@ class RootPath:
         if isinstance(p, Turning):
             return np.array([*p.position, 0.0]), np.radians(p.heading_deg + p.yaw_rate_deg * t)
         total = self._arc[-1]
-        s = self._speed * t
+        s = self._speed * max(t - p.start_s, 0.0)
         s = s % total if p.closed else min(s, total)
         # Facing the chord over +-0.4 m of path smooths the turn at each corner.
         ahead, behind = self._point_at(min(s + 0.4, total)), self._point_at(max(s - 0.4, 0.0))

@@ -47,6 +47,8 @@ class PlanStatus:
         iterations: QP solves for the latest request (0 for the hover).
         reason: "ok", "hover", or why the latest request was rejected.
         solver_name: solver of the latest plan ("" for the hover).
+        start_time: when the active plan took over (planned at t, in effect from t + latency);
+            NaN for the hover and in a rejection's status.
     """
 
     active_request_id: int = NO_REQUEST
@@ -55,3 +57,4 @@ class PlanStatus:
     iterations: int = 0
     reason: str = "hover"
     solver_name: str = ""
+    start_time: float = float("nan")

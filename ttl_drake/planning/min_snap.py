@@ -46,7 +46,8 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pydrake.polynomial import Polynomial
@@ -114,7 +115,8 @@ class MinSnapResult:
     Attributes:
         trajectory: rows x, y, z, yaw over absolute time (the last solve's, even if infeasible).
         feasible: within the speed, acceleration, altitude and keep-out limits.
-        iterations: number of QP solves (1 = the first timing was feasible).
+        iterations: timings tried (1 = the first was feasible); each stretch re-solves the QP
+            unless the start is at rest, whose stretched solution is the first one (plan_min_snap).
         reason: "ok", or why the last iteration is infeasible.
         solver_name: the solver ``Solve`` picked.
         max_speed: sampled maximum speed of ``trajectory``, m/s.
@@ -234,6 +236,66 @@ def _check_layout(durations, waypoints, start_derivatives, degree, continuity):
     return durations, waypoints, start_derivatives
 
 
+@dataclass(frozen=True, eq=False)
+class _Layout:
+    """Everything of Eq. 13-15's QP that depends only on its shape (segments, knots without a
+    waypoint, start derivatives, degree, continuity), so a request only fills in numbers.
+
+    Every row of ``A`` is a derivative row of order ``k_row`` at a segment end; in normalized time
+    it carries ``ratio_i^k`` of the segment ``i`` its column belongs to (``column_segment``):
+    ``A = A0 * ratio[column_segment] ** k_row`` before the rows are normalized."""
+
+    a0: np.ndarray  # (rows, M (n + 1)) derivative rows at ratio 1, signs included
+    k_row: np.ndarray  # (rows, 1) derivative order of each row
+    column_segment: np.ndarray  # (M (n + 1),) segment of each coefficient
+    position_rows: np.ndarray  # rows fixed by a waypoint (Eq. 13) ...
+    position_waypoints: np.ndarray  # ... and that waypoint's index
+    start_rows: np.ndarray  # rows of the start's velocity, acceleration, jerk
+    width: int  # n + 1
+
+
+@functools.cache
+def _layout(num_segments: int, free: tuple, num_start: int, degree: int, continuity: int) -> _Layout:
+    width = degree + 1
+    at = {(k, tau): _derivative_row(degree, k, tau) for k in range(continuity + 1) for tau in (0, 1)}
+    rows, orders, position_rows, position_waypoints, start_rows = [], [], [], [], []
+
+    def add(order, *blocks):
+        row = np.zeros(num_segments * width)
+        for segment, values in blocks:
+            row[segment * width : (segment + 1) * width] = values
+        rows.append(row)
+        orders.append(order)
+        return len(rows) - 1
+
+    for i in range(num_segments):  # Eq. 13: both ends of every segment that has a waypoint there
+        for tau in (0, 1):
+            if not free[i + tau]:
+                position_rows.append(add(0, (i, at[(0, tau)])))
+                position_waypoints.append(i + tau)
+    for i in range(num_segments - 1):  # Eq. 14: derivatives 1..continuity (and 0 at a free knot)
+        for k in range(0 if free[i + 1] else 1, continuity + 1):
+            add(k, (i, at[(k, 1)]), (i + 1, -at[(k, 0)]))
+    for k in range(1, num_start + 1):  # start = current state
+        start_rows.append(add(k, (0, at[(k, 0)])))
+    for k in range(1, BOUNDARY_ORDER + 1):  # end at rest
+        add(k, (num_segments - 1, at[(k, 1)]))
+    return _Layout(
+        a0=_read_only(np.array(rows)),
+        k_row=_read_only(np.array(orders, dtype=float)[:, None]),
+        column_segment=_read_only(np.repeat(np.arange(num_segments), width)),
+        position_rows=_read_only(np.array(position_rows, dtype=int)),
+        position_waypoints=_read_only(np.array(position_waypoints, dtype=int)),
+        start_rows=_read_only(np.array(start_rows, dtype=int)),
+        width=width,
+    )
+
+
+def _layout_key(durations, waypoints, start_derivatives, degree, continuity) -> tuple:
+    free = tuple(bool(f) for f in ~np.isfinite(waypoints).all(axis=1))
+    return (durations.size, free, start_derivatives.shape[0], degree, continuity)
+
+
 def min_snap_qp(
     durations,
     waypoints,
@@ -261,51 +323,77 @@ def min_snap_qp(
     durations, waypoints, start_derivatives = _check_layout(
         durations, waypoints, start_derivatives, degree, continuity
     )
-    num_segments = durations.size
-    width = degree + 1
+    layout = _layout(*_layout_key(durations, waypoints, start_derivatives, degree, continuity))
+    num_segments, width = durations.size, layout.width
     t_ref = float(np.mean(durations))
     scale = t_ref ** (2 * SNAP_ORDER - 1)
     ratio = t_ref / durations  # converts d/dtau on a segment into t_ref * d/dt
-    q_hat = snap_hessian(degree)
-    q = np.zeros((num_segments * width, num_segments * width))
-    for i in range(num_segments):
-        block = slice(i * width, (i + 1) * width)
-        q[block, block] = q_hat * (scale / durations[i] ** (2 * SNAP_ORDER - 1))
-
-    at = {(k, tau): _derivative_row(degree, k, tau) for k in range(continuity + 1) for tau in (0, 1)}
-    free = ~np.isfinite(waypoints).all(axis=1)
-    num_rows = (
-        2 * num_segments
-        - int(free.sum())
-        + (num_segments - 1) * continuity
-        + start_derivatives.shape[0]
-        + BOUNDARY_ORDER
+    q = np.zeros((num_segments, width, num_segments, width))
+    segments = np.arange(num_segments)
+    q[segments, :, segments, :] = (
+        snap_hessian(degree)[None] * (scale / durations ** (2 * SNAP_ORDER - 1))[:, None, None]
     )
-    a = np.zeros((num_rows, num_segments * width))
-    d = np.zeros((num_rows, waypoints.shape[1]))
-    r = 0
-    for i in range(num_segments):  # Eq. 13: both ends of every segment that has a waypoint there
-        for tau in (0, 1):
-            if not free[i + tau]:
-                a[r, i * width : (i + 1) * width] = at[(0, tau)]
-                d[r] = waypoints[i + tau]
-                r += 1
-    for i in range(num_segments - 1):  # Eq. 14: derivatives 1..continuity (and 0 at a free knot)
-        for k in range(0 if free[i + 1] else 1, continuity + 1):
-            a[r, i * width : (i + 1) * width] = at[(k, 1)] * ratio[i] ** k
-            a[r, (i + 1) * width : (i + 2) * width] = -at[(k, 0)] * ratio[i + 1] ** k
-            r += 1
-    for k in range(1, start_derivatives.shape[0] + 1):  # start = current state
-        a[r, :width] = at[(k, 0)] * ratio[0] ** k
-        d[r] = start_derivatives[k - 1] * t_ref**k
-        r += 1
-    last = (num_segments - 1) * width
-    for k in range(1, BOUNDARY_ORDER + 1):  # end at rest
-        a[r, last:] = at[(k, 1)] * ratio[-1] ** k
-        r += 1
+    a = layout.a0 * ratio[layout.column_segment][None, :] ** layout.k_row
+    d = np.zeros((a.shape[0], waypoints.shape[1]))
+    d[layout.position_rows] = waypoints[layout.position_waypoints]
+    orders = np.arange(1, start_derivatives.shape[0] + 1)[:, None]
+    d[layout.start_rows] = start_derivatives * t_ref**orders
     # Unit rows (same feasible set): the derivative rows carry factors up to 7!/1! otherwise.
     norms = np.linalg.norm(a, axis=1)
-    return q, a / norms[:, None], d / norms[:, None], scale
+    return q.reshape(num_segments * width, -1), a / norms[:, None], d / norms[:, None], scale
+
+
+class _CachedProgram:
+    """One MathematicalProgram of Eq. 15 for a layout, built once and updated per request.
+
+    Building the program (variables, a 320 x 320 cost, the constraint) took 1.6-2 ms of every
+    solve. Here each dimension has its own cost and constraint binding over its block of ``p``
+    (the same Q and A: Eq. 15's block-diagonal system, without forming the 4x larger matrices),
+    updated in place per request; a binding whose matrix did not change (the feasibility loop's
+    stretches) only gets its new right-hand side. The cost's convexity is known (a sum of
+    squares), so the update skips Drake's check."""
+
+    def __init__(self, n: int, m: int, dims: int):
+        self.prog = MathematicalProgram()
+        self.p = self.prog.NewContinuousVariables(dims * n, "p")
+        blocks = [self.p[k * n : (k + 1) * n] for k in range(dims)]
+        self.costs = [
+            self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), block, is_convex=True).evaluator()
+            for block in blocks
+        ]
+        self.constraints = [
+            self.prog.AddLinearEqualityConstraint(np.zeros((m, n)), np.zeros(m), block).evaluator()
+            for block in blocks
+        ]
+        self.q = self.a = None
+        self.lock = threading.Lock()
+
+    def update(self, q: np.ndarray, a: np.ndarray, d: np.ndarray) -> None:
+        if self.q is None or not np.array_equal(q, self.q):
+            # Drake's quadratic cost is 0.5 x^T H x: H = 2 Q for the paper's p^T Q p.
+            hessian, zeros = 2.0 * q, np.zeros(q.shape[0])
+            for cost in self.costs:
+                cost.UpdateCoefficients(hessian, zeros, 0.0, True)
+            self.q = q
+        if self.a is None or not np.array_equal(a, self.a):
+            for k, constraint in enumerate(self.constraints):
+                constraint.UpdateCoefficients(a, d[:, k])
+            self.a = a
+        else:
+            for k, constraint in enumerate(self.constraints):
+                constraint.set_bounds(d[:, k], d[:, k])
+
+
+_PROGRAMS: dict[tuple, _CachedProgram] = {}
+_PROGRAMS_LOCK = threading.Lock()
+
+
+def _program_for(key: tuple, n: int, m: int, dims: int) -> _CachedProgram:
+    with _PROGRAMS_LOCK:
+        program = _PROGRAMS.get((key, dims))
+        if program is None:
+            program = _PROGRAMS[(key, dims)] = _CachedProgram(n, m, dims)
+        return program
 
 
 def solve_min_snap(
@@ -318,6 +406,9 @@ def solve_min_snap(
     solver=None,
 ) -> tuple[np.ndarray, float, str]:
     """Solves Eq. 15 for all dimensions in one MathematicalProgram.
+
+    The program of each layout (segments, knots, start derivatives) is built once and its cost
+    and constraint coefficients updated per call (``_CachedProgram``).
 
     ``solver`` None lets ``pydrake.solvers.Solve`` choose: it picks ``EqConstrainedQP``, whose
     null-space branch (taken because Q is only semidefinite: c_0..c_3 have no snap) runs a dense
@@ -334,22 +425,22 @@ def solve_min_snap(
     q, a, d, scale = min_snap_qp(
         durations, waypoints, start_derivatives, degree=degree, continuity=continuity
     )
-    dims = d.shape[1]
-    n = q.shape[0]
-    prog = MathematicalProgram()
-    p = prog.NewContinuousVariables(dims * n, "p")
-    eye = np.eye(dims)
-    # Drake's quadratic cost is 0.5 x^T H x: H = 2 Q for the paper's p^T Q p.
-    prog.AddQuadraticCost(2.0 * np.kron(eye, q), np.zeros(dims * n), p, is_convex=True)
-    prog.AddLinearEqualityConstraint(np.kron(eye, a), d.T.ravel(), p)
-    solve = Solve if solver is None else solver.Solve
-    result = solve(prog, None, _SOLVER_OPTIONS)
-    solver_name = result.get_solver_id().name()
-    if not result.is_success():
-        raise RuntimeError(f"min-snap QP failed with {solver_name}: {result.get_solution_result()}")
-    solution = result.GetSolution(p)
-    coefficients = solution.reshape(dims, len(durations), -1).transpose(1, 0, 2)
-    return coefficients, result.get_optimal_cost() / scale, solver_name
+    durations, waypoints, start_derivatives = _check_layout(
+        durations, waypoints, start_derivatives, degree, continuity
+    )
+    key = _layout_key(durations, waypoints, start_derivatives, degree, continuity)
+    program = _program_for(key, q.shape[0], a.shape[0], d.shape[1])
+    with program.lock:
+        program.update(q, a, d)
+        solve = Solve if solver is None else solver.Solve
+        result = solve(program.prog, None, _SOLVER_OPTIONS)
+        solver_name = result.get_solver_id().name()
+        if not result.is_success():
+            raise RuntimeError(f"min-snap QP failed with {solver_name}: {result.get_solution_result()}")
+        solution = result.get_x_val()  # p is the program's whole decision vector, in order
+        cost = result.get_optimal_cost() / scale
+    coefficients = solution.reshape(d.shape[1], len(durations), -1).transpose(1, 0, 2)
+    return coefficients, cost, solver_name
 
 
 def solve_min_snap_kkt(
@@ -513,6 +604,45 @@ class _Check:
     max_accel: float
     min_altitude: float
     min_distance: float
+    altitude_floor: float
+    distance_floor: float
+
+
+def _limit_reasons(
+    max_speed: float,
+    max_accel: float,
+    min_z: float,
+    altitude_floor: float,
+    min_distance,
+    distance_floor,
+    limits,
+) -> str:
+    reasons = []
+    if max_speed > limits.max_speed * (1 + _LIMIT_TOL):
+        reasons.append(f"speed {max_speed:.3f} > {limits.max_speed} m/s")
+    if max_accel > limits.max_acceleration * (1 + _LIMIT_TOL):
+        reasons.append(f"acceleration {max_accel:.3f} > {limits.max_acceleration} m/s^2")
+    if min_z < altitude_floor - _LIMIT_TOL:
+        reasons.append(f"altitude {min_z:.3f} < {altitude_floor:.3f} m")
+    if min_distance < distance_floor - _LIMIT_TOL:
+        reasons.append(f"subject distance {min_distance:.3f} < {distance_floor:.3f} m")
+    return "; ".join(reasons) or "ok"
+
+
+def _rescaled_check(check: _Check, limits: KinematicLimits, time_scale: float) -> _Check:
+    """``check`` of a trajectory after every segment was stretched by ``time_scale``, the path
+    itself unchanged (the stretch from rest): the same samples, slower."""
+    max_speed, max_accel = check.max_speed / time_scale, check.max_accel / time_scale**2
+    reason = _limit_reasons(
+        max_speed,
+        max_accel,
+        check.min_altitude,
+        check.altitude_floor,
+        check.min_distance,
+        check.distance_floor,
+        limits,
+    )
+    return replace(check, reason=reason, max_speed=max_speed, max_accel=max_accel)
 
 
 def _check_limits(
@@ -541,16 +671,8 @@ def _check_limits(
         center = np.asarray(keep_out_center, dtype=float)
         min_distance = -_peak(-np.linalg.norm(position - center, axis=2))
         distance_floor = min(keep_out_radius, float(np.linalg.norm(start - center)))
-    reasons = []
-    if max_speed > limits.max_speed * (1 + _LIMIT_TOL):
-        reasons.append(f"speed {max_speed:.3f} > {limits.max_speed} m/s")
-    if max_accel > limits.max_acceleration * (1 + _LIMIT_TOL):
-        reasons.append(f"acceleration {max_accel:.3f} > {limits.max_acceleration} m/s^2")
-    if min_z < altitude_floor - _LIMIT_TOL:
-        reasons.append(f"altitude {min_z:.3f} < {altitude_floor:.3f} m")
-    if min_distance < distance_floor - _LIMIT_TOL:
-        reasons.append(f"subject distance {min_distance:.3f} < {distance_floor:.3f} m")
-    return _Check("; ".join(reasons) or "ok", max_speed, max_accel, min_z, min_distance)
+    reason = _limit_reasons(max_speed, max_accel, min_z, altitude_floor, min_distance, distance_floor, limits)
+    return _Check(reason, max_speed, max_accel, min_z, min_distance, altitude_floor, distance_floor)
 
 
 def _initial_timing(waypoints: np.ndarray, start_derivatives, limits: KinematicLimits):
@@ -635,8 +757,16 @@ def plan_min_snap(
             raise ValueError("knots without a waypoint (NaN rows) need explicit segment_times")
         waypoints, segment_times = _initial_timing(waypoints, start_derivatives, limits)
     durations = np.asarray(segment_times, dtype=float).copy()
+    # Stretching every segment by the same factor leaves the normalized-time QP's Q and A as they
+    # are (they depend on the durations' ratios) and its right-hand side too unless the start
+    # moves (its rows carry v t_ref, a t_ref^2, j t_ref^3): from rest the first solution is the
+    # solution of every stretch, in normalized time; only its cost scales, by t_ref^-7.
+    stretch_keeps_solution = start_derivatives is None or not np.any(start_derivatives)
+    cost, check = float("nan"), None
     for iteration in range(1, max_iterations + 1):
-        if solver != "kkt":
+        if iteration > 1 and stretch_keeps_solution:
+            cost /= time_scale ** (2 * SNAP_ORDER - 1)
+        elif solver != "kkt":
             coefficients, cost, solver_name = solve_min_snap(
                 durations,
                 waypoints,
@@ -650,9 +780,14 @@ def plan_min_snap(
                 durations, waypoints, start_derivatives, degree=degree, continuity=continuity
             )
             solver_name = KKT_SOLVER_NAME
-        check = _check_limits(
-            coefficients, durations, limits, keep_out_center, keep_out_radius, samples_per_segment
-        )
+        if iteration > 1 and stretch_keeps_solution:
+            # The same path in normalized time, every segment slower by time_scale: speeds scale
+            # by 1 / time_scale, accelerations by its square, positions not at all (exactly).
+            check = _rescaled_check(check, limits, time_scale)
+        else:
+            check = _check_limits(
+                coefficients, durations, limits, keep_out_center, keep_out_radius, samples_per_segment
+            )
         if check.reason == "ok" or iteration == max_iterations:
             break
         durations = durations * time_scale

@@ -191,6 +191,7 @@ def replan(
         iterations=result.iterations,
         reason="ok",
         solver_name=result.solver_name,
+        start_time=t_start,
     )
     return new, status
 

@@ -16,6 +16,14 @@ new engagement during the initialization flies the manoeuvre again from where th
    update as the subject moves and turns (Eq. 9); a new request goes out when the desired
    viewpoint has moved by more than ``replan_distance``.
 4. HOLD: one request to stay where the camera is.
+
+Timing: the whole update runs once per camera frame (``period``, as the paper's Manifold). A user
+command is an event of its own: with ``command_period`` a fast poll applies a new command at once
+(Eq. 7 needs no new frame), so a click does not wait up to a frame for the next update. Only the
+command is handled there; the tracking and heading filters stay on the frame period, where their
+gains are tuned (running the whole update at 100 Hz fed the tracking velocity filter zero motion
+between frames and spikes at frames, which skewed the lookahead). Every request is published
+``latency`` after it was issued (the stage's run time), at the first poll from then.
 """
 
 from __future__ import annotations
@@ -97,12 +105,20 @@ class ViewpointMapper(LeafSystem):
         mount_offset=(0.0, 0.0, 0.0),
         init_retry: float = 5.0,
         lookahead: float = 0.6,
+        command_period: float | None = None,
+        latency: float = 0.0,
     ):
+        """``command_period``: how often new user commands and due requests are polled [s] (None:
+        only at the frame updates); ``latency``: from issuing a request to publishing it [s]."""
         super().__init__()
+        if latency > 0.0 and command_period is None:
+            raise ValueError("a mapper latency needs a command_period to publish on")
+        self._latency = float(latency)
         # The planner flies the airframe: a requested camera position becomes the body position
         # that puts the gimbal's pivot there (mount_offset in the body frame, level flight).
         self._mount = np.asarray(mount_offset, float)
         self._period, self._fov, self._beta = period, fov_y, beta
+        self._offset = float(offset)
         self._limits = limits or ViewpointLimits()
         self._init_displacement, self._init_start = init_displacement, init_start
         # Seconds after a manoeuvre before another is flown if the subject is still not localized
@@ -123,6 +139,8 @@ class ViewpointMapper(LeafSystem):
         self._state = self.DeclareAbstractState(AbstractValue.Make(MapperState()))
         self._request = self.DeclareAbstractState(AbstractValue.Make(ViewpointRequest()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._update)
+        if command_period is not None:
+            self.DeclarePeriodicUnrestrictedUpdateEvent(command_period, offset, self._poll)
         self.DeclareStateOutputPort("viewpoint_request", self._request)
         self.DeclareStateOutputPort("mapper_state", self._state)
 
@@ -138,6 +156,44 @@ class ViewpointMapper(LeafSystem):
         return replace(
             s, request=request, desired_camera_W=np.asarray(p_WC, float), note=note, adjusted=tuple(adjusted)
         )
+
+    def _publish(self, context, state, s: MapperState) -> None:
+        """Shows the issued request on ``viewpoint_request`` once ``latency`` has passed."""
+        published = context.get_abstract_state(self._request).get_value()
+        due = s.request.time + self._latency <= context.get_time() + 1e-9
+        if s.request.request_id != published.request_id and due:
+            state.get_mutable_abstract_state(self._request).set_value(s.request)
+
+    def _poll(self, context, state):
+        """Between frames: a new user command applied at once; a due request published."""
+        t = context.get_time()
+        frame = round((t - self._offset) / self._period)
+        if frame >= 0 and abs(t - (self._offset + frame * self._period)) < 1e-9:
+            # The frame update runs now too and does all of this. Both handlers would read the
+            # same old state and the last to write would win, so this one stands aside.
+            return
+        s: MapperState = context.get_abstract_state(self._state).get_value()
+        engaged, since = engagement_of(self._engagement, context)
+        command = self._command.Eval(context)
+        fresh = command.command_id != s.last_command_id and command.command_id >= 0
+        if fresh and engaged and since == s.engaged_since and s.mode != INITIALIZING:
+            history = self._history.Eval(context)
+            X_now = history.at(history.rows[-1, 0]) if len(history.rows) else None
+            if X_now is not None:
+                loc = self._localization.Eval(context)
+                localized = loc[LOC_STATUS] == LocalizationStatus.LOCALIZED and np.all(
+                    np.isfinite(loc[LOC_POSITION])
+                )
+                s = self._apply(
+                    replace(s, last_command_id=command.command_id),
+                    command,
+                    t,
+                    X_now.translation(),
+                    np.array(loc[LOC_POSITION]),
+                    localized,
+                )
+                state.get_mutable_abstract_state(self._state).set_value(s)
+        self._publish(context, state, s)
 
     def _update(self, context, state):
         s: MapperState = context.get_abstract_state(self._state).get_value()
@@ -198,7 +254,7 @@ class ViewpointMapper(LeafSystem):
 
         if new is not context.get_abstract_state(self._state).get_value():
             state.get_mutable_abstract_state(self._state).set_value(new)
-            state.get_mutable_abstract_state(self._request).set_value(new.request)
+        self._publish(context, state, new)
 
     def _track(self, s: MapperState, t: float, p_WS: np.ndarray) -> MapperState:
         """Eq. 9 every update; requests lead the moving viewpoint by ``lookahead`` seconds, since
