@@ -32,7 +32,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-from ttl_drake.diagrams import COMMAND_POLL_PERIOD  # noqa: E402
 from ttl_drake.ui.browser import CHROMIUM, CHROMIUM_ARGS  # noqa: E402
 
 TARGET_S, PAPER_S = 0.033, 0.300
@@ -175,7 +174,7 @@ def main():
         )
     print(
         "latched->traj is the pipeline in simulated time: the mapper's and the planner's command polls"
-        f" ({1e3 * COMMAND_POLL_PERIOD:.0f} ms each, no wait for a camera frame) + the mapper's latency"
+        " (on the UI's 5 ms grid, no wait for a camera frame) + the mapper's latency"
         " + the planner's latency (the preset's)"
     )
 

@@ -5,6 +5,7 @@ import pytest
 
 from ttl_drake import skeleton as sk
 from ttl_drake.localization.scale_math import (
+    errors_in_variables_fit,
     estimate_scale,
     normalized_stature,
     scale_anchored,
@@ -228,6 +229,21 @@ def test_errors_in_variables_tolerates_misjudged_noise():
         anchored.append(scale_anchored(R_w, noisy, T_w) / alpha_true)
     assert 0.85 < np.median(eiv) < 1.0
     assert np.median(anchored) < 0.4
+
+
+def test_errors_in_variables_sigma_matches_the_spread_over_repeated_windows():
+    # The fit's 1-sigma (the cost's curvature) against the spread of alpha over 200 windows with
+    # the noise it models (5 % depth along each ray, 4 cm navigation): the same within a quarter.
+    alphas, sigmas = [], []
+    for seed in range(200):
+        rng = np.random.default_rng(1000 + seed)
+        R_w, T_hat, T_w, _, alpha_true, _ = _sideways_frames(5.0, weak=True, seed=seed)
+        noisy = _with_depth_noise(T_hat, 0.05, rng)
+        alpha, sigma = errors_in_variables_fit(R_w, noisy, T_w + rng.normal(0, 0.04, T_w.shape), 0.04)
+        alphas.append(alpha / alpha_true)
+        sigmas.append(sigma / alpha_true)
+    spread = np.std(alphas)
+    assert 0.75 < np.median(sigmas) / spread < 1.33, (np.median(sigmas), spread)
 
 
 def test_camera_travel_is_the_windows_spread_not_its_first_to_last_distance():

@@ -51,7 +51,7 @@ from ttl_drake.perception.detector import ProjectedKeypointDetector, SkeletonDet
 from ttl_drake.perception.lifter import PoseLifter
 from ttl_drake.perception.messages import Skeleton2d, Skeleton3d
 from ttl_drake.planning.commands import ScriptedUserCommands
-from ttl_drake.planning.messages import PlanStatus
+from ttl_drake.planning.messages import PlanStatus, ViewpointRequest
 from ttl_drake.planning.min_snap import KinematicLimits
 from ttl_drake.planning.orbit import orbit_trajectory
 from ttl_drake.planning.planner import PlannerConfig, TrajectoryPlanner
@@ -163,11 +163,6 @@ def _log_abstract(builder, name, port, model, period, offset) -> AbstractLogger:
     logger = builder.AddNamedSystem(f"log_{name}", AbstractLogger(AbstractValue.Make(model), period, offset))
     builder.Connect(port, logger.get_input_port())
     return logger
-
-
-# How often the viewpoint mapper and the planner look for a new user command and a new request
-# [s]: a click is planned within a few milliseconds instead of waiting for the next camera frame.
-COMMAND_POLL_PERIOD = 0.002
 
 
 def _release(builder, name, port, period, offset, model=None, size=None):
@@ -357,6 +352,11 @@ def _AddPipeline(
         f = scenario.flight
         source = user_commands if user_commands is not None else ScriptedUserCommands(f.commands)
         commands = builder.AddNamedSystem("user_commands", source)
+        # An interactive source (the browser UI) latches clicks on a grid of its own: the mapper
+        # and the planner then poll on that grid too, so a click is planned within a few polls
+        # instead of waiting for the next camera frame. A scripted source keeps the once-a-frame
+        # pipeline (extra events cost simulation time: +25 % at a 5 ms poll).
+        poll = getattr(source, "poll_period", None)
         limits = ViewpointLimits(min_altitude=f.min_altitude, min_distance=f.min_distance)
         mapper = builder.AddNamedSystem(
             "viewpoint_mapper",
@@ -370,8 +370,10 @@ def _AddPipeline(
                 f.tracking_replan_distance,
                 offset=times["viewpoint"][0],
                 mount_offset=scenario.gimbal.mount_offset,
-                command_period=COMMAND_POLL_PERIOD,
-                latency=budgets.viewpoint.latency,
+                # Half a poll after the UI's latch, so the click is seen at once.
+                command_period=poll,
+                command_offset=None if poll is None else 0.5 * poll,
+                latency=0.0 if poll is None else budgets.viewpoint.latency,
             ),
         )
         builder.Connect(commands.GetOutputPort("user_command"), mapper.GetInputPort("user_command"))
@@ -382,8 +384,17 @@ def _AddPipeline(
         builder.Connect(subject, mapper.GetInputPort("localization"))
         builder.Connect(pose_3d, mapper.GetInputPort("pose_3d_normalized"))
         builder.Connect(history.get_output_port(), mapper.GetInputPort("camera_pose_history"))
-        # The mapper publishes each request its latency after issuing it (it polls for commands).
-        request = mapper.GetOutputPort("viewpoint_request")
+        if poll is None:
+            request = _release(
+                builder,
+                "viewpoint",
+                mapper.GetOutputPort("viewpoint_request"),
+                budgets.viewpoint.period,
+                times["viewpoint"][1],
+                AbstractValue.Make(ViewpointRequest()),
+            )
+        else:  # the mapper publishes each request its latency after issuing it
+            request = mapper.GetOutputPort("viewpoint_request")
         config = PlannerConfig(
             limits=KinematicLimits(
                 max_speed=f.max_speed, max_acceleration=f.max_acceleration, min_altitude=f.min_altitude
@@ -392,14 +403,13 @@ def _AddPipeline(
         )
         planner = builder.AddNamedSystem(
             "trajectory_planner",
-            # Checked for new requests every poll, not once a frame: a user's command is planned
-            # when it arrives (the plan still takes the planning latency).
+            # With a poll, new requests are checked on the UI's grid, not once a frame: a click
+            # is planned when it arrives (the plan still takes the planning latency).
             TrajectoryPlanner(
-                COMMAND_POLL_PERIOD,
-                config,
-                budgets.planning.latency,
-                offset=times["planning"][0] % COMMAND_POLL_PERIOD + 0.5 * COMMAND_POLL_PERIOD,
-            ),
+                budgets.planning.period, config, budgets.planning.latency, offset=times["planning"][0]
+            )
+            if poll is None
+            else TrajectoryPlanner(poll, config, budgets.planning.latency, offset=0.0),
         )
         builder.Connect(request, planner.GetInputPort("viewpoint_request"))
         builder.Connect(vehicle.GetOutputPort("vehicle_state"), planner.GetInputPort("vehicle_state"))

@@ -107,8 +107,9 @@ class ScaleEstimator(LeafSystem):
     A window holds ``window_size`` frames spread over ``window_duration`` (paper: 15 frames in
     2 s). A window whose height is outside 1.4-2.2 m, whose ratio variance exceeds 0.4 or whose
     camera hardly moved is rejected and slides on by one frame (paper). Accepted windows keep
-    refining the estimate: their alphas are averaged, weighted by the squared camera travel
-    (more motion, more information; the travel is the window positions' spread, camera_travel).
+    refining the estimate: their alphas are averaged by inverse variance (the errors-in-variables
+    fit's sigma; the output's uncertainty is then the running estimate's), or for the
+    least-squares methods weighted by the squared camera travel (the window's spread).
 
     With ``min_step`` [m] a frame also joins the window, sooner than the time spacing, once the
     camera has moved that far since the window's last frame: windows by baseline, so a short,
@@ -212,14 +213,23 @@ class ScaleEstimator(LeafSystem):
         if not est.valid:
             # Paper: slide the window and try again.
             return replace(s, window=window[1:], last_reason=est.reason, history=(*s.history, record))
-        w = camera_travel(T_w) ** 2
+        # Inverse-variance weights where the fit has a noise model (errors in variables), so the
+        # running estimate's sigma is 1 / sqrt(sum of weights); else the squared camera travel.
+        inverse_variance = (
+            np.isfinite(est.uncertainty) and est.uncertainty > 0 and self._method == ("errors_in_variables")
+        )
+        w = est.uncertainty**-2 if inverse_variance else camera_travel(T_w) ** 2
         alpha = est.alpha if s.weight == 0 else (s.alpha * s.weight + est.alpha * w) / (s.weight + w)
         height = est.height if s.weight == 0 else (s.height * s.weight + est.height * w) / (s.weight + w)
+        if inverse_variance:
+            uncertainty = float(np.sqrt(1.0 / (s.weight + w)))
+        else:
+            uncertainty = est.uncertainty / np.sqrt(s.windows_accepted + 1)
         return ScaleState(
             window=(),  # the next window starts afresh: independent windows average properly
             alpha=alpha,
             height=height,
-            uncertainty=est.uncertainty / np.sqrt(s.windows_accepted + 1),
+            uncertainty=uncertainty,
             windows_accepted=s.windows_accepted + 1,
             weight=s.weight + w,
             last_reason="ok",

@@ -88,7 +88,7 @@ class ScaleEstimate:
     valid: bool
     reason: str  # "ok", or what failed
     ratio_variance: float  # variance of the per-step ratios (Eq. 5 check)
-    uncertainty: float  # 1-sigma of alpha from the ratio spread [normalized units -> m]
+    uncertainty: float  # 1-sigma of alpha: the fit's (errors in variables), else the ratio spread's
 
 
 def _steps(R_w, T_hat, T_w):
@@ -159,9 +159,21 @@ def scale_errors_in_variables(
     along: float = FIX_NOISE_ALONG_RAY,
     across: float = FIX_NOISE_ACROSS_RAY,
 ) -> float:
-    """The static-subject case of Eq. 1 with noise on both sides: maximum likelihood of alpha for
-    alpha q_t + T_t = P, where q_t = R_t T_hat_t carries the lifted pose's depth noise and T_t the
-    navigation noise.
+    """alpha of ``errors_in_variables_fit`` (see there)."""
+    return errors_in_variables_fit(R_w, T_hat, T_w, nav_sigma, along, across)[0]
+
+
+def errors_in_variables_fit(
+    R_w,
+    T_hat,
+    T_w,
+    nav_sigma: float = DEFAULT_NAV_SIGMA,
+    along: float = FIX_NOISE_ALONG_RAY,
+    across: float = FIX_NOISE_ACROSS_RAY,
+) -> tuple[float, float]:
+    """(alpha, its 1-sigma) of the static-subject case of Eq. 1 with noise on both sides: the
+    maximum likelihood of alpha for alpha q_t + T_t = P, where q_t = R_t T_hat_t carries the
+    lifted pose's depth noise and T_t the navigation noise.
 
     Why: scale_anchored regresses the noise-free-looking camera positions on q_t. Noise in the
     regressor q_t inflates sum |q_t - q_bar|^2 and pulls alpha toward zero (errors-in-variables
@@ -174,13 +186,15 @@ def scale_errors_in_variables(
     minimizing sum_t r_t^T C_t^-1 r_t over P (a weighted mean) and alpha is the maximum-likelihood
     estimate of the functional model (each frame's true q_t a nuisance parameter), which is
     consistent where least squares is not. alpha is searched on a log grid about the anchored
-    estimate, refined by finer grids.
+    estimate, refined by finer grids. The cost is a chi-square in alpha, so its curvature at the
+    minimum gives the variance, 2 / J''(alpha) (as good as the noise model; tested against the
+    spread over repeated trials).
     """
     q = np.einsum("tij,tj->ti", np.asarray(R_w, float), np.asarray(T_hat, float))
     T = np.asarray(T_w, float)
     alpha0 = scale_anchored(R_w, T_hat, T_w)
     if not np.isfinite(alpha0) or alpha0 <= 0:
-        return alpha0
+        return alpha0, float("nan")
     ranges2 = np.einsum("ti,ti->t", q, q)
     u = q / np.sqrt(ranges2)[:, None]
     along_ray = u[:, :, None] * u[:, None, :]  # u u^T
@@ -213,7 +227,12 @@ def scale_errors_in_variables(
         grid = log_alpha + np.linspace(-half_width, half_width, 81)
         log_alpha = grid[int(np.argmin(costs(np.exp(grid))))]
         half_width /= 40.0
-    return float(np.exp(log_alpha))
+    alpha = float(np.exp(log_alpha))
+    step = 1e-3 * alpha
+    j_minus, j_0, j_plus = costs(np.array([alpha - step, alpha, alpha + step]))
+    curvature = (j_plus + j_minus - 2.0 * j_0) / step**2
+    sigma = float(np.sqrt(2.0 / curvature)) if curvature > 0 else float("inf")
+    return alpha, sigma
 
 
 SCALE_METHODS = {
@@ -295,9 +314,15 @@ def camera_travel(T_w, chunk: int = 512) -> float:
 
 def scale_of(method: str, R_w, T_hat, T_w, nav_sigma: float = DEFAULT_NAV_SIGMA) -> float:
     """alpha by the named method (``SCALE_METHODS``); nav_sigma matters to errors_in_variables."""
+    return scale_and_sigma(method, R_w, T_hat, T_w, nav_sigma)[0]
+
+
+def scale_and_sigma(method: str, R_w, T_hat, T_w, nav_sigma: float = DEFAULT_NAV_SIGMA) -> tuple:
+    """(alpha, its 1-sigma) by the named method; the sigma is NaN for the least-squares methods,
+    which have no noise model."""
     if method == "errors_in_variables":
-        return scale_errors_in_variables(R_w, T_hat, T_w, nav_sigma)
-    return SCALE_METHODS[method](R_w, T_hat, T_w)
+        return errors_in_variables_fit(R_w, T_hat, T_w, nav_sigma)
+    return SCALE_METHODS[method](R_w, T_hat, T_w), float("nan")
 
 
 def estimate_scale(
@@ -324,10 +349,11 @@ def estimate_scale(
         nav_sigma: the navigation position noise per axis [m] (errors_in_variables).
     """
     ratios = scale_ratios(R_w, T_hat, T_w)
-    alpha = scale_of(method, R_w, T_hat, T_w, nav_sigma)
+    alpha, sigma = scale_and_sigma(method, R_w, T_hat, T_w, nav_sigma)
     in_paper_units = 1.0 if unit_std_statures is None else float(np.median(unit_std_statures))
     variance = float(np.var(ratios / in_paper_units))
-    uncertainty = float(np.std(ratios) / np.sqrt(max(len(ratios), 1)))
+    # The fit's own sigma where it has a noise model, else the ratio spread's standard error.
+    uncertainty = sigma if np.isfinite(sigma) else float(np.std(ratios) / np.sqrt(max(len(ratios), 1)))
     height = float(alpha * np.median(statures)) if np.isfinite(alpha) else float("nan")
     moved = camera_travel(T_w)
     if not np.isfinite(alpha) or alpha <= 0:

@@ -107,9 +107,11 @@ class ViewpointMapper(LeafSystem):
         lookahead: float = 0.6,
         command_period: float | None = None,
         latency: float = 0.0,
+        command_offset: float | None = None,
     ):
         """``command_period``: how often new user commands and due requests are polled [s] (None:
-        only at the frame updates); ``latency``: from issuing a request to publishing it [s]."""
+        only at the frame updates), from ``command_offset`` (None: ``offset``); ``latency``: from
+        issuing a request to publishing it [s]."""
         super().__init__()
         if latency > 0.0 and command_period is None:
             raise ValueError("a mapper latency needs a command_period to publish on")
@@ -140,7 +142,8 @@ class ViewpointMapper(LeafSystem):
         self._request = self.DeclareAbstractState(AbstractValue.Make(ViewpointRequest()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._update)
         if command_period is not None:
-            self.DeclarePeriodicUnrestrictedUpdateEvent(command_period, offset, self._poll)
+            first = offset if command_offset is None else command_offset
+            self.DeclarePeriodicUnrestrictedUpdateEvent(command_period, first, self._poll)
         self.DeclareStateOutputPort("viewpoint_request", self._request)
         self.DeclareStateOutputPort("mapper_state", self._state)
 

@@ -577,6 +577,8 @@ class ThroughTheLensUI(LeafSystem):
 
             self._link_status = self.DeclareAbstractInputPort("link_status", AbstractValue.Make(LinkStatus()))
         self._command = self.DeclareAbstractState(AbstractValue.Make(UserCommand()))
+        # Read by MakeSimDiagram / MakeHardwareDiagram: the mapper and the planner poll on this grid.
+        self.poll_period = float(poll_period)
         self.DeclarePeriodicUnrestrictedUpdateEvent(poll_period, 0.0, self._update_command)
         # Every camera frame, at the video writer's times, so the image is rendered once; every
         # ``_every``-th frame is used.
