@@ -3,7 +3,14 @@ first command and sends none, and the exit code says how a flight ended (against
 
 from __future__ import annotations
 
+import functools
+import json
+import signal
 import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 from mavlink_emulator import VehicleEmulator
@@ -12,6 +19,8 @@ from ttl_drake import cli
 from ttl_drake.fly import EXIT_FLIGHT_ENDED_BADLY, EXIT_NO_TELEMETRY, exit_code, hardware_scenario
 from ttl_drake.hardware.mavlink_protocol import mavlink
 from ttl_drake.scenario import LoadScenario, ScenarioError
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _free_udp_port() -> int:
@@ -73,3 +82,32 @@ def test_exit_codes_say_how_the_flight_ended():
     assert exit_code({"connected_at_start": False}) == EXIT_NO_TELEMETRY
     assert exit_code({"connected_at_start": True, "outcome": {"ok": True}}) == 0
     assert exit_code({"connected_at_start": True, "outcome": {"ok": False}}) == EXIT_FLIGHT_ENDED_BADLY
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_flight_started_in_the_background_ends_cleanly_on_a_signal(tmp_path, sig):
+    # A non-interactive shell starts background jobs with SIGINT ignored; `fly` must still end on
+    # Ctrl-C (and on a service manager's SIGTERM) with its run folder written, not need a kill -9.
+    port = _free_udp_port()
+    emu = VehicleEmulator(port, position_ned=(0, 0, 0)).start()
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "ttl_drake.cli", "fly", str(REPO / "diagrams" / "sitl.yaml")]
+    cmd += ["--mavlink", f"udpin:127.0.0.1:{port}", "--duration", "120", "--out", str(out), "--quiet"]
+    ignore_sigint = functools.partial(signal.signal, signal.SIGINT, signal.SIG_IGN)
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=ignore_sigint
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while not (out / "flight.tlog").exists() or (out / "flight.tlog").stat().st_size < 10_000:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[0][-2000:]
+            time.sleep(0.2)  # flying: the telemetry log grows
+        proc.send_signal(sig)
+        output = proc.communicate(timeout=45)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        emu.stop()
+    summary = json.loads((out / "summary.json").read_text())
+    assert "interrupted_at_s" in summary, output[-2000:]
+    assert (out / "signals.npz").exists()

@@ -19,9 +19,12 @@ recording's clock).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -104,11 +107,12 @@ def fly(
         summary["autopilot_boot_s_at_start"] = _boot_time_at(vehicle.link.snapshot(), start)
         try:
             t = 0.0
-            while t < scenario.duration:
-                t = min(scenario.duration, t + 0.1)
-                simulator.AdvanceTo(t)
-                if progress and int(10 * t) % 10 == 0:
-                    print("\r" + _progress_line(hw, simulator.get_context(), t), end="", flush=True)
+            with _interrupts_end_the_flight():
+                while t < scenario.duration:
+                    t = min(scenario.duration, t + 0.1)
+                    simulator.AdvanceTo(t)
+                    if progress and int(10 * t) % 10 == 0:
+                        print("\r" + _progress_line(hw, simulator.get_context(), t), end="", flush=True)
         except KeyboardInterrupt:
             summary["interrupted_at_s"] = round(t, 2)
     finally:
@@ -149,6 +153,29 @@ def fly(
         if progress:
             print()
     return summary
+
+
+@contextlib.contextmanager
+def _interrupts_end_the_flight():
+    """Ctrl-C (SIGINT) and SIGTERM end the flight the same way: the vehicle is put in hold and the
+    run folder written. SIGINT is restored to Python's handler because a program started in the
+    background by a non-interactive shell inherits it ignored (it then could only be killed, with
+    no hold and no record); SIGTERM is what a service manager or ``kill`` sends."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def _boot_time_at(snap, wall: float) -> float | None:
