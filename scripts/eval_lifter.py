@@ -75,8 +75,9 @@ def depth_ratios(model, data: dict, use_true_2d: bool) -> np.ndarray:
     out = np.full(len(pred), np.nan)
     for i in range(len(pred)):
         try:
-            T = subject_reference(uv[i], pred[i], data["focal"][i], data["focal"][i]) * data["stature"][i]
-            out[i] = T[2] / truth[i] / getattr(model, "depth_bias", 1.0)
+            f, bias = data["focal"][i], getattr(model, "depth_bias", 1.0)
+            T = subject_reference(uv[i], pred[i], f, f, bias) * data["stature"][i]
+            out[i] = T[2] / truth[i]
         except ValueError:
             pass  # no positive weak-perspective scale: counted as a failure below
     return out

@@ -194,19 +194,27 @@ def _with_depth_noise(T_hat, share, rng):
     return T_hat * (1.0 + rng.normal(0, share, (len(T_hat), 1)))
 
 
+def _noisy_window(seed, depth_share, nav_noise, noise_seed):
+    """The sideways window of ``seed`` (5 m, weak perspective) with depth noise on each reference
+    point and navigation noise (0: none) from ``noise_seed``: (R_w, T_hat clean, T_hat noisy,
+    T_w noisy, alpha_true)."""
+    rng = np.random.default_rng(noise_seed)
+    R_w, T_hat, T_w, _, alpha_true, _ = _sideways_frames(5.0, weak=True, seed=seed)
+    noisy = _with_depth_noise(T_hat, depth_share, rng)
+    T_nav = T_w + rng.normal(0, nav_noise, T_w.shape) if nav_noise else T_w
+    return R_w, T_hat, noisy, T_nav, alpha_true
+
+
 def test_depth_noise_biases_the_anchored_scale_low_by_the_attenuation_factor():
     # Errors in the regressor q_t = R_t T_hat_t shrink least squares by S / (S + N): S the signal's
     # sum of squares about its mean, N the noise's, (n - 1) x its per-frame variance (worked by
     # hand from E[sum |q - q_bar|^2]). The errors-in-variables estimate has no such bias.
     ratios = {"anchored": [], "eiv": [], "predicted": []}
     for seed in range(40):
-        rng = np.random.default_rng(seed)
-        R_w, T_hat, T_w, _, alpha_true, _ = _sideways_frames(5.0, weak=True, seed=seed)
+        R_w, T_hat, noisy, T_nav, alpha_true = _noisy_window(seed, 0.05, 0.04, noise_seed=seed)
         q_clean = np.einsum("tij,tj->ti", R_w, T_hat)
         signal = np.sum((q_clean - q_clean.mean(axis=0)) ** 2)
         noise = (len(T_hat) - 1) * np.mean(np.sum(q_clean**2, axis=1)) * 0.05**2
-        noisy = _with_depth_noise(T_hat, 0.05, rng)
-        T_nav = T_w + rng.normal(0, 0.04, T_w.shape)
         ratios["anchored"].append(scale_anchored(R_w, noisy, T_nav) / alpha_true)
         ratios["eiv"].append(scale_errors_in_variables(R_w, noisy, T_nav, nav_sigma=0.04) / alpha_true)
         ratios["predicted"].append(signal / (signal + noise))
@@ -222,9 +230,7 @@ def test_errors_in_variables_tolerates_misjudged_noise():
     # least squares loses two thirds.
     eiv, anchored = [], []
     for seed in range(40):
-        rng = np.random.default_rng(100 + seed)
-        R_w, T_hat, T_w, _, alpha_true, _ = _sideways_frames(5.0, weak=True, seed=seed)
-        noisy = _with_depth_noise(T_hat, 0.10, rng)
+        R_w, _, noisy, T_w, alpha_true = _noisy_window(seed, 0.10, 0.0, noise_seed=100 + seed)
         eiv.append(scale_errors_in_variables(R_w, noisy, T_w, nav_sigma=0.04) / alpha_true)
         anchored.append(scale_anchored(R_w, noisy, T_w) / alpha_true)
     assert 0.85 < np.median(eiv) < 1.0
@@ -236,10 +242,8 @@ def test_errors_in_variables_sigma_matches_the_spread_over_repeated_windows():
     # the noise it models (5 % depth along each ray, 4 cm navigation): the same within a quarter.
     alphas, sigmas = [], []
     for seed in range(200):
-        rng = np.random.default_rng(1000 + seed)
-        R_w, T_hat, T_w, _, alpha_true, _ = _sideways_frames(5.0, weak=True, seed=seed)
-        noisy = _with_depth_noise(T_hat, 0.05, rng)
-        alpha, sigma = errors_in_variables_fit(R_w, noisy, T_w + rng.normal(0, 0.04, T_w.shape), 0.04)
+        R_w, _, noisy, T_nav, alpha_true = _noisy_window(seed, 0.05, 0.04, noise_seed=1000 + seed)
+        alpha, sigma = errors_in_variables_fit(R_w, noisy, T_nav, 0.04)
         alphas.append(alpha / alpha_true)
         sigmas.append(sigma / alpha_true)
     spread = np.std(alphas)

@@ -93,7 +93,7 @@ def run_trial(trial: Trial, lifter=None) -> dict:
         P_hat = lift_windows(lifter, windows)
     depth_bias = 1.0 if lifter is None else lifter.depth_bias  # Skeleton3d.depth_bias
     T_hat = np.array(
-        [subject_reference(u - [CX, CY], P, F, F) / depth_bias for u, P in zip(uv[last], P_hat, strict=True)]
+        [subject_reference(u - [CX, CY], P, F, F, depth_bias) for u, P in zip(uv[last], P_hat, strict=True)]
     )
     R_w, T_w = np.array(R_w)[last], np.array(T_w)[last]
     results = {}

@@ -69,7 +69,7 @@ def observe(pose: Skeleton3d, history: PoseHistory, K: np.ndarray) -> tuple[Obse
         return None, f"no finite navigation pose at t = {pose.time:.3f} s"
     p_v = skeleton.uv - K[:2, 2]
     try:
-        T_hat = subject_reference(p_v, pose.joints, K[0, 0], K[1, 1]) / pose.depth_bias
+        T_hat = subject_reference(p_v, pose.joints, K[0, 0], K[1, 1], pose.depth_bias)
     except ValueError as e:
         return None, str(e)
     stature = normalized_stature(pose.joints)

@@ -60,18 +60,22 @@ def weak_perspective_translation(p_v: np.ndarray, P_hat: np.ndarray, fx: float, 
     return np.array([gamma * p_bar[0] / fx, gamma * p_bar[1] / fy, gamma])
 
 
-def subject_reference(p_v: np.ndarray, P_hat: np.ndarray, fx: float, fy: float) -> np.ndarray:
+def subject_reference(
+    p_v: np.ndarray, P_hat: np.ndarray, fx: float, fy: float, depth_bias: float = 1.0
+) -> np.ndarray:
     """The pelvis (mid-hip) in camera coordinates per metre of stature, from one frame.
 
     Two changes to the paper's T_hat make alpha constant over a window of a moving body, as
     Eq. 1 assumes: (1) the pose is rescaled to unit stature (bone lengths, which posture does not
     change) instead of unit coordinate std (which grows when the arms go up), so alpha is the
     subject's height in metres; (2) the pelvis is used instead of the joints' centroid, which
-    swings with the arms. Raises ValueError like weak_perspective_translation.
+    swings with the arms. ``depth_bias``: the lifter's measured depth ratio
+    (``Skeleton3d.depth_bias``), divided out. Raises ValueError like weak_perspective_translation.
     """
     P = np.asarray(P_hat, float)
     P = P / normalized_stature(P)
-    return weak_perspective_translation(p_v, P, fx, fy) + sk.mid_hip(P) - P.mean(axis=0)
+    reference = weak_perspective_translation(p_v, P, fx, fy) + sk.mid_hip(P) - P.mean(axis=0)
+    return reference / depth_bias
 
 
 def subject_position(alpha: float, R_w: np.ndarray, T_hat: np.ndarray, T_w: np.ndarray) -> np.ndarray:
@@ -151,16 +155,9 @@ FIX_NOISE_ACROSS_RAY = 0.005
 DEFAULT_NAV_SIGMA = 0.02
 
 
-def scale_errors_in_variables(
-    R_w,
-    T_hat,
-    T_w,
-    nav_sigma: float = DEFAULT_NAV_SIGMA,
-    along: float = FIX_NOISE_ALONG_RAY,
-    across: float = FIX_NOISE_ACROSS_RAY,
-) -> float:
-    """alpha of ``errors_in_variables_fit`` (see there)."""
-    return errors_in_variables_fit(R_w, T_hat, T_w, nav_sigma, along, across)[0]
+def scale_errors_in_variables(R_w, T_hat, T_w, nav_sigma: float = DEFAULT_NAV_SIGMA, **noise) -> float:
+    """alpha of ``errors_in_variables_fit`` (see there; ``noise``: its along / across)."""
+    return errors_in_variables_fit(R_w, T_hat, T_w, nav_sigma, **noise)[0]
 
 
 def errors_in_variables_fit(

@@ -320,10 +320,16 @@ def min_snap_qp(
         degree: polynomial degree n (>= 7).
         continuity: highest derivative continuous at interior waypoints (4..n-1).
     """
+    return _qp_and_key(durations, waypoints, start_derivatives, degree, continuity)[:4]
+
+
+def _qp_and_key(durations, waypoints, start_derivatives, degree, continuity):
+    """``min_snap_qp`` and the layout key of its program (``_CachedProgram``)."""
     durations, waypoints, start_derivatives = _check_layout(
         durations, waypoints, start_derivatives, degree, continuity
     )
-    layout = _layout(*_layout_key(durations, waypoints, start_derivatives, degree, continuity))
+    key = _layout_key(durations, waypoints, start_derivatives, degree, continuity)
+    layout = _layout(*key)
     num_segments, width = durations.size, layout.width
     t_ref = float(np.mean(durations))
     scale = t_ref ** (2 * SNAP_ORDER - 1)
@@ -340,7 +346,7 @@ def min_snap_qp(
     d[layout.start_rows] = start_derivatives * t_ref**orders
     # Unit rows (same feasible set): the derivative rows carry factors up to 7!/1! otherwise.
     norms = np.linalg.norm(a, axis=1)
-    return q.reshape(num_segments * width, -1), a / norms[:, None], d / norms[:, None], scale
+    return q.reshape(num_segments * width, -1), a / norms[:, None], d / norms[:, None], scale, key
 
 
 class _CachedProgram:
@@ -422,13 +428,7 @@ def solve_min_snap(
     Raises:
         RuntimeError: if the solver fails.
     """
-    q, a, d, scale = min_snap_qp(
-        durations, waypoints, start_derivatives, degree=degree, continuity=continuity
-    )
-    durations, waypoints, start_derivatives = _check_layout(
-        durations, waypoints, start_derivatives, degree, continuity
-    )
-    key = _layout_key(durations, waypoints, start_derivatives, degree, continuity)
+    q, a, d, scale, key = _qp_and_key(durations, waypoints, start_derivatives, degree, continuity)
     program = _program_for(key, q.shape[0], a.shape[0], d.shape[1])
     with program.lock:
         program.update(q, a, d)

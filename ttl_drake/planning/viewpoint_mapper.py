@@ -160,6 +160,12 @@ class ViewpointMapper(LeafSystem):
             s, request=request, desired_camera_W=np.asarray(p_WC, float), note=note, adjusted=tuple(adjusted)
         )
 
+    def _subject_fix(self, context) -> tuple[np.ndarray, bool]:
+        """The subject's position from ``localization`` and whether it is a usable fix."""
+        loc = self._localization.Eval(context)
+        p_WS = np.array(loc[LOC_POSITION])
+        return p_WS, bool(loc[LOC_STATUS] == LocalizationStatus.LOCALIZED and np.all(np.isfinite(p_WS)))
+
     def _publish(self, context, state, s: MapperState) -> None:
         """Shows the issued request on ``viewpoint_request`` once ``latency`` has passed."""
         published = context.get_abstract_state(self._request).get_value()
@@ -183,16 +189,13 @@ class ViewpointMapper(LeafSystem):
             history = self._history.Eval(context)
             X_now = history.at(history.rows[-1, 0]) if len(history.rows) else None
             if X_now is not None:
-                loc = self._localization.Eval(context)
-                localized = loc[LOC_STATUS] == LocalizationStatus.LOCALIZED and np.all(
-                    np.isfinite(loc[LOC_POSITION])
-                )
+                p_WS, localized = self._subject_fix(context)
                 s = self._apply(
                     replace(s, last_command_id=command.command_id),
                     command,
                     t,
                     X_now.translation(),
-                    np.array(loc[LOC_POSITION]),
+                    p_WS,
                     localized,
                 )
                 state.get_mutable_abstract_state(self._state).set_value(s)
@@ -219,9 +222,7 @@ class ViewpointMapper(LeafSystem):
         if X_now is None:
             return  # no finite navigation pose: issue nothing new
         p_cam, axis = X_now.translation(), X_now.rotation().matrix()[:, 2]
-        loc = self._localization.Eval(context)
-        localized = loc[LOC_STATUS] == LocalizationStatus.LOCALIZED and np.all(np.isfinite(loc[LOC_POSITION]))
-        p_WS = np.array(loc[LOC_POSITION])
+        p_WS, localized = self._subject_fix(context)
         new = s
 
         if s.mode == INITIALIZING:
