@@ -55,13 +55,14 @@ def stage_runtimes(frames: int) -> dict[str, float]:
     out = {}
     for mode in ("downscale", "crop"):
         detector = BlazePoseFrameDetector(mode, (s.camera.processing_width, s.camera.processing_height))
-        box = None
+        box, region = None, None
         times = []
         for rgb in images:
             start = time.perf_counter()
-            result = detector.detect(rgb, box)
+            result = detector.detect(rgb, box, region)
             times.append(1e3 * (time.perf_counter() - start))
             box = landmark_box(result.landmarks) if result is not None else None
+            region = result.region if result is not None else None
         out[f"detector ({mode})"] = statistics.median(times[1:])
     model = load_lifter()
     uv = np.random.default_rng(0).normal(640, 50, (model.window, 14, 2))

@@ -174,7 +174,7 @@ def main():
         )
     print(
         "latched->traj is the pipeline in simulated time: the mapper's and the planner's command polls"
-        " (on the UI's 5 ms grid, no wait for a camera frame) + the mapper's latency"
+        " (on the UI's 10 ms grid, no wait for a camera frame) + the mapper's latency"
         " + the planner's latency (the preset's)"
     )
 

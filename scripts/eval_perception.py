@@ -136,7 +136,7 @@ def swapped(uv: np.ndarray, gt: np.ndarray, observed: np.ndarray) -> bool | None
 
 
 def evaluate(args) -> dict:
-    detectors = {mode: SkeletonDetector2D(args.period, mode=mode) for mode in MODES}
+    detectors = {mode: SkeletonDetector2D(args.period, mode=mode, track=not args.no_track) for mode in MODES}
     records = {
         (d, m): {"found": [], "errors": [], "relative": [], "swaps": []} for d in DISTANCES for m in MODES
     }
@@ -349,6 +349,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="a small subset (one clip, 2 azimuths)")
     parser.add_argument("--out", type=Path, default=Path("runs/eval_perception"))
     parser.add_argument("--period", type=float, default=0.1, help="detector period [s]")
+    parser.add_argument(
+        "--no-track", action="store_true", help="detect every frame from scratch (no region tracking)"
+    )
     parser.add_argument("--calibrate-crown", action="store_true")
     parser.add_argument(
         "--error-model", type=Path, help="also write the measured 2D error model (for train_lifter) here"

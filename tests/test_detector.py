@@ -128,7 +128,6 @@ def test_extract_window_maps_pixels_with_the_stated_convention():
 
 @pytest.fixture(scope="module")
 def blazepose_systems():
-    pytest.importorskip("mediapipe")
     from ttl_drake.perception.detector import SkeletonDetector2D
 
     return {mode: SkeletonDetector2D(period=0.1, mode=mode) for mode in ("downscale", "crop")}
@@ -244,9 +243,69 @@ def test_frame_without_person_keeps_last_values(blazepose_systems, mannequin_fra
         assert not skeleton.person_found
         assert not skeleton.observed.any()
         np.testing.assert_array_equal(skeleton.uv, first.uv)
+        # No region to track from either: the next frame is detected from scratch.
+        assert np.all(np.isnan(context.get_discrete_state(1).get_value()))
         assert skeleton.time == pytest.approx(0.1 * k)
     # And it finds the subject again.
     assert _step(dut, context, simulator, mannequin_frames["front"][0], 4, 0.1).person_found
+
+
+def _counting_detector_calls(frame_detector):
+    """Counts the pose detector's runs (a spy on the real method; results unchanged)."""
+    pose = frame_detector._pose
+    calls = []
+    real = pose.detect_person
+
+    def counted(rgb):
+        calls.append(rgb.shape)
+        return real(rgb)
+
+    pose.detect_person = counted
+    return calls
+
+
+@pytest.mark.parametrize("mode", ["downscale", "crop"])
+def test_a_tracked_frame_skips_the_pose_detector_and_agrees_with_a_fresh_detection(mannequin_frames, mode):
+    from ttl_drake.perception.detector import SkeletonDetector2D
+
+    image, gt = mannequin_frames["front"]
+    tracking = SkeletonDetector2D(period=0.1, mode=mode)
+    fresh = SkeletonDetector2D(period=0.1, mode=mode, track=False)
+    calls = _counting_detector_calls(tracking._detector)
+    context = tracking.CreateDefaultContext()
+    simulator = Simulator(tracking, context)
+    first = _step(tracking, context, simulator, image, 0, 0.1)
+    assert first.person_found and len(calls) >= 1  # crop: the whole frame, then a centred window
+    detector_runs = len(calls)
+    region = context.get_discrete_state(1).get_value()  # hip centre and scale point, pixels
+    hips = 0.5 * (gt[J["left_hip"]] + gt[J["right_hip"]])
+    assert np.linalg.norm(region[:2] - (hips + 0.5)) < 0.05 * np.ptp(gt[:, 1])  # continuous px
+    second = _step(tracking, context, simulator, image, 1, 0.1)
+    assert second.person_found and len(calls) == detector_runs  # the landmark model alone
+    fresh_context = fresh.CreateDefaultContext()
+    reference = _step(fresh, fresh_context, Simulator(fresh, fresh_context), image, 0, 0.1)
+    # The same frame from the tracked region and from the detector's: within ~1 % of the body.
+    difference = np.linalg.norm(second.uv - reference.uv, axis=1)
+    assert np.median(difference) < 0.012 * np.ptp(gt[:, 1])
+    np.testing.assert_array_equal(second.observed, reference.observed)
+
+
+def test_a_region_without_the_person_falls_back_to_the_detector(mannequin_frames):
+    from ttl_drake.perception.detector import BlazePoseFrameDetector
+
+    image, gt = mannequin_frames["front"]
+    rgb = np.ascontiguousarray(image.data[:, :, :3])
+    frame_detector = BlazePoseFrameDetector("crop")
+    calls = _counting_detector_calls(frame_detector)
+    # A region in the sky above the subject: the landmark model finds no one there.
+    empty_region = np.array([60.0, 20.0, 60.0, 5.0])
+    detection = frame_detector.detect(rgb, None, empty_region)
+    assert detection is not None and len(calls) >= 1
+    joints, _ = blazepose_to_joints(detection.landmarks, detection.visibility)
+    assert np.median(np.linalg.norm(joints - gt, axis=1)) < 4.0
+    # A region with no numbers is no region.
+    calls.clear()
+    assert frame_detector.detect(rgb, None, np.full(4, np.nan)) is not None and len(calls) >= 1
 
 
 # --- ProjectedKeypointDetector -----------------------------------------------------------------

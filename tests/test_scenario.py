@@ -12,6 +12,7 @@ from ttl_drake.scenario import (
     Turning,
     View,
     WalkPath,
+    video_format,
 )
 
 
@@ -61,6 +62,8 @@ def test_tagged_union_selects_path_type():
         ("camera: {processing_width: 2000}", "camera.processing_width"),
         ("subject: {path: !WalkPath {waypoints: [[0, 0]]}}", "subject.path.waypoints"),
         ("output: {video_codec: h264}", "output.video_codec"),
+        ("output: {video_width: 640, video_height: 480}", "output.video_width"),  # 4:3 of a 16:9 camera
+        ("output: {video_fps: 0}", "output.video_fps"),
         ("simulator: {integration_scheme: magic}", "simulator.integration_scheme"),
         ("duration: [1, 2]", "duration"),
     ],
@@ -73,3 +76,12 @@ def test_broken_scenario_names_the_field(data, field):
 def test_missing_file_is_a_scenario_error(tmp_path):
     with pytest.raises(ScenarioError, match="not found"):
         LoadScenario(tmp_path / "nope.yaml")
+
+
+def test_the_video_is_at_most_the_camera_s_size_and_rate():
+    s = LoadScenario()
+    assert video_format(s.output, s.camera) == ((640, 360), 15.0)  # the default: its own camera
+    s = LoadScenario(data="camera: {width: 320, height: 180, fps: 10}")
+    assert video_format(s.output, s.camera) == ((320, 180), 10.0)  # not sharper, not more often
+    s = LoadScenario(data="output: {recording: true}")
+    assert video_format(s.output, s.camera) == ((1280, 720), 30.0)  # a recording holds camera frames

@@ -59,3 +59,33 @@ def test_cli_rejects_a_broken_scenario_before_running(tmp_path, capsys):
     assert main(["simulate", str(bad), "--out", str(out)]) == 2
     assert "subject.height" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_the_video_camera_sees_the_camera_s_view_at_its_own_size_and_rate(tmp_path):
+    from ttl_drake.diagrams import MakeSimDiagram
+
+    data = SHORT.replace("duration: 2.0", "duration: 1.0").replace(
+        "camera: {width: 320, height: 180, processing_width: 160, processing_height: 90, fps: 15}",
+        "camera: {width: 640, height: 360, fps: 15}\n"
+        "output: {video_width: 320, video_height: 180, video_fps: 7.5}",
+    )
+    scenario = LoadScenario(data=data)
+    sim = MakeSimDiagram(scenario)
+    context = sim.diagram.CreateDefaultContext()
+    sim.SetInitialConditions(context)
+    vehicle = sim.diagram.GetSubsystemByName("vehicle")
+    vehicle_context = vehicle.GetMyContextFromRoot(context)
+    full = vehicle.GetOutputPort("color_image").Eval(vehicle_context).data[:, :, :3].copy()
+    small = vehicle.GetOutputPort("video_image").Eval(vehicle_context).data[:, :, :3].astype(int)
+    assert full.shape == (360, 640, 3) and small.shape == (180, 320, 3)
+    # The same view: the full frame averaged down to the video's size, to a few grey levels.
+    reduced = cv2.resize(full, (320, 180), interpolation=cv2.INTER_AREA).astype(int)
+    assert np.mean(np.abs(reduced - small)) < 4.0
+    summary = run_simulation(scenario, tmp_path, progress=False)
+    assert summary["video"] == {"size": [320, 180], "fps": 7.5}
+    video = cv2.VideoCapture(str(tmp_path / "camera.mp4"))
+    assert (int(video.get(cv2.CAP_PROP_FRAME_WIDTH)), int(video.get(cv2.CAP_PROP_FRAME_HEIGHT))) == (320, 180)
+    frames = 0
+    while video.read()[0]:
+        frames += 1
+    assert frames in (7, 8)  # 1 s at 7.5 fps

@@ -58,7 +58,7 @@ from ttl_drake.planning.planner import PlannerConfig, TrajectoryPlanner
 from ttl_drake.planning.viewpoint import ViewpointLimits
 from ttl_drake.planning.viewpoint_mapper import MapperState, ViewpointMapper
 from ttl_drake.recording import AbstractLogger, CameraVideoWriter
-from ttl_drake.scenario import BlazePoseDetector, Scenario, ScriptedOrbit
+from ttl_drake.scenario import BlazePoseDetector, Scenario, ScriptedOrbit, video_format
 from ttl_drake.world.gimbal import Gimbal, GimbalAimAtPoint, look_angles
 from ttl_drake.world.mannequin import MannequinGeometry
 from ttl_drake.world.scene import AddCameraSensor, AddGroundAndProps, AddRenderer, camera_info
@@ -99,10 +99,20 @@ def MakeSimVehicle(scenario: Scenario, scene_graph: SceneGraph, initial_gimbal=(
     builder.ExportInput(controller.GetInputPort("setpoint"), "setpoint")
     builder.ExportInput(gimbal.GetInputPort("attitude_command"), "gimbal_command")
     builder.ExportInput(sensor.query_object_input_port(), "query_object")
+    # The video's own camera when it is smaller: the full-resolution image is then rendered only
+    # when the detector samples it.
+    video_size, _ = video_format(scenario.output, scenario.camera)
+    video = sensor
+    if tuple(video_size) != (scenario.camera.width, scenario.camera.height):
+        video = AddCameraSensor(
+            builder, geometry.camera_frame_id, scenario.camera, size=video_size, name="video_camera"
+        )
+        builder.ConnectInput("query_object", video.query_object_input_port())
     builder.ExportOutput(plant.get_output_port(0), "vehicle_state")
     builder.ExportOutput(gimbal.GetOutputPort("gimbal_angles"), "gimbal_angles")
     builder.ExportOutput(gimbal.GetOutputPort("X_WC"), "X_WC")
     builder.ExportOutput(sensor.color_image_output_port(), "color_image")
+    builder.ExportOutput(video.color_image_output_port(), "video_image")
     builder.ExportOutput(sensor.label_image_output_port(), "label_image")
     builder.ExportOutput(geometry.GetOutputPort("geometry_pose"), "geometry_pose")
     diagram = builder.Build()
@@ -355,7 +365,7 @@ def _AddPipeline(
         # An interactive source (the browser UI) latches clicks on a grid of its own: the mapper
         # and the planner then poll on that grid too, so a click is planned within a few polls
         # instead of waiting for the next camera frame. A scripted source keeps the once-a-frame
-        # pipeline (extra events cost simulation time: +25 % at a 5 ms poll).
+        # pipeline (extra events cost simulation time: ~9 % at the UI's 10 ms poll).
         poll = getattr(source, "poll_period", None)
         limits = ViewpointLimits(min_altitude=f.min_altitude, min_distance=f.min_distance)
         mapper = builder.AddNamedSystem(
@@ -440,7 +450,10 @@ def _AddPipeline(
         shortcuts = {}
         signals = {
             "camera_pose_history": history.get_output_port(),
-            "color_image": vehicle.GetOutputPort("color_image"),
+            # The UI shows the video (the simulation renders it at its own, smaller size).
+            "color_image": vehicle.GetOutputPort(
+                "video_image" if vehicle.HasOutputPort("video_image") else "color_image"
+            ),
             "joints_2d": joints_2d,
             "pose_3d_normalized": pose_3d,
             "scale": scale_out,
@@ -545,19 +558,25 @@ def MakeSimDiagram(
         pipe.shortcuts,
     )
 
+    # The video at its own size and rate, from its own camera; a recording needs camera frames.
+    video_size, video_fps = video_format(scenario.output, scenario.camera)
+    video_port = "video_image"
+    if recording_folder is not None:
+        video_size, video_fps, video_port = (info.width(), info.height()), scenario.camera.fps, "color_image"
     writer = builder.AddNamedSystem(
         "video_writer",
         CameraVideoWriter(
             video_filename,
-            scenario.camera.fps,
+            video_fps,
             K,
             (info.width(), info.height()),
             scenario.output.overlay_ground_truth,
             scenario.output.video_codec,
             recording_folder,
+            video_size,
         ),
     )
-    builder.Connect(vehicle.GetOutputPort("color_image"), writer.GetInputPort("color_image"))
+    builder.Connect(vehicle.GetOutputPort(video_port), writer.GetInputPort("color_image"))
     builder.Connect(vehicle.GetOutputPort("X_WC"), writer.GetInputPort("X_WC"))
     builder.Connect(human.GetOutputPort("joints_W"), writer.GetInputPort("joints_W"))
     builder.Connect(joints_2d, writer.GetInputPort("joints_2d"))
@@ -664,16 +683,21 @@ def MakeHardwareDiagram(
     demux = builder.AddNamedSystem("localization_position", Demultiplexer([3, LOC_SIZE - 3]))
     builder.Connect(pipe.subject, demux.get_input_port())
     builder.Connect(demux.get_output_port(0), vehicle.GetInputPort("subject_position_W"))
+    # The camera's full frames, resized by the writer to the video's size, at the video's rate.
+    video_size, video_fps = video_format(scenario.output, scenario.camera)
+    if recording_folder is not None:
+        video_size, video_fps = (info.width(), info.height()), scenario.camera.fps
     writer = builder.AddNamedSystem(
         "video_writer",
         CameraVideoWriter(
             video_filename,
-            scenario.camera.fps,
+            video_fps,
             intrinsic_matrix(info),
             (info.width(), info.height()),
             rendered and scenario.output.overlay_ground_truth,  # the truth exists only in SITL
             scenario.output.video_codec,
             recording_folder,
+            video_size,
         ),
     )
     no_truth = builder.AddNamedSystem(

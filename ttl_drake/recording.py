@@ -24,6 +24,11 @@ _GROUND_TRUTH_BGR = (60, 220, 60)
 _DETECTION_BGR = (0, 140, 255)
 
 
+def to_image_size(uv: np.ndarray, scale: float) -> np.ndarray:
+    """Pixels (pixel-centre convention) of an image ``scale`` times the size of uv's image."""
+    return (np.asarray(uv, float) + 0.5) * scale - 0.5
+
+
 def draw_skeleton(bgr: np.ndarray, uv: np.ndarray, colour, thickness: int = 2) -> None:
     """Draws the 14-joint skeleton's bones and joints (pixels (14, 2), NaN = not drawn)."""
     for i, j in sk.BONE_INDICES + (
@@ -82,6 +87,11 @@ class CameraVideoWriter(LeafSystem):
     ``overlay_ground_truth``, the detected skeleton (orange; joints filled from a previous frame
     hollow) when ``joints_2d`` is connected, and the localization status when ``localization``
     is connected.
+
+    ``size`` is the camera's (K's) resolution, ``video_size`` the video's (default: the same):
+    the input image may come at either (the simulation renders the video at its own size, a
+    real camera delivers full frames, resized here); the overlays are scaled to it. The clean
+    recording (``recording_folder``) keeps the input frames as they are: give it camera frames.
     """
 
     def __init__(
@@ -93,6 +103,7 @@ class CameraVideoWriter(LeafSystem):
         overlay_ground_truth: bool = True,
         codec="mp4v",
         recording_folder: Path | None = None,
+        video_size: tuple[int, int] | None = None,
     ):
         super().__init__()
         self._color = self.DeclareAbstractInputPort("color_image", AbstractValue.Make(ImageRgba8U()))
@@ -102,7 +113,10 @@ class CameraVideoWriter(LeafSystem):
         self._localization = self.DeclareVectorInputPort("localization", 6)
         self._K = np.asarray(K, float)
         self._overlay_gt = overlay_ground_truth
-        self._file = VideoFile(filename, fps, size, codec) if filename is not None else None
+        self.fps = float(fps)
+        self._video_size = tuple(int(v) for v in (video_size if video_size is not None else size))
+        self._scale = self._video_size[0] / size[0]
+        self._file = VideoFile(filename, fps, self._video_size, codec) if filename is not None else None
         self.render_seconds: list[float] = []
         self.frame_times: list[float] = []
         # Pixel position of each ground-truth joint per frame (for the in-frame statistics).
@@ -123,6 +137,10 @@ class CameraVideoWriter(LeafSystem):
         # time would otherwise stamp them late). None: the diagram's time (simulation).
         self.wall_clock_origin: float | None = None
         self.DeclarePeriodicPublishEvent(1.0 / fps, 0.0, self._on_frame)
+
+    @property
+    def video_size(self) -> tuple[int, int]:
+        return self._video_size
 
     @property
     def codec(self) -> str | None:
@@ -154,13 +172,15 @@ class CameraVideoWriter(LeafSystem):
             self._frames_written += 1
         if self._file is None:
             return
+        if (bgr.shape[1], bgr.shape[0]) != self._video_size:
+            bgr = cv2.resize(bgr, self._video_size, interpolation=cv2.INTER_AREA)
         if self._overlay_gt:
-            draw_skeleton(bgr, uv, _GROUND_TRUTH_BGR, thickness=1)
+            draw_skeleton(bgr, to_image_size(uv, self._scale), _GROUND_TRUTH_BGR, thickness=1)
         lines = [f"t = {context.get_time():5.2f} s"]
         if self._joints_2d.HasValue(context):
             detection = self._joints_2d.Eval(context)
             if detection.person_found:
-                draw_detection(bgr, detection)
+                draw_detection(bgr, detection, self._scale)
                 lines.append(f"detection from t = {detection.time:.2f} s")
             else:
                 lines.append("no person detected")
@@ -192,10 +212,13 @@ class CameraVideoWriter(LeafSystem):
             SaveRecording(self._recording, self._K, self._size, times, self.camera_poses, None, gt, numbers)
 
 
-def draw_detection(bgr: np.ndarray, detection: Skeleton2d) -> None:
-    """The detected skeleton in orange; joints filled from an earlier frame drawn hollow."""
-    draw_skeleton(bgr, detection.uv, _DETECTION_BGR, thickness=2)
-    for p, seen in zip(detection.uv, detection.observed, strict=True):
+def draw_detection(bgr: np.ndarray, detection: Skeleton2d, scale: float = 1.0) -> None:
+    """The detected skeleton in orange; joints filled from an earlier frame drawn hollow.
+
+    ``scale``: the image's size over the size the detection's pixels are in."""
+    uv = to_image_size(detection.uv, scale)
+    draw_skeleton(bgr, uv, _DETECTION_BGR, thickness=2)
+    for p, seen in zip(uv, detection.observed, strict=True):
         if np.all(np.isfinite(p)) and not seen:
             cv2.circle(bgr, tuple(np.round(p).astype(int)), 6, (255, 255, 255), 1)
 

@@ -288,6 +288,14 @@ class SceneSpec:
 class OutputSpec:
     # Write the camera video (MP4).
     video: bool = True
+    # The video's own size and rate. The simulation renders it with a second camera of this size
+    # (same field of view; the camera's aspect ratio), so the full-resolution image is rendered
+    # only when the detector samples it: on 2 cores a 1280x720 frame costs ~60 ms to render,
+    # 640x360 ~20 ms. At most the camera's size and rate; with `recording` the camera's (the
+    # clean frames are the camera's).
+    video_width: int = _bounded(640, 16, 4096)
+    video_height: int = _bounded(360, 16, 4096)
+    video_fps: float = _bounded(15.0, 1.0, 120.0)
     # MP4 codec: "mp4v" (fast, plays in desktop players) or "vp09" (plays in browsers too, ~10x
     # slower to encode on this CPU).
     video_codec: str = "mp4v"
@@ -297,6 +305,18 @@ class OutputSpec:
     recording: bool = False
     # Rate of the signal logs [Hz].
     log_rate: float = _bounded(30.0, 1.0, 1000.0)
+
+
+def video_format(output: OutputSpec, camera: CameraSpec) -> tuple[tuple[int, int], float]:
+    """The video's (width, height) and frame rate: the requested ones, at most the camera's (a
+    frame cannot be sharper or come more often than the camera's); the camera's with
+    ``recording``."""
+    if output.recording or output.video_width >= camera.width:
+        size = (camera.width, camera.height)
+    else:
+        size = (output.video_width, output.video_height)
+    fps = camera.fps if output.recording else min(output.video_fps, camera.fps)
+    return size, fps
 
 
 @dataclass(kw_only=True)
@@ -379,6 +399,13 @@ def _check_rules(s: Scenario):
         yield "gimbal.pitch_min_deg must be less than gimbal.pitch_max_deg"
     if s.camera.render_backend not in ("EGL", "GLX"):
         yield f"camera.render_backend = {s.camera.render_backend!r} must be 'EGL' or 'GLX'"
+    camera_aspect = s.camera.width / s.camera.height
+    video_aspect = s.output.video_width / s.output.video_height
+    if abs(video_aspect / camera_aspect - 1.0) > 0.01:
+        yield (
+            f"output.video_width x video_height = {s.output.video_width}x{s.output.video_height} must keep "
+            f"the camera's aspect ratio {s.camera.width}:{s.camera.height} (the same field of view)"
+        )
     if s.output.video_codec not in ("mp4v", "vp09"):
         yield f"output.video_codec = {s.output.video_codec!r} must be 'mp4v' or 'vp09'"
     if s.subject.body:

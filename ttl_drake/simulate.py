@@ -118,6 +118,8 @@ def collect_signals(sim: SimDiagram, context) -> dict[str, np.ndarray]:
         np.array(w.ground_truth_pixels) if w.ground_truth_pixels else np.zeros((0, 14, 2))
     )
     signals["render_seconds"] = np.array(w.render_seconds)
+    detector = sim.diagram.GetSubsystemByName("detector")
+    signals["detector_seconds"] = np.array(getattr(detector, "runtime_seconds", []))
     return signals
 
 
@@ -312,6 +314,19 @@ def summarize(sim: SimDiagram, s: dict[str, np.ndarray], wall_seconds: float) ->
             "max": round(1e3 * float(np.max(steady)), 2) if len(steady) else None,
             "first": round(1e3 * float(render[0]), 2) if len(render) else None,
         },
+        "video": {
+            "size": list(sim.video_writer.video_size),
+            "fps": sim.video_writer.fps,
+        },
+        # BlazePose's time per frame (the image's render not included), when it runs.
+        "detector_ms_per_frame": (
+            {
+                "median": round(1e3 * float(np.median(s["detector_seconds"])), 2),
+                "p90": round(1e3 * float(np.percentile(s["detector_seconds"], 90)), 2),
+            }
+            if len(s.get("detector_seconds", [])) > 0
+            else None
+        ),
         "tracking_error_m": {"rms": _r(np.sqrt(np.mean(position_error**2))), "max": _r(position_error.max())},
         "camera_subject_distance_m": {
             "min": _r(distance.min()),

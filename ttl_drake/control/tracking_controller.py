@@ -33,6 +33,7 @@ from pydrake.trajectories import PiecewisePolynomial
 STATE_SIZE = 12
 NUM_PROPELLERS = 4
 
+
 SETPOINT_SIZE = 14
 SETPOINT_POSITION = slice(0, 3)
 SETPOINT_VELOCITY = slice(3, 6)
@@ -47,6 +48,11 @@ TRAJECTORY_ROWS = 4
 _E_Z = np.array([0.0, 0.0, 1.0])
 # Below this norm a direction is considered undefined (e.g. a commanded free fall).
 _DEGENERATE_NORM = 1e-9
+
+
+def _cross(a, b) -> np.ndarray:
+    """a x b of two 3-vectors (np.cross costs ~70 us a call; this runs 9 times a control step)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def make_setpoint(
@@ -207,16 +213,16 @@ def desired_attitude(force, yaw: float, fallback_z=_E_Z) -> np.ndarray:
     norm = np.linalg.norm(force)
     z_b = force / norm if norm > _DEGENERATE_NORM else np.asarray(fallback_z, dtype=float)
     x_c = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-    y_b = np.cross(z_b, x_c)
+    y_b = _cross(z_b, x_c)
     y_norm = np.linalg.norm(y_b)
     if y_norm > _DEGENERATE_NORM:
         y_b /= y_norm
-        x_b = np.cross(y_b, z_b)
+        x_b = _cross(y_b, z_b)
     else:
         y_c = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
-        x_b = np.cross(y_c, z_b)
+        x_b = _cross(y_c, z_b)
         x_b /= np.linalg.norm(x_b)
-        y_b = np.cross(z_b, x_b)
+        y_b = _cross(z_b, x_b)
     return np.column_stack([x_b, y_b, z_b])
 
 
@@ -235,14 +241,14 @@ def desired_body_rates(r_d, force, jerk, yaw: float, yaw_rate: float, mass: floa
     z_dot = (force_dot - z_b * (z_b @ force_dot)) / norm
     x_c = np.array([np.cos(yaw), np.sin(yaw), 0.0])
     x_c_dot = yaw_rate * np.array([-np.sin(yaw), np.cos(yaw), 0.0])
-    n = np.cross(z_b, x_c)
+    n = _cross(z_b, x_c)
     n_norm = np.linalg.norm(n)
     if n_norm <= _DEGENERATE_NORM:
         # Yaw is undefined at 90 deg tilt along the heading; drop its rate rather than divide by ~0.
         return np.array([-(z_dot @ y_b), z_dot @ x_b, 0.0])
-    n_dot = np.cross(z_dot, x_c) + np.cross(z_b, x_c_dot)
+    n_dot = _cross(z_dot, x_c) + _cross(z_b, x_c_dot)
     y_dot = (n_dot - y_b * (y_b @ n_dot)) / n_norm
-    x_dot = np.cross(y_dot, z_b) + np.cross(y_b, z_dot)
+    x_dot = _cross(y_dot, z_b) + _cross(y_b, z_dot)
     # From dR/dt = R [w]x: p = y_dot . z_B, q = z_dot . x_B, r = x_dot . y_B.
     return np.array([y_dot @ z_b, z_dot @ x_b, x_dot @ y_b])
 
@@ -269,7 +275,7 @@ def tracking_wrench(state, setpoint, params: VehicleParams, gains: TrackingGains
     e_w = w - r.T @ r_d @ w_d
     inertia = params.inertia
     # Cancelling w x I w makes the closed-loop attitude dynamics the linear PD the gains describe.
-    moments = inertia @ (-np.asarray(gains.kr) * e_r - np.asarray(gains.kw) * e_w) + np.cross(w, inertia @ w)
+    moments = inertia @ (-np.asarray(gains.kr) * e_r - np.asarray(gains.kw) * e_w) + _cross(w, inertia @ w)
     # Projecting onto the current body z gives no thrust along a badly wrong attitude.
     thrust = force @ r[:, 2]
     return np.concatenate([[thrust], moments])

@@ -14,11 +14,13 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
+from ttl_drake.planning.messages import shared_when_copied
 from ttl_drake.scenario import Hold, Track, View
 
 VIEW, TRACK, HOLD = "view", "track", "hold"
 
 
+@shared_when_copied
 @dataclass(frozen=True)
 class UserCommand:
     """One user action. Angles in degrees as the user sees them; frame o of ``viewpoint.py``

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -10,10 +11,37 @@ import numpy as np
 NO_REQUEST = -1
 
 
+def shared_when_copied(cls):
+    """Class decorator for a frozen message: Drake's state copies share it instead of deep-copying.
+
+    Drake copies a system's whole state (each abstract value by ``copy.deepcopy``) before every
+    unrestricted update; with the UI's command polls every 5 ms that was ~4 % of the simulation's time
+    spent copying values nobody changes. A frozen dataclass whose arrays are read-only (copied
+    and locked at construction here) cannot change, so one instance serves every copy.
+    """
+    original_post_init = getattr(cls, "__post_init__", None)
+
+    def lock_arrays(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.ndarray):
+                locked = np.array(value)
+                locked.setflags(write=False)
+                object.__setattr__(self, f.name, locked)
+        if original_post_init is not None:
+            original_post_init(self)
+
+    cls.__post_init__ = lock_arrays
+    cls.__copy__ = lambda self: self
+    cls.__deepcopy__ = lambda self, memo: self
+    return cls
+
+
 def _nan3() -> np.ndarray:
     return np.full(3, np.nan)
 
 
+@shared_when_copied
 @dataclass(frozen=True, eq=False)
 class ViewpointRequest:
     """A desired camera viewpoint in the world frame (the output of paper Eq. 7 / 9).
@@ -34,6 +62,7 @@ class ViewpointRequest:
     time: float = float("nan")
 
 
+@shared_when_copied
 @dataclass(frozen=True)
 class PlanStatus:
     """What the planner did with the latest request.

@@ -40,12 +40,13 @@ from ttl_drake.localization.camera_pose_history import PoseHistory
 from ttl_drake.localization.localizer import LOC_POSITION, LOC_SIZE, LOC_STATUS, LocalizationStatus
 from ttl_drake.perception.messages import Skeleton3d
 from ttl_drake.planning.commands import HOLD, TRACK, UserCommand, engagement_of
-from ttl_drake.planning.messages import ViewpointRequest
+from ttl_drake.planning.messages import ViewpointRequest, shared_when_copied
 from ttl_drake.planning.viewpoint import ViewpointLimits, VirtualCamera, record_in_frame, to_world
 
 INITIALIZING, VIEWING, TRACKING, HOLDING = "initializing", "view", "tracking", "hold"
 
 
+@shared_when_copied
 @dataclass(frozen=True)
 class MapperState:
     mode: str = INITIALIZING

@@ -524,7 +524,10 @@ class ThroughTheLensUI(LeafSystem):
         - user_command
 
     Args:
-        camera_fps: the camera's frame rate (the view samples whole frames, with the video writer).
+        camera_fps: the frame rate of ``color_image`` (the view samples whole frames at the video
+            writer's times, so a frame is rendered once for both).
+        camera_width: the width of the images ``joints_2d`` is in [px] (the overlay is scaled
+            from it to ``color_image``'s width; None: the same).
         aspect: the camera image's width / height (the page's layout).
         fov_y_deg: the real lens's vertical field of view (the preview camera's).
         host, port: where the page is served; 127.0.0.1 unless asked otherwise, port 0 = any free.
@@ -547,12 +550,15 @@ class ThroughTheLensUI(LeafSystem):
         self,
         *,
         camera_fps: float,
+        camera_width: int | None = None,
         aspect: float = 16 / 9,
         fov_y_deg: float = 50.0,
         host: str = "127.0.0.1",
         port: int = 0,
         meshcat: Meshcat | None = None,
-        poll_period: float = 0.005,
+        # 10 ms: a click reaches the trajectory in ~25 ms (target 33); the 5 ms grid took 9 % of
+        # the simulation's time on 2 cores and kept `simulate --ui` below real time.
+        poll_period: float = 0.01,
         view_rate: float = 10.0,
         jpeg_quality: int = 80,
         log_folder: str | Path | None = None,
@@ -583,6 +589,7 @@ class ThroughTheLensUI(LeafSystem):
         # Every camera frame, at the video writer's times, so the image is rendered once; every
         # ``_every``-th frame is used.
         self._fps = camera_fps
+        self._camera_width = camera_width
         self._every = max(1, int(round(camera_fps / view_rate)))
         self.DeclarePeriodicPublishEvent(1.0 / camera_fps, 0.0, self._publish_view)
         self.DeclareStateOutputPort("user_command", self._command)
@@ -802,7 +809,8 @@ class ThroughTheLensUI(LeafSystem):
         bgr = cv2.cvtColor(image.data, cv2.COLOR_RGBA2BGR)
         detection = self._joints_2d.Eval(context)
         if detection.person_found:
-            draw_detection(bgr, detection)
+            scale = 1.0 if self._camera_width is None else image.width() / self._camera_width
+            draw_detection(bgr, detection, scale)
         ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self._jpeg_quality])
         if ok:
             with self._shared.lock:
@@ -1014,10 +1022,14 @@ class ThroughTheLensUI(LeafSystem):
 
 
 def MakeThroughTheLensUI(scenario, *, host: str = "127.0.0.1", port: int = 0, log_folder=None, **kwargs):
-    """A ThroughTheLensUI sized for ``scenario``'s camera."""
+    """A ThroughTheLensUI sized for ``scenario``'s camera, its frames at the video's rate."""
+    from ttl_drake.scenario import video_format
+
     c = scenario.camera
+    _, fps = video_format(scenario.output, c)
     return ThroughTheLensUI(
-        camera_fps=c.fps,
+        camera_fps=fps,
+        camera_width=c.width,
         aspect=c.width / c.height,
         fov_y_deg=c.fov_y_deg,
         host=host,

@@ -75,24 +75,37 @@ def AddGroundAndProps(scene_graph: SceneGraph, scene: SceneSpec, seed: int) -> N
         add(f"prop{i}", X, Box(*size), rgb, PROP_LABEL)
 
 
-def camera_info(camera: CameraSpec, processing: bool = False) -> CameraInfo:
-    """Pinhole intrinsics at full or processing resolution (same field of view)."""
-    if processing:
-        return CameraInfo(camera.processing_width, camera.processing_height, np.radians(camera.fov_y_deg))
-    return CameraInfo(camera.width, camera.height, np.radians(camera.fov_y_deg))
+def camera_info(
+    camera: CameraSpec, processing: bool = False, size: tuple[int, int] | None = None
+) -> CameraInfo:
+    """Pinhole intrinsics at full or processing resolution, or at ``size`` = (width, height)
+    (same vertical field of view)."""
+    if size is None:
+        size = (
+            (camera.processing_width, camera.processing_height)
+            if processing
+            else (camera.width, camera.height)
+        )
+    return CameraInfo(int(size[0]), int(size[1]), np.radians(camera.fov_y_deg))
 
 
 def AddCameraSensor(
-    builder: DiagramBuilder, camera_frame_id, camera: CameraSpec, processing=False
+    builder: DiagramBuilder,
+    camera_frame_id,
+    camera: CameraSpec,
+    processing=False,
+    size: tuple[int, int] | None = None,
+    name: str = "camera",
 ) -> RgbdSensor:
-    """An RgbdSensor on the gimbal's camera frame (body frame = camera frame, X_PB = I).
+    """An RgbdSensor on the gimbal's camera frame (body frame = camera frame, X_PB = I), at the
+    camera's resolution, the processing one, or ``size``.
 
     The caller connects its ``query_object_input_port`` to SceneGraph (possibly via an export).
 
     Images are rendered on demand when a consumer evaluates a port, so only periodic consumers
-    (video writer, detector) at the camera's rate cost render time.
+    (video writer, detector) cost render time, each at its own rate.
     """
-    info = camera_info(camera, processing)
+    info = camera_info(camera, processing, size)
     core = RenderCameraCore(RENDERER_NAME, info, ClippingRange(camera.near, camera.far), RigidTransform())
     sensor = RgbdSensor(
         camera_frame_id,
@@ -100,5 +113,5 @@ def AddCameraSensor(
         ColorRenderCamera(core, False),
         DepthRenderCamera(core, DepthRange(camera.near, min(camera.far, 60.0))),
     )
-    builder.AddNamedSystem("camera", sensor)
+    builder.AddNamedSystem(name, sensor)
     return sensor
