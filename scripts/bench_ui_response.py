@@ -173,9 +173,9 @@ def main():
             f"  (target <= {1e3 * TARGET_S:.0f} ms; paper ~{1e3 * PAPER_S:.0f} ms)"
         )
     print(
-        "latched->traj is the pipeline in simulated time: the mapper's and the planner's command polls"
-        " (on the UI's 10 ms grid, no wait for a camera frame) + the mapper's latency"
-        " + the planner's latency (the preset's)"
+        "latched->traj is the pipeline in simulated time: the mapper's command poll (half of the UI's"
+        " 10 ms poll after the latch, no wait for a camera frame) + the mapper's latency (the planner"
+        " polls just after the request shows) + the planner's latency (the preset's)"
     )
 
 

@@ -278,3 +278,21 @@ def test_depth_bias_travels_with_the_weights(tmp_path):
     torch.save(data, path)
     with pytest.raises(ValueError, match="depth_bias"):
         load_lifter(path)
+
+
+def test_the_traced_single_window_path_is_the_forward_pass():
+    # An invariance check: the trace must compute what the module computes, and must not join
+    # the module's state (save_lifter writes the state dict).
+    model = Seq2SeqLifter(window=4, hidden_size=8)
+    uv = torch.randn(1, 4, 14, 2)
+    observed = torch.rand(1, 4, 14) > 0.2
+    keys = set(model.state_dict())
+    with torch.inference_mode():
+        traced = model.infer(uv, observed)
+        eager = model(uv, observed)
+    torch.testing.assert_close(traced, eager)
+    assert set(model.state_dict()) == keys
+    with torch.no_grad():
+        model.head.bias.add_(0.3)  # weights changed in place: the trace follows
+    with torch.inference_mode():
+        torch.testing.assert_close(model.infer(uv, observed), model(uv, observed))

@@ -190,8 +190,8 @@ def test_a_command_between_frames_is_applied_at_once_and_published_after_the_lat
     t, _ = _published_at(dut, context, view, 1.2)
     assert t == pytest.approx(1.1, abs=1.5e-3)
     # Polled every 2 ms with a 10 ms stage latency: issued at the first poll from 1.03 s on (1.03
-    # itself, a poll instant: Drake runs its events at the start of the next step), published at
-    # the first poll 10 ms later (1.04), never before.
+    # itself, a poll instant: Drake runs its events at the start of the next step), shown 10 ms
+    # later (1.04), never before.
     dut, context = _setup(command_period=0.002, latency=0.01)
     t, request = _published_at(dut, context, view, 1.2)
     assert 1.04 - 1e-6 <= t <= 1.042 + 1e-6
@@ -200,6 +200,19 @@ def test_a_command_between_frames_is_applied_at_once_and_published_after_the_lat
     np.testing.assert_allclose(
         request.camera_position_W, SUBJECT + [0.0, np.hypot(d[0], d[1]), d[2]], atol=1e-6
     )
+
+
+def test_a_request_shows_exactly_its_latency_after_it_was_issued():
+    # 10.5 ms is not a whole number of 2 ms polls: issued at 1.03, the request shows at 1.0405
+    # (the first 1 ms step from then is 1.041), not at the next poll (1.042).
+    dut, context = _setup(command_period=0.002, latency=0.0105)
+    t, request = _published_at(dut, context, UserCommand("view", azimuth_deg=90.0, command_id=0), 1.2)
+    assert request.time == pytest.approx(1.03, abs=1e-9)
+    assert t == pytest.approx(1.041, abs=1e-6)
+    # And it stays shown (the port reads the state and the time, no event republishes it).
+    simulator = Simulator(dut, context)
+    simulator.AdvanceTo(1.2)
+    assert dut.GetOutputPort("viewpoint_request").Eval(context).request_id == request.request_id
 
 
 def test_the_command_poll_leaves_the_frame_filters_alone():

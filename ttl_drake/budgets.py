@@ -25,11 +25,11 @@ PAPER_RUNTIME_MS = {
     "viewpoint": 12.09,
     "planning": 33.87,
 }
-# This machine (2-core CPU), milliseconds per frame: scripts/bench_runtime.py. Scale and planning
-# re-measured 2026-12-18 (errors-in-variables scale, cached min-snap program); the others are
-# from before (this session measured detector 41, lifter 3.8, localization 0.14: machine noise).
+# This machine (2-core CPU), milliseconds per frame: scripts/bench_runtime.py. Detector (BlazePose
+# in torch, crop mode, region tracking) and lifter (traced) re-measured 2026-12-18 (third
+# session); scale and planning earlier that day; localization and viewpoint from before.
 MEASURED_RUNTIME_MS = {
-    "detector": 35.0,
+    "detector": 19.1,
     "lifter": 2.3,
     "scale": 4.2,
     "localization": 0.04,

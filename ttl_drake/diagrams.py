@@ -231,7 +231,14 @@ def _AddPipeline(
         processing = (scenario.camera.processing_width, scenario.camera.processing_height)
         detector = builder.AddNamedSystem(
             "detector",
-            SkeletonDetector2D(b.period, detector_spec.mode, processing, offset=times["detector"][0]),
+            SkeletonDetector2D(
+                b.period,
+                detector_spec.mode,
+                processing,
+                offset=times["detector"][0],
+                track=detector_spec.track,
+                threads=detector_spec.threads or None,
+            ),
         )
         builder.Connect(vehicle.GetOutputPort("color_image"), detector.GetInputPort("color_image"))
     else:
@@ -419,7 +426,14 @@ def _AddPipeline(
                 budgets.planning.period, config, budgets.planning.latency, offset=times["planning"][0]
             )
             if poll is None
-            else TrajectoryPlanner(poll, config, budgets.planning.latency, offset=0.0),
+            # Just after the mapper's request shows (its poll, then its latency): a click is
+            # planned in the same poll period.
+            else TrajectoryPlanner(
+                poll,
+                config,
+                budgets.planning.latency,
+                offset=(0.5 * poll + budgets.viewpoint.latency + _EPSILON) % poll,
+            ),
         )
         builder.Connect(request, planner.GetInputPort("viewpoint_request"))
         builder.Connect(vehicle.GetOutputPort("vehicle_state"), planner.GetInputPort("vehicle_state"))

@@ -215,6 +215,13 @@ class BlazePoseDetector:
     # "downscale": the whole frame at the processing resolution (paper); "crop": around the last
     # detection, upscaled (sees the subject farther away).
     mode: str = "crop"
+    # The last frame's landmarks give this frame's region (MediaPipe's tracking): the pose
+    # detector then runs only when the person is lost. false: every frame from scratch.
+    track: bool = True
+    # torch threads while BlazePose's networks run (0: every core). On 2 idle cores 2 threads
+    # take ~18 ms a frame, 1 thread ~25 ms; with another busy process on the cores 2 threads
+    # take ~42 ms: use 1 there.
+    threads: int = _bounded(0, 0, 256)
 
 
 @dataclass(kw_only=True)

@@ -241,6 +241,7 @@ class BlazePoseFrameDetector:
     region of interest directly: the landmark model runs on it (in the full-resolution frame, or
     the downscaled one) without the pose detector, which runs only when the person is not found
     there. Every result is a function of the image and the ``previous_*`` arguments.
+    ``threads``: torch's threads while the networks run (None: every core; see ``BlazePose``).
     """
 
     MODES = ("downscale", "crop")
@@ -254,6 +255,7 @@ class BlazePoseFrameDetector:
         search_fraction: float = 0.7,
         min_detection_confidence: float = 0.5,
         track: bool = True,
+        threads: int | None = None,
     ):
         if mode not in self.MODES:
             raise ValueError(f"mode {mode!r} must be one of {self.MODES}")
@@ -263,7 +265,7 @@ class BlazePoseFrameDetector:
         self.margin = float(margin)
         self.search_fraction = float(search_fraction)
         self.track = bool(track)
-        self._pose = BlazePose(min_detection_confidence=min_detection_confidence)
+        self._pose = BlazePose(min_detection_confidence=min_detection_confidence, threads=threads)
 
     @staticmethod
     def _in_frame(found: PoseLandmarks, u0: float, v0: float, su: float, sv: float, window) -> PoseDetection:
@@ -378,10 +380,18 @@ class SkeletonDetector2D(LeafSystem):
         min_detection_confidence: float = 0.5,
         offset: float = 0.0,
         track: bool = True,
+        threads: int | None = None,
     ):
         super().__init__()
         self._detector = BlazePoseFrameDetector(
-            mode, processing_size, crop_size, crop_margin, search_fraction, min_detection_confidence, track
+            mode,
+            processing_size,
+            crop_size,
+            crop_margin,
+            search_fraction,
+            min_detection_confidence,
+            track,
+            threads,
         )
         self._min_visibility = float(min_visibility)
         self._image = self.DeclareAbstractInputPort("color_image", AbstractValue.Make(ImageRgba8U()))

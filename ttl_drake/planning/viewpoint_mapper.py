@@ -22,8 +22,10 @@ command is an event of its own: with ``command_period`` a fast poll applies a ne
 (Eq. 7 needs no new frame), so a click does not wait up to a frame for the next update. Only the
 command is handled there; the tracking and heading filters stay on the frame period, where their
 gains are tuned (running the whole update at 100 Hz fed the tracking velocity filter zero motion
-between frames and spikes at frames, which skewed the lookahead). Every request is published
-``latency`` after it was issued (the stage's run time), at the first poll from then.
+between frames and spikes at frames, which skewed the lookahead). Every request shows on
+``viewpoint_request`` exactly ``latency`` after it was issued (the stage's run time): the port is
+a function of the state and the time, so a consumer polling just after that instant sees it
+without waiting for another of the mapper's events.
 """
 
 from __future__ import annotations
@@ -115,7 +117,9 @@ class ViewpointMapper(LeafSystem):
         issuing a request to publishing it [s]."""
         super().__init__()
         if latency > 0.0 and command_period is None:
-            raise ValueError("a mapper latency needs a command_period to publish on")
+            raise ValueError(
+                "a mapper latency needs a command_period (the pipeline's ZOH models it otherwise)"
+            )
         self._latency = float(latency)
         # The planner flies the airframe: a requested camera position becomes the body position
         # that puts the gimbal's pivot there (mount_offset in the body frame, level flight).
@@ -140,13 +144,38 @@ class ViewpointMapper(LeafSystem):
         )
         self._engagement = self.DeclareVectorInputPort("engagement", 2)
         self._state = self.DeclareAbstractState(AbstractValue.Make(MapperState()))
-        self._request = self.DeclareAbstractState(AbstractValue.Make(ViewpointRequest()))
+        # What ``viewpoint_request`` showed when the latest request was issued (it shows that
+        # one until ``latency`` has passed).
+        self._previous = self.DeclareAbstractState(AbstractValue.Make(ViewpointRequest()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._update)
         if command_period is not None:
             first = offset if command_offset is None else command_offset
             self.DeclarePeriodicUnrestrictedUpdateEvent(command_period, first, self._poll)
-        self.DeclareStateOutputPort("viewpoint_request", self._request)
+        self.DeclareAbstractOutputPort(
+            "viewpoint_request",
+            lambda: AbstractValue.Make(ViewpointRequest()),
+            self._calc_request,
+            prerequisites_of_calc={self.time_ticket(), self.all_state_ticket()},
+        )
         self.DeclareStateOutputPort("mapper_state", self._state)
+
+    def _visible(self, context, s: MapperState) -> ViewpointRequest:
+        """The request consumers see at the context's time when the state is ``s``."""
+        if s.request.time + self._latency <= context.get_time() + 1e-9:
+            return s.request
+        return context.get_abstract_state(self._previous).get_value()
+
+    def _calc_request(self, context, output) -> None:
+        output.set_value(self._visible(context, context.get_abstract_state(self._state).get_value()))
+
+    def _store(self, context, state, new: MapperState) -> None:
+        """Writes the mapper's new state; a newly issued request keeps what was visible before."""
+        old: MapperState = context.get_abstract_state(self._state).get_value()
+        if new is old:
+            return
+        if new.request.request_id != old.request.request_id:
+            state.get_mutable_abstract_state(self._previous).set_value(self._visible(context, old))
+        state.get_mutable_abstract_state(self._state).set_value(new)
 
     def _issue(self, s: MapperState, t, p_WC, yaw, p_WS, note, adjusted=()) -> MapperState:
         p_WB = np.asarray(p_WC, float) - rotation_z(yaw) @ self._mount
@@ -167,15 +196,8 @@ class ViewpointMapper(LeafSystem):
         p_WS = np.array(loc[LOC_POSITION])
         return p_WS, bool(loc[LOC_STATUS] == LocalizationStatus.LOCALIZED and np.all(np.isfinite(p_WS)))
 
-    def _publish(self, context, state, s: MapperState) -> None:
-        """Shows the issued request on ``viewpoint_request`` once ``latency`` has passed."""
-        published = context.get_abstract_state(self._request).get_value()
-        due = s.request.time + self._latency <= context.get_time() + 1e-9
-        if s.request.request_id != published.request_id and due:
-            state.get_mutable_abstract_state(self._request).set_value(s.request)
-
     def _poll(self, context, state):
-        """Between frames: a new user command applied at once; a due request published."""
+        """Between frames: a new user command applied at once."""
         t = context.get_time()
         frame = round((t - self._offset) / self._period)
         if frame >= 0 and abs(t - (self._offset + frame * self._period)) < 1e-9:
@@ -199,8 +221,7 @@ class ViewpointMapper(LeafSystem):
                     p_WS,
                     localized,
                 )
-                state.get_mutable_abstract_state(self._state).set_value(s)
-        self._publish(context, state, s)
+                self._store(context, state, s)
 
     def _update(self, context, state):
         s: MapperState = context.get_abstract_state(self._state).get_value()
@@ -257,9 +278,7 @@ class ViewpointMapper(LeafSystem):
             elif new.mode == TRACKING and localized and np.isfinite(new.subject_heading):
                 new = self._track(new, t, p_WS)
 
-        if new is not context.get_abstract_state(self._state).get_value():
-            state.get_mutable_abstract_state(self._state).set_value(new)
-        self._publish(context, state, new)
+        self._store(context, state, new)
 
     def _track(self, s: MapperState, t: float, p_WS: np.ndarray) -> MapperState:
         """Eq. 9 every update; requests lead the moving viewpoint by ``lookahead`` seconds, since
