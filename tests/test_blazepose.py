@@ -179,6 +179,21 @@ def _graph(program, input_shape, outputs, constants=None):
     )
 
 
+def _conv_step(stride, padding, activation) -> dict:
+    """A convolution from tensor 0 to tensor 1 with constants "w" and "b"."""
+    return {
+        "op": "conv",
+        "input": 0,
+        "output": 1,
+        "weight": "w",
+        "bias": "b",
+        "stride": stride,
+        "padding": padding,
+        "groups": 1,
+        "activation": activation,
+    }
+
+
 def test_depth_to_space_orders_channels_as_tensorflow_does():
     # TensorFlow: output[h * 2 + i, w * 2 + j, c] = input[h, w, (i * 2 + j) * C + c].
     x = np.arange(8, dtype=np.float32).reshape(1, 1, 1, 8)  # C = 2
@@ -202,17 +217,7 @@ def test_a_strided_same_convolution_pads_after_as_tensorflow_does(batch):
     x = rng.normal(size=(batch, 4, 4, 2)).astype(np.float32)
     weight = rng.normal(size=(3, 2, 3, 3)).astype(np.float32)  # O I H W
     bias = np.array([0.5, -0.5, 0.0], np.float32)
-    step = {
-        "op": "conv",
-        "input": 0,
-        "output": 1,
-        "weight": "w",
-        "bias": "b",
-        "stride": (2, 2),
-        "padding": (0, 1, 0, 1),
-        "groups": 1,
-        "activation": "relu6",
-    }
+    step = _conv_step(stride=(2, 2), padding=(0, 1, 0, 1), activation="relu6")
     graph = _graph(
         [step], (1, 4, 4, 2), {"y": 1}, {"w": torch.from_numpy(weight), "b": torch.from_numpy(bias)}
     )
@@ -275,3 +280,23 @@ def test_densify_reads_csr_and_block_sparse_tensors(monkeypatch):
     sparsity = _sparsity([0, 1, 2, 3], [0, 1], [_dense_level(2), blocks, _dense_level(2), _dense_level(2)])
     dense = convert.densify(np.arange(1, 9, dtype=np.float32), (4, 4), sparsity)
     np.testing.assert_array_equal(dense, [[1, 2, 0, 0], [3, 4, 0, 0], [0, 0, 5, 6], [0, 0, 7, 8]])
+
+
+def test_a_residual_add_fused_into_its_convolution_adds_then_activates():
+    # y = relu6(conv1x1(x) + x): one step after fusion, the same numbers as by hand.
+    x = np.linspace(-4.0, 4.0, 1 * 2 * 2 * 2, dtype=np.float32).reshape(1, 2, 2, 2)
+    weight = np.array([[[[2.0]], [[0.0]]], [[[0.0]], [[3.0]]]], np.float32)  # O I 1 1: scales channels
+    program = [
+        _conv_step(stride=(1, 1), padding=(0, 0, 0, 0), activation=None),
+        {"op": "add", "inputs": [1, 0], "output": 2, "activation": "relu6"},
+    ]
+    constants = {"w": torch.from_numpy(weight), "b": torch.zeros(2)}
+    graph = _graph(program, (1, 2, 2, 2), {"y": 2}, constants)
+    assert [step["op"] for step in graph._program] == ["conv"]  # fused
+    expected = np.clip(x * np.array([2.0 + 1.0, 3.0 + 1.0], np.float32), 0.0, 6.0)
+    with torch.inference_mode():
+        np.testing.assert_allclose(graph(torch.from_numpy(x))["y"].numpy(), expected, atol=1e-6)
+        two = np.concatenate([x, x])  # the plain nn.Conv2d path
+        np.testing.assert_allclose(
+            graph(torch.from_numpy(two))["y"].numpy(), np.concatenate([expected] * 2), atol=1e-6
+        )

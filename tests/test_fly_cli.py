@@ -111,3 +111,24 @@ def test_a_flight_started_in_the_background_ends_cleanly_on_a_signal(tmp_path, s
     summary = json.loads((out / "summary.json").read_text())
     assert "interrupted_at_s" in summary, output[-2000:]
     assert (out / "signals.npz").exists()
+
+
+def test_the_first_signal_asks_the_flight_to_end_and_a_second_interrupts_a_hung_step():
+    import os
+
+    from ttl_drake.fly import _interrupts_end_the_flight
+
+    before = signal.getsignal(signal.SIGTERM)
+    with _interrupts_end_the_flight() as interrupted:
+        assert not interrupted.is_set()
+        os.kill(os.getpid(), signal.SIGTERM)  # handled at the next bytecode: no exception here
+        for _ in range(1000):
+            if interrupted.is_set():
+                break
+            time.sleep(0.001)
+        assert interrupted.is_set()
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):
+                time.sleep(0.001)
+    assert signal.getsignal(signal.SIGTERM) is before  # restored

@@ -564,15 +564,13 @@ def test_malformed_duplicate_and_out_of_order_messages_are_survived(cleanup):
     other = mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
     emu.send_raw(other.local_position_ned_encode(t + 10, 42, 42, -42, 0, 0, 0).pack(other))
     emu.send(emu.mav.command_ack_encode(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 255, 190))  # nobody asked
-    s = link.wait_for(
-        lambda s: s.counters.get("out_of_order", 0) >= 1 and s.counters.get("duplicates", 0) >= 1, 2
-    )
+    # Every kind counted (the link's thread may not have read the last datagrams when the first
+    # counters appear: wait for all of them, not for two).
+    counted = ("out_of_order", "duplicates", "bad_data", "other_system", "unmatched_acks")
+    s = link.wait_for(lambda s: all(s.counters.get(name, 0) >= 1 for name in counted), 2)
     assert s is not None, link.snapshot().counters
     p = s.messages["LOCAL_POSITION_NED"].msg
     assert (p.x, p.y, p.z) == (5, 6, -7)  # the newest, not the last to arrive
-    assert (
-        s.counters["bad_data"] > 0 and s.counters["other_system"] >= 1 and s.counters["unmatched_acks"] >= 1
-    )
     emu.paused.clear()
     assert link.wait_for(lambda s: s.connected and s.age("HEARTBEAT") < 0.3, 1.0)
     assert link._thread.is_alive()

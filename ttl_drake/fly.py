@@ -105,15 +105,17 @@ def fly(
         start = time.monotonic()
         hw.video_writer.wall_clock_origin = start  # the recording's clock: boot time - this offset
         summary["autopilot_boot_s_at_start"] = _boot_time_at(vehicle.link.snapshot(), start)
+        t = 0.0
         try:
-            t = 0.0
-            with _interrupts_end_the_flight():
-                while t < scenario.duration:
+            with _interrupts_end_the_flight() as interrupted:
+                while t < scenario.duration and not interrupted.is_set():
                     t = min(scenario.duration, t + 0.1)
                     simulator.AdvanceTo(t)
                     if progress and int(10 * t) % 10 == 0:
                         print("\r" + _progress_line(hw, simulator.get_context(), t), end="", flush=True)
-        except KeyboardInterrupt:
+            if interrupted.is_set():
+                summary["interrupted_at_s"] = round(t, 2)
+        except KeyboardInterrupt:  # a second signal while a step hung
             summary["interrupted_at_s"] = round(t, 2)
     finally:
         # The final hold first, then the record of it (the summary must say how it ended).
@@ -158,21 +160,30 @@ def fly(
 @contextlib.contextmanager
 def _interrupts_end_the_flight():
     """Ctrl-C (SIGINT) and SIGTERM end the flight the same way: the vehicle is put in hold and the
-    run folder written. SIGINT is restored to Python's handler because a program started in the
-    background by a non-interactive shell inherits it ignored (it then could only be killed, with
-    no hold and no record); SIGTERM is what a service manager or ``kill`` sends."""
+    run folder written. Both are handled even when the program was started in the background by a
+    non-interactive shell, which leaves SIGINT ignored (it then could only be killed, with no hold
+    and no record); SIGTERM is what a service manager or ``kill`` sends.
+
+    Yields a ``threading.Event`` the first signal sets: the flight loop ends at its next 0.1 s
+    step. No exception is thrown into whatever code the signal interrupts (an exception between a
+    lock's acquire and its ``try`` would leave the lock held, and the hold that follows would wait
+    on it forever). A second signal raises ``KeyboardInterrupt``, for a step that hangs.
+    """
+    interrupted = threading.Event()
     if threading.current_thread() is not threading.main_thread():
-        yield  # signal handlers can only be set from the main thread
+        yield interrupted  # signal handlers can only be set from the main thread
         return
 
     def interrupt(signum, frame):
-        raise KeyboardInterrupt
+        if interrupted.is_set():
+            raise KeyboardInterrupt
+        interrupted.set()
 
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGINT, interrupt)
     signal.signal(signal.SIGTERM, interrupt)
     try:
-        yield
+        yield interrupted
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -311,10 +311,3 @@ class BlazePose:
             raise ValueError(f"expected an (H, W, 3) uint8 RGB (or RGBA) image, got {rgb.shape} {rgb.dtype}")
         roi = self.detect_person(rgb)
         return None if roi is None else self.landmarks_in_roi(rgb, roi)
-
-    def track(self, rgb: np.ndarray, previous: PoseLandmarks) -> PoseLandmarks | None:
-        """The landmarks in the region the previous frame's auxiliary landmarks give (MediaPipe's
-        tracking mode, without the detector); None when the person is not there."""
-        height, width = rgb.shape[:2]
-        roi = roi_from_keypoints(previous.auxiliary[0], previous.auxiliary[1], width, height)
-        return self.landmarks_in_roi(np.ascontiguousarray(rgb), roi)
