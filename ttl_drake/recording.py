@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -193,7 +194,12 @@ class CameraVideoWriter(LeafSystem):
                 text += f", height {loc[3]:.2f} m, position error {error:.2f} m"
             lines.append(text)
         for i, line in enumerate(lines):
-            cv2.putText(bgr, line, (10, 24 + 22 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 2)
+            # Sized for a 1280 px frame, shrunk less than the frame (still legible at 640 px).
+            size = math.sqrt(bgr.shape[1] / 1280.0)
+            position = (int(10 * size), int((24 + 22 * i) * size))
+            cv2.putText(
+                bgr, line, position, cv2.FONT_HERSHEY_SIMPLEX, 0.55 * size, (255, 255, 255), 1 + (size > 0.8)
+            )
         self._file.write(bgr)
 
     def close(self, subject_height: float = float("nan")) -> None:
