@@ -288,6 +288,11 @@ def test_a_tracked_frame_skips_the_pose_detector_and_agrees_with_a_fresh_detecti
     difference = np.linalg.norm(second.uv - reference.uv, axis=1)
     assert np.median(difference) < 0.012 * np.ptp(gt[:, 1])
     np.testing.assert_array_equal(second.observed, reference.observed)
+    # And against the ground truth, as the fresh detection is checked in
+    # test_mannequin_joints_match_ground_truth.
+    assert np.median(np.linalg.norm(second.uv - gt, axis=1)[second.observed]) < (
+        4.0 if mode == "crop" else 6.0
+    )
 
 
 def test_a_region_without_the_person_falls_back_to_the_detector(mannequin_frames):

@@ -410,7 +410,7 @@ def _AddPipeline(
                 times["viewpoint"][1],
                 AbstractValue.Make(ViewpointRequest()),
             )
-        else:  # the mapper publishes each request its latency after issuing it
+        else:  # the mapper's port shows each request exactly its latency after issuing it
             request = mapper.GetOutputPort("viewpoint_request")
         config = PlannerConfig(
             limits=KinematicLimits(
@@ -573,10 +573,9 @@ def MakeSimDiagram(
     )
 
     # The video at its own size and rate, from its own camera; a recording needs camera frames.
-    video_size, video_fps = video_format(scenario.output, scenario.camera)
-    video_port = "video_image"
-    if recording_folder is not None:
-        video_size, video_fps, video_port = (info.width(), info.height()), scenario.camera.fps, "color_image"
+    recording = recording_folder is not None
+    video_size, video_fps = video_format(scenario.output, scenario.camera, recording)
+    video_port = "color_image" if recording else "video_image"
     writer = builder.AddNamedSystem(
         "video_writer",
         CameraVideoWriter(
@@ -698,9 +697,7 @@ def MakeHardwareDiagram(
     builder.Connect(pipe.subject, demux.get_input_port())
     builder.Connect(demux.get_output_port(0), vehicle.GetInputPort("subject_position_W"))
     # The camera's full frames, resized by the writer to the video's size, at the video's rate.
-    video_size, video_fps = video_format(scenario.output, scenario.camera)
-    if recording_folder is not None:
-        video_size, video_fps = (info.width(), info.height()), scenario.camera.fps
+    video_size, video_fps = video_format(scenario.output, scenario.camera, recording_folder is not None)
     writer = builder.AddNamedSystem(
         "video_writer",
         CameraVideoWriter(

@@ -193,9 +193,9 @@ class CameraVideoWriter(LeafSystem):
                 error = np.linalg.norm(loc[0:3] - sk.mid_hip(joints_W))  # the pelvis, as estimated
                 text += f", height {loc[3]:.2f} m, position error {error:.2f} m"
             lines.append(text)
+        # Sized for a 1280 px frame, shrunk less than the frame (still legible at 640 px).
+        size = math.sqrt(bgr.shape[1] / 1280.0)
         for i, line in enumerate(lines):
-            # Sized for a 1280 px frame, shrunk less than the frame (still legible at 640 px).
-            size = math.sqrt(bgr.shape[1] / 1280.0)
             position = (int(10 * size), int((24 + 22 * i) * size))
             cv2.putText(
                 bgr, line, position, cv2.FONT_HERSHEY_SIMPLEX, 0.55 * size, (255, 255, 255), 1 + (size > 0.8)

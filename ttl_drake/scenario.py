@@ -314,15 +314,18 @@ class OutputSpec:
     log_rate: float = _bounded(30.0, 1.0, 1000.0)
 
 
-def video_format(output: OutputSpec, camera: CameraSpec) -> tuple[tuple[int, int], float]:
+def video_format(
+    output: OutputSpec, camera: CameraSpec, recording: bool | None = None
+) -> tuple[tuple[int, int], float]:
     """The video's (width, height) and frame rate: the requested ones, at most the camera's (a
-    frame cannot be sharper or come more often than the camera's); the camera's with
-    ``recording``."""
-    if output.recording or output.video_width >= camera.width:
+    frame cannot be sharper or come more often than the camera's); the camera's when recording
+    (``recording``, default ``output.recording``: the clean frames are the camera's)."""
+    recording = output.recording if recording is None else recording
+    if recording or output.video_width >= camera.width:
         size = (camera.width, camera.height)
     else:
         size = (output.video_width, output.video_height)
-    fps = camera.fps if output.recording else min(output.video_fps, camera.fps)
+    fps = camera.fps if recording else min(output.video_fps, camera.fps)
     return size, fps
 
 

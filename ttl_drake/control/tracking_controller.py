@@ -33,7 +33,6 @@ from pydrake.trajectories import PiecewisePolynomial
 STATE_SIZE = 12
 NUM_PROPELLERS = 4
 
-
 SETPOINT_SIZE = 14
 SETPOINT_POSITION = slice(0, 3)
 SETPOINT_VELOCITY = slice(3, 6)
