@@ -194,6 +194,71 @@ def test_the_links_stop_holds_at_once_and_a_stale_publish_cannot_undo_it():
         link.close()
 
 
+def test_the_links_stop_is_retried_at_once_when_lost_and_sent_while_the_link_thread_is_stuck():
+    # CI once measured 0.55 s from Stop to BRAKE: one command lost or the link thread held up, then
+    # the usual 0.5 s ack timeout. A Stop must not depend on either.
+    import threading
+    import time
+
+    from mavlink_emulator import VehicleEmulator
+
+    from ttl_drake.hardware.mavlink_link import MavlinkLink
+
+    link = MavlinkLink("udpin:127.0.0.1:0", ack_timeout=0.5).start()
+    emu = VehicleEmulator(link.local_port, position_ned=(0, 0, -3), armed=True, mode="GUIDED").start()
+
+    def stop_to_brake() -> float:
+        before = len(emu.mode_times)
+        clicked = time.monotonic()
+        assert link.operator_hold()
+        deadline = clicked + 2
+        while emu.mode != "BRAKE" and time.monotonic() < deadline:
+            time.sleep(0.002)
+        with emu._lock:
+            braked_at = next((t for t, m in emu.mode_times[before:] if m == "BRAKE"), float("inf"))
+        return braked_at - clicked
+
+    def engage(engagement: int) -> None:
+        # After the link heard the last Stop's BRAKE (else that BRAKE would be the pilot's).
+        assert link.wait_for(lambda s: s.mode == "BRAKE", 2)
+        link.set_intents(mode="GUIDED", engagement=engagement)
+        assert link.wait_for(lambda s: s.mode == "GUIDED" and s.in_control, 3)
+        time.sleep(0.2)
+
+    try:
+        assert link.wait_for(lambda s: s.connected and s.mode == "GUIDED", 5)
+        time.sleep(0.5)  # the telemetry requests are answered
+        # 1. The Stop's first command is lost: the retry comes 0.1 s later, not after 0.5 s.
+        link.set_intents(mode="GUIDED", engagement=1)
+        assert link.wait_for(lambda s: s.in_control, 2)
+        emu.drop_commands = 1
+        lost = stop_to_brake()
+        assert 0.09 <= lost <= 0.3, lost
+        # 2. The link thread is stuck (here in its receive path, as on a slow disk under the
+        #    telemetry log): the Stop goes out from the caller's thread all the same.
+        engage(2)
+        stuck, release = threading.Event(), threading.Event()
+        drain = link._drain
+
+        def blocked_drain(*args):
+            stuck.set()
+            release.wait(5)
+            return drain(*args)
+
+        snap = link.snapshot()
+        assert snap.in_control and not snap.takeover, snap.takeover
+        link._drain = blocked_drain
+        assert stuck.wait(2)
+        try:
+            assert stop_to_brake() <= 0.05
+        finally:
+            release.set()
+            link._drain = drain
+    finally:
+        emu.stop()
+        link.close()
+
+
 def test_a_stop_with_an_engage_is_never_an_engage():
     # In hold (after a Stop), Engage and Stop arrive before the same update: it stays in hold.
     held = _step(_step(_engaged(), _snap(0.05), hold=1), _snap(0.1, mode="BRAKE"), hold=1)

@@ -88,6 +88,10 @@ _RECONNECT_INTERVAL = 1.0
 _REASON_GRACE = 0.5
 # A requested mode not shown by the HEARTBEAT within this long is given up (and reported).
 _MODE_TIMEOUT = 10.0
+# The operator's Stop: its hold mode is asked for again this soon without an ack, this many times
+# (then the usual backoff): a lost command costs 0.1 s, not the ack timeout.
+_STOP_ACK_TIMEOUT = 0.1
+_STOP_RETRIES = 5
 
 
 @dataclass(frozen=True)
@@ -681,6 +685,12 @@ class MavlinkLink:
                 self._mode_request, self._mode_requested_at = hold, now
                 self._mode_next_try, self._mode_backoff = 0.0, 0.5
             self._event(now, f"operator stop: asking for mode {hold}")
+            if self._connected:
+                # Sent from this thread, now: the Stop must not wait for the link thread's next
+                # loop, nor for whatever that thread is blocked on (a slow disk under the
+                # telemetry log, a long C++ call holding the GIL). Its retries are the link's.
+                self._service_mode(now)
+                self._service_transactions(now)
             return True
 
     def _stopped(self) -> bool:
@@ -1111,11 +1121,15 @@ class MavlinkLink:
             if not result.accepted and result.note != "link lost":
                 self._last_error = f"mode {want}: {result.describe()}"
 
+        # The operator's hold is retried after _STOP_ACK_TIMEOUT, not the usual ack timeout: one
+        # lost datagram (a radio link loses some) must not delay a Stop by half a second.
+        # DO_SET_MODE is idempotent, so a retry that crosses a late ack does no harm.
+        stop = self._stopped() and want == self._operator_hold[1]
+        timeout = min(self._ack_timeout, _STOP_ACK_TIMEOUT) if stop else self._ack_timeout
+        retries = max(self._retries, _STOP_RETRIES) if stop else self._retries
         self._event(now, f"asking for mode {want}")
         self._modes_asked.add(want)
-        self._queue.append(
-            _Transaction(mavlink.MAV_CMD_DO_SET_MODE, params, self._retries, self._ack_timeout, done, want)
-        )
+        self._queue.append(_Transaction(mavlink.MAV_CMD_DO_SET_MODE, params, retries, timeout, done, want))
 
     def _arming_description(self) -> str:
         status = self._arming_status
