@@ -4,12 +4,14 @@ The problem: a camera 4 m from a subject swings 150 deg around it and climbs 1 m
 N = 10 interpolated points gives 10 waypoints after the start (10 segments), timed by the
 trapezoidal profile, rest at both ends; x, y, z and yaw. Measured:
 
-* our documented path ``solve_min_snap`` (one MathematicalProgram for all four dimensions, solved
-  by ``pydrake.solvers.Solve``), split into building the numpy Q / A, building the program, and
-  ``Solve``;
-* the numpy KKT fast path ``solve_min_snap_kkt`` (same QP);
-* the same program given to ``ClarabelSolver`` instead of ``Solve``'s pick;
-* the full ``plan_min_snap`` (the feasibility loop) on the three paths;
+* our documented path ``solve_min_snap``: the knot-derivative form (derivatives at the knots as
+  unknowns, an unconstrained QP), one MathematicalProgram for all four dimensions built once per
+  layout, solved by ``pydrake.solvers.Solve``; and the same program given to ``ClarabelSolver``;
+* the full form (Eq. 15 as written, coefficients as unknowns): its numpy KKT
+  ``solve_min_snap_kkt``, and a fresh MathematicalProgram of it, split into building the numpy
+  Q / A, building the program and solving it (``Solve``'s pick, or Clarabel);
+* the full ``plan_min_snap`` (the feasibility loop) on the three paths, a new request each call
+  (as the planner gets them), from rest and from a moving start;
 * the PyPI ``minsnap-trajectories`` package on the same problem (degree 7, derivatives 0..3
   continuous, the same end conditions; its closed-form Bry-Roy solver), with the snap cost of its
   result compared to ours.
@@ -51,10 +53,10 @@ TARGET_MS = 1.5  # issue 12: a full plan (the feasibility loop included)
 PAPER_MS = 33.87
 
 
-def _problem():
+def _problem(swing_deg: float = 150.0):
     subject = np.array([0.0, 0.0, 1.0])
     start = np.array([4.0, 0.0, 2.0])
-    angle = math.radians(150)
+    angle = math.radians(swing_deg)
     goal = subject + np.array([4.0 * math.cos(angle), 4.0 * math.sin(angle), 2.0])
     positions = slerp_waypoints(start, goal, subject, 10, min_distance=2.0, min_altitude=1.0)
     yaw = np.pi + np.linspace(0.0, angle, 11)  # nose toward the subject
@@ -63,12 +65,16 @@ def _problem():
     return waypoints, durations, np.zeros((3, 4))
 
 
-def _median_ms(fn, repeats: int) -> tuple[float, object]:
-    fn()  # warm up (imports, first-call allocation)
+def _median_ms(fn, repeats: int, inputs=None) -> tuple[float, object]:
+    """Median time of ``fn()``, or of ``fn(*inputs[i % len(inputs)])``: a different request each
+    call, as the planner gets them (a cached program then updates its coefficients every time)."""
+    calls = [()] if inputs is None else inputs
+    fn(*calls[0])  # warm up (imports, first-call allocation)
     times = []
-    for _ in range(repeats):
+    for i in range(repeats):
+        args = calls[(i + 1) % len(calls)]
         start = time.perf_counter()
-        out = fn()
+        out = fn(*args)
         times.append(time.perf_counter() - start)
     return 1e3 * float(np.median(times)), out
 
@@ -147,50 +153,51 @@ def main() -> None:
     program_ms, (coefficients, cost, solver_name) = _median_ms(
         lambda: solve_min_snap(durations, waypoints, start), repeats
     )
+    clarabel = ClarabelSolver()
+    cached_ms, _ = _median_ms(lambda: solve_min_snap(durations, waypoints, start, solver=clarabel), repeats)
     fast_ms, (fast_coefficients, fast_cost) = _median_ms(
         lambda: solve_min_snap_kkt(durations, waypoints, start), repeats
     )
-    parts = np.median([_program_parts(waypoints, durations, start)[0] for _ in range(repeats)], axis=0)
-    _, num_vars, num_rows, _ = _program_parts(waypoints, durations, start)
-    clarabel = ClarabelSolver()
+    parts = np.median(
+        [_program_parts(waypoints, durations, start)[0] for _ in range(max(3, repeats // 3))], axis=0
+    )
+    _, num_vars, num_rows, full_solution = _program_parts(waypoints, durations, start)
     clarabel_ms = np.median(
         [_program_parts(waypoints, durations, start, clarabel)[0][2] for _ in range(repeats)]
     )
-    clarabel_solution = _program_parts(waypoints, durations, start, clarabel)[3]
-    plan_ms, plan = _median_ms(lambda: plan_min_snap(waypoints, start, 0.0), max(3, repeats // 3))
-    plan_fast_ms, plan_fast = _median_ms(lambda: plan_min_snap(waypoints, start, 0.0, solver="kkt"), repeats)
-    plan_clarabel_ms, plan_clarabel = _median_ms(
-        lambda: plan_min_snap(waypoints, start, 0.0, solver="clarabel"), repeats
+    # The planner's case: every request is new (here the swing varies by up to a degree), so the
+    # cached program's costs are updated on every call.
+    requests = [(_problem(150.0 + 0.1 * k)[0],) for k in range(-5, 6)]
+    plan_ms, plan = _median_ms(lambda w: plan_min_snap(w, start, 0.0), repeats, requests)
+    plan_clarabel_ms, _ = _median_ms(
+        lambda w: plan_min_snap(w, start, 0.0, solver="clarabel"), repeats, requests
     )
-    cached_ms, _ = _median_ms(lambda: solve_min_snap(durations, waypoints, start, solver=clarabel), repeats)
+    plan_fast_ms, _ = _median_ms(lambda w: plan_min_snap(w, start, 0.0, solver="kkt"), repeats, requests)
     # A replan in flight: the drone already moving (0.6 m/s along, 0.3 m/s sideways, accelerating),
     # so each stretch of the feasibility loop needs a new solve.
     moving = np.array([[-0.1, 0.6, 0.3, 0.2], [0.3, 0.2, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
-    moving_ms, plan_moving = _median_ms(
-        lambda: plan_min_snap(waypoints, moving, 0.0, solver="clarabel"), repeats
-    )
+    moving_ms, plan_moving = _median_ms(lambda w: plan_min_snap(w, moving, 0.0), repeats, requests)
 
+    new_request = "a new request each call"
     rows = [
-        ("solve_min_snap: MathematicalProgram + Solve (documented path)", program_ms),
-        ("  of which: numpy Q, A (min_snap_qp + kron)", parts[0]),
-        ("  of which: building the MathematicalProgram", parts[1]),
-        (f"  of which: Solve -> {solver_name} ({num_vars} vars, {num_rows} equalities)", parts[2]),
-        ("  (for comparison: a fresh program given to ClarabelSolver().Solve, sparse IPM)", clarabel_ms),
-        ("solve_min_snap + ClarabelSolver: the cached program updated and solved", cached_ms),
-        ("solve_min_snap_kkt: numpy KKT fast path (same QP)", fast_ms),
-        (f"plan_min_snap, program path ({plan.iterations} solves + checks + PiecewisePolynomial)", plan_ms),
+        (f"solve_min_snap: the knot-derivative MathematicalProgram + Solve -> {solver_name}", program_ms),
+        ("solve_min_snap: the same program given to ClarabelSolver", cached_ms),
+        ("solve_min_snap_kkt: the full form's numpy KKT (coefficients as unknowns)", fast_ms),
+        (f"the full form in a fresh MathematicalProgram ({num_vars} vars, {num_rows} equalities):", np.nan),
+        ("  numpy Q, A (min_snap_qp + kron)", parts[0]),
+        ("  building the MathematicalProgram", parts[1]),
+        ("  Solve -> EqConstrainedQP (null-space branch: Q is only semidefinite)", parts[2]),
+        ("  or ClarabelSolver().Solve (sparse IPM)", clarabel_ms),
         (
-            f"plan_min_snap, program + Clarabel, the planner's default, from rest ({plan_clarabel.iterations}"
-            " timings, one solve: a stretch from rest keeps the solution)",
-            plan_clarabel_ms,
+            f"plan_min_snap, the planner's default (program), from rest ({plan.iterations} timings, one"
+            f" solve: a stretch from rest keeps the solution; {new_request})",
+            plan_ms,
         ),
+        (f"plan_min_snap, program + Clarabel, from rest ({new_request})", plan_clarabel_ms),
+        (f"plan_min_snap, full-form KKT, from rest ({new_request})", plan_fast_ms),
         (
-            f"plan_min_snap, KKT path ({plan_fast.iterations} solves + checks + PiecewisePolynomial)",
-            plan_fast_ms,
-        ),
-        (
-            f"plan_min_snap, program + Clarabel, from a moving start ({plan_moving.iterations} timings,"
-            " a solve each)",
+            f"plan_min_snap, the planner's default, from a moving start ({plan_moving.iterations} timings,"
+            f" a solve each; {new_request})",
             moving_ms,
         ),
     ]
@@ -203,9 +210,12 @@ def main() -> None:
 
     print(f"\n{'measurement':<100} {'ours ms':>9} {'target':>7} {'paper':>7}")
     for label, value in rows:
-        print(f"{label:<100} {value:9.3f} {TARGET_MS:7.1f} {PAPER_MS:7.2f}")
+        if np.isnan(value):
+            print(label)
+        else:
+            print(f"{label:<100} {value:9.3f} {TARGET_MS:7.1f} {PAPER_MS:7.2f}")
     if peer is not None:
-        for label, value in (("from rest", plan_clarabel_ms), ("from a moving start", moving_ms)):
+        for label, value in (("from rest", plan_ms), ("from a moving start", moving_ms)):
             target = "meets" if value <= TARGET_MS else "misses"
             peer_verdict = "faster" if value < peer_ms else "slower"
             print(
@@ -217,12 +227,13 @@ def main() -> None:
     times = np.linspace(0.0, durations.sum(), 400)
     print(f"\nsolver picked by Solve: {solver_name}")
     print(
-        f"KKT fast path vs program: max coefficient diff {np.abs(fast_coefficients - coefficients).max():.2e}"
+        "full-form KKT vs the program: max coefficient diff "
+        f"{np.abs(fast_coefficients - coefficients).max():.2e}"
     )
     print(f"snap cost J: program {cost:.9g}, KKT {fast_cost:.9g}")
     print(
-        "Clarabel vs EqConstrainedQP: max coefficient diff "
-        f"{np.abs(clarabel_solution - coefficients).max():.2e}"
+        "knot-derivative program vs the full form's program (EqConstrainedQP): max coefficient diff "
+        f"{np.abs(full_solution - coefficients).max():.2e}"
     )
     print(
         f"plan: feasible={plan.feasible} iterations={plan.iterations} max speed {plan.max_speed:.3f} m/s, "
@@ -249,8 +260,8 @@ def main() -> None:
         f"max position difference {difference:.2e} m"
     )
     print(
-        "(it imposes continuity of derivatives 0..3 and leaves 4..6 to the optimum; ours imposes 0..4:"
-        " the snap optimum is C6 either way, so the trajectories coincide)"
+        "(it shares derivatives 0..3 at the knots and leaves 4..6 to the optimum, as our program does;"
+        " the full form imposes 0..4: the snap optimum is C6 either way, so the trajectories coincide)"
     )
 
 

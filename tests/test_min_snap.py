@@ -189,9 +189,9 @@ def test_continuity_at_interior_waypoints_and_waypoint_constraints():
         left = [_segment_derivative(trajectory, i, k, breaks[i + 1] - breaks[i]) for k in range(7)]
         right = [_segment_derivative(trajectory, i + 1, k, 0.0) for k in range(7)]
         scale = [max(1.0, np.abs(x).max()) for x in left]
-        for k in range(5):  # imposed: C4
+        for k in range(5):  # C4: 0..3 shared by the program's unknowns, 4 as the full form imposes
             np.testing.assert_allclose(left[k], right[k], atol=1e-8 * scale[k])
-        for k in (5, 6):  # not imposed: the optimum of the snap functional is C6 (degree 7)
+        for k in (5, 6):  # never imposed: the optimum of the snap functional is C6 (degree 7)
             np.testing.assert_allclose(left[k], right[k], atol=1e-6 * scale[k])
         np.testing.assert_allclose(left[0], waypoints[i + 1], atol=1e-9)
     np.testing.assert_allclose(_segment_derivative(trajectory, 0, 0, 0.0), waypoints[0], atol=1e-9)
@@ -204,11 +204,29 @@ def test_continuity_at_interior_waypoints_and_waypoint_constraints():
 
 
 def test_imposing_c6_gives_the_same_trajectory():
+    # The program shares derivatives 0..3 at the knots and leaves 4..6 to the optimum; the full
+    # form's KKT imposes C4 or C6: all three must be the same trajectory.
     durations, waypoints, start = _random_problem(8, 5)
-    c4, cost4, _ = solve_min_snap(durations, waypoints, start, continuity=4)
-    c6, cost6, _ = solve_min_snap(durations, waypoints, start, continuity=6)
-    np.testing.assert_allclose(c6, c4, atol=1e-7)
-    assert cost6 == pytest.approx(cost4, rel=1e-8)
+    program, cost, _ = solve_min_snap(durations, waypoints, start)
+    c4, cost4 = solve_min_snap_kkt(durations, waypoints, start, continuity=4)
+    c6, cost6 = solve_min_snap_kkt(durations, waypoints, start, continuity=6)
+    np.testing.assert_allclose(c4, program, atol=1e-7)
+    np.testing.assert_allclose(c6, program, atol=1e-7)
+    assert cost4 == pytest.approx(cost, rel=1e-8) and cost6 == pytest.approx(cost, rel=1e-8)
+
+
+def test_the_programs_form_refuses_what_it_cannot_give():
+    durations, waypoints, start = _random_problem(9, 3)
+    with pytest.raises(ValueError, match="odd degree"):
+        solve_min_snap(durations, waypoints, start, degree=8)
+    with pytest.raises(ValueError, match="continuity 7"):
+        solve_min_snap(durations, waypoints, start, degree=9, continuity=7)
+    # Degree 9 (derivatives 0..4 shared) is the same min-snap problem with more freedom: the
+    # full form's KKT at degree 9 agrees.
+    ours, cost, _ = solve_min_snap(durations, waypoints, start, degree=9)
+    full, full_cost = solve_min_snap_kkt(durations, waypoints, start, degree=9)
+    np.testing.assert_allclose(ours, full, atol=1e-6)
+    assert cost == pytest.approx(full_cost, rel=1e-7)
 
 
 def _expected_iterations(length, duration, limits, scale=1.2, max_iterations=5):
@@ -327,9 +345,9 @@ def test_sample_kinematics_matches_analytic_derivatives():
 # ---------------------------------------------------------------- planner: pure replan function
 
 MIN_DISTANCE = 2.0
-# The same MathematicalProgram given to Clarabel: ~100x faster than Solve's pick (EqConstrainedQP)
-# and single-threaded (the numpy KKT path contends for BLAS threads on this shared machine).
-FAST = PlannerConfig(min_distance=MIN_DISTANCE, solver="clarabel")
+# The planner's default path (the MathematicalProgram through Solve); single-threaded (the numpy
+# KKT path contends for BLAS threads on this shared machine).
+FAST = PlannerConfig(min_distance=MIN_DISTANCE)
 
 
 def _moving(position, velocity, yaw, t):
@@ -367,7 +385,7 @@ def _scenarios(draw):
 @settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(_scenarios())
 def test_property_feasible_plans_respect_limits_and_infeasible_ones_hold(scenario):
-    """Plans with Clarabel so 500 examples stay cheap; all solver paths agree (tests around)."""
+    """Plans on the default path (500 examples stay cheap); all solver paths agree (tests around)."""
     subject, current, desired, velocity, yaw_now, yaw_des = scenario
     t0 = 3.0
     old = _moving(current, velocity, yaw_now, t0)
@@ -482,7 +500,7 @@ def test_planner_flies_to_the_viewpoint_and_replans_mid_flight_without_a_jump():
     simulator.AdvanceTo(0.02)
     trajectory = dut.GetOutputPort("trajectory").Eval(context)
     status = dut.GetOutputPort("plan_status").Eval(context)
-    assert status.feasible and status.active_request_id == 0 and status.solver_name == "Clarabel"
+    assert status.feasible and status.active_request_id == 0 and status.solver_name == "EqConstrainedQP"
     assert trajectory.start_time() == 0.0
     np.testing.assert_allclose(trajectory.value(0.0).ravel()[:3], [4.0, 0.0, 2.0], atol=1e-9)
     # Yaw pi -> -2 turns the short way (to 2 pi - 2 = 4.28), not -5.14 rad.

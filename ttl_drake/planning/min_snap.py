@@ -13,19 +13,26 @@ Formulation (the choices the paper leaves open):
 * Constraints ``A p = d`` (Eq. 13-15): the position at both ends of every segment (Eq. 13);
   continuity of derivatives 1..``continuity`` (default 4, i.e. C4) at interior waypoints (Eq. 14);
   the current velocity, acceleration and jerk at the start; rest (v = a = j = 0) at the end.
-  Derivative rows are in units of ``T_mean^k`` and every row is scaled to unit norm (cond(A) ~ 1e2
-  instead of 1e5). Only C4 is imposed so that the QP keeps 2 free derivatives per interior
-  waypoint to optimize; for degree 7 the optimum is C6 anyway (the natural conditions of the snap
-  functional make the jumps of derivatives 4..6 vanish), which the tests check; imposing C6 gives
-  the same trajectory from a square system. An interior waypoint row of NaN is a knot without a
-  waypoint (Eq. 13's "if there exists a waypoint"): only continuity holds there.
-* All four dimensions are ONE ``MathematicalProgram`` (the paper's single equation) with a
-  block-diagonal ``Q`` and ``A``, solved by ``pydrake.solvers.Solve``, which picks Drake's
-  ``EqConstrainedQP``. Because ``Q`` is only semidefinite (``c_0..c_3`` carry no snap) it takes
-  its null-space branch, a dense JacobiSVD of ``A``: ~60 ms for 10 segments (320 variables) on
-  this machine, against ~3 ms to build the program. ``ClarabelSolver`` on the same program takes
-  ~0.5 ms, and ``solve_min_snap_kkt`` (numpy, one KKT factorization for the four dimensions)
-  ~0.6 ms; ``plan_min_snap(solver=...)`` selects them, ``"program"`` (``Solve``) is the default.
+  For degree 7 the optimum is C6 whatever is imposed from C3 up (the natural conditions of the
+  snap functional make the jumps of derivatives 4..6 vanish), which the tests check. An interior
+  waypoint row of NaN is a knot without a waypoint (Eq. 13's "if there exists a waypoint"): only
+  continuity holds there.
+* Two forms of that QP, the same minimizer (the tests check they agree):
+  - the full form ``min_snap_qp`` (coefficients as unknowns, ``A p = d`` as written; derivative
+    rows in units of ``T_mean^k``, every row scaled to unit norm), solved by
+    ``solve_min_snap_kkt`` (numpy, one KKT factorization for the four dimensions, ~0.6 ms);
+  - the knot-derivative form (``_KnotLayout``): a degree-7 segment is fixed by derivatives 0..3
+    at its two ends, so the unknowns are the derivatives at the knots. Sharing them is Eq. 14
+    (C3) by construction; the waypoints, the start state and the rest at the end fix some of
+    them, and the QP over the others has no constraints and a positive-definite Hessian
+    (4 x 27 unknowns for 10 segments instead of 320 unknowns and 248 equalities).
+    ``solve_min_snap`` gives it to ONE ``MathematicalProgram`` for all four dimensions (the
+    paper's single equation), built once per layout and updated per request, solved by
+    ``pydrake.solvers.Solve``, which picks Drake's ``EqConstrainedQP`` (a Cholesky solve):
+    ~0.35 ms. The full form in a program takes ``EqConstrainedQP``'s null-space branch (its Q is
+    only semidefinite), a dense JacobiSVD of ``A``: ~60 ms.
+  ``plan_min_snap(solver=...)`` selects ``"program"`` (the default), ``"clarabel"`` (the same
+  program given to ``ClarabelSolver``) or ``"kkt"``.
 * Times (paper ref. [18]): a trapezoidal speed profile over the whole path gives the time at
   which each waypoint is reached, from the current speed along the path to rest; the same for yaw
   with yaw limits; each segment takes the larger. The profile uses 90 % of ``max_speed`` and 50 %
@@ -241,13 +248,14 @@ class _Layout:
     """Everything of Eq. 13-15's QP that depends only on its shape (segments, knots without a
     waypoint, start derivatives, degree, continuity), so a request only fills in numbers.
 
-    Every row of ``A`` is a derivative row of order ``k_row`` at a segment end; in normalized time
-    it carries ``ratio_i^k`` of the segment ``i`` its column belongs to (``column_segment``):
-    ``A = A0 * ratio[column_segment] ** k_row`` before the rows are normalized."""
+    Every row of ``A`` is a derivative row of some order ``k`` at a segment end; in normalized time
+    it carries ``ratio_i^k`` of the segment ``i`` its column belongs to:
+    ``A = A0 * (ratio^k)[power_index]`` (a table of powers per order and segment, gathered)
+    before the rows are normalized."""
 
     a0: np.ndarray  # (rows, M (n + 1)) derivative rows at ratio 1, signs included
-    k_row: np.ndarray  # (rows, 1) derivative order of each row
-    column_segment: np.ndarray  # (M (n + 1),) segment of each coefficient
+    orders: np.ndarray  # (continuity + 1, 1) derivative orders 0..continuity
+    power_index: np.ndarray  # (rows, M (n + 1)) flat index of (row's order, column's segment)
     position_rows: np.ndarray  # rows fixed by a waypoint (Eq. 13) ...
     position_waypoints: np.ndarray  # ... and that waypoint's index
     start_rows: np.ndarray  # rows of the start's velocity, acceleration, jerk
@@ -280,10 +288,11 @@ def _layout(num_segments: int, free: tuple, num_start: int, degree: int, continu
         start_rows.append(add(k, (0, at[(k, 0)])))
     for k in range(1, BOUNDARY_ORDER + 1):  # end at rest
         add(k, (num_segments - 1, at[(k, 1)]))
+    column_segment = np.repeat(np.arange(num_segments), width)
     return _Layout(
         a0=_read_only(np.array(rows)),
-        k_row=_read_only(np.array(orders, dtype=float)[:, None]),
-        column_segment=_read_only(np.repeat(np.arange(num_segments), width)),
+        orders=_read_only(np.arange(continuity + 1, dtype=float)[:, None]),
+        power_index=_read_only(np.array(orders)[:, None] * num_segments + column_segment[None, :]),
         position_rows=_read_only(np.array(position_rows, dtype=int)),
         position_waypoints=_read_only(np.array(position_waypoints, dtype=int)),
         start_rows=_read_only(np.array(start_rows, dtype=int)),
@@ -339,7 +348,7 @@ def _qp_and_key(durations, waypoints, start_derivatives, degree, continuity):
     q[segments, :, segments, :] = (
         snap_hessian(degree)[None] * (scale / durations ** (2 * SNAP_ORDER - 1))[:, None, None]
     )
-    a = layout.a0 * ratio[layout.column_segment][None, :] ** layout.k_row
+    a = layout.a0 * np.take(ratio[None, :] ** layout.orders, layout.power_index)
     d = np.zeros((a.shape[0], waypoints.shape[1]))
     d[layout.position_rows] = waypoints[layout.position_waypoints]
     orders = np.arange(1, start_derivatives.shape[0] + 1)[:, None]
@@ -349,56 +358,134 @@ def _qp_and_key(durations, waypoints, start_derivatives, degree, continuity):
     return q.reshape(num_segments * width, -1), a / norms[:, None], d / norms[:, None], scale, key
 
 
+@dataclass(frozen=True, eq=False)
+class _KnotLayout:
+    """Eq. 15 in its knot-derivative form, for one layout (segments, knots without a waypoint,
+    start derivatives, degree): everything but the numbers of a request.
+
+    A segment of odd degree n = 2r + 1 is fixed by its derivatives 0..r at both ends, so the
+    unknowns of a dimension are the derivatives 0..r at every knot (``per_knot`` = r + 1 of them;
+    entry ``j per_knot + k`` is derivative k at knot j, in units of ``t_ref^k``). Sharing them makes
+    the trajectory C^r by construction (Eq. 14); the optimum of the snap functional is C6 anyway
+    (its natural conditions at a knot whose derivatives 1..3 are free). Positions at waypoints
+    (Eq. 13), the start's derivatives and the rest at the end are fixed; the QP chooses the rest,
+    without constraints. Segment ``i``'s end values are the entries ``segment_entries[i]``
+    (contiguous); in normalized time they are ``e * ratio_i^-k`` and its coefficients
+    ``end_to_coefficients @ e`` (the inverse of the end-derivative rows)."""
+
+    per_knot: int
+    end_to_coefficients: np.ndarray  # (n + 1, 2 per_knot)
+    segment_hessian: np.ndarray  # (2 per_knot,) * 2: the snap Hessian of end values, ratio 1
+    end_orders: np.ndarray  # (2 per_knot,) derivative order of each end value
+    segment_entries: np.ndarray  # (M, 2 per_knot) unknowns at each segment's two ends
+    free: np.ndarray  # unknowns the QP chooses
+    fixed: np.ndarray  # unknowns a request fixes: ...
+    fixed_by_waypoint: np.ndarray  # ... positions (index into fixed) ...
+    waypoint_of: np.ndarray  # ... of these waypoints ...
+    fixed_by_start: np.ndarray  # ... the start's derivatives (index into fixed; the rest are 0)
+    start_orders: np.ndarray  # (r_start, 1) their orders
+    num_unknowns: int
+    # Flat indices into the (unknowns x unknowns) Hessian of its free-free, free-fixed and
+    # fixed-fixed parts.
+    free_free: np.ndarray
+    free_fixed: np.ndarray
+    fixed_fixed: np.ndarray
+
+
+@functools.cache
+def _knot_layout(num_segments: int, free_knots: tuple, num_start: int, degree: int) -> _KnotLayout:
+    per_knot = (degree + 1) // 2
+    ends = [_derivative_row(degree, k, tau) for tau in (0, 1) for k in range(per_knot)]
+    end_to_coefficients = np.linalg.inv(np.array(ends))
+    segment_hessian = end_to_coefficients.T @ snap_hessian(degree) @ end_to_coefficients
+    free, fixed, by_waypoint, waypoint_of, by_start = [], [], [], [], []
+    for knot in range(num_segments + 1):
+        for k in range(per_knot):
+            entry = knot * per_knot + k
+            if k == 0 and not free_knots[knot]:
+                by_waypoint.append(len(fixed))
+                waypoint_of.append(knot)
+            elif knot == 0 and 1 <= k <= num_start:
+                by_start.append(len(fixed))
+            elif not (knot == num_segments and 1 <= k <= BOUNDARY_ORDER):  # the end at rest
+                free.append(entry)
+                continue
+            fixed.append(entry)
+    first = np.arange(num_segments)[:, None] * per_knot
+    size = (num_segments + 1) * per_knot
+    free, fixed = np.array(free, dtype=int), np.array(fixed, dtype=int)
+    return _KnotLayout(
+        per_knot=per_knot,
+        end_to_coefficients=_read_only(end_to_coefficients),
+        segment_hessian=_read_only(0.5 * (segment_hessian + segment_hessian.T)),
+        end_orders=_read_only(np.tile(np.arange(per_knot, dtype=float), 2)),
+        segment_entries=_read_only(first + np.arange(2 * per_knot)[None, :]),
+        free=_read_only(free),
+        fixed=_read_only(fixed),
+        fixed_by_waypoint=_read_only(np.array(by_waypoint, dtype=int)),
+        waypoint_of=_read_only(np.array(waypoint_of, dtype=int)),
+        fixed_by_start=_read_only(np.array(by_start, dtype=int)),
+        start_orders=_read_only(np.arange(1, num_start + 1, dtype=float)[:, None]),
+        num_unknowns=size,
+        free_free=_read_only(free[:, None] * size + free[None, :]),
+        free_fixed=_read_only(free[:, None] * size + fixed[None, :]),
+        fixed_fixed=_read_only(fixed[:, None] * size + fixed[None, :]),
+    )
+
+
+def _knot_hessian_parts(layout: _KnotLayout, ratio: np.ndarray, to_normalized: np.ndarray):
+    """(2 R_free, R_free,fixed, R_fixed) of the snap cost ``u^T R u`` over the unknowns (program
+    scale): segment i contributes ``ratio_i^7 (s s^T) * H`` on its end values, ``s = ratio_i^-k``."""
+    blocks = (ratio ** (2 * SNAP_ORDER - 1))[:, None, None] * (
+        to_normalized[:, :, None] * to_normalized[:, None, :] * layout.segment_hessian
+    )
+    hessian = np.zeros((layout.num_unknowns, layout.num_unknowns))
+    width = 2 * layout.per_knot
+    for i, block in enumerate(blocks):  # overlapping blocks: consecutive segments share a knot
+        start = i * layout.per_knot
+        hessian[start : start + width, start : start + width] += block
+    flat = hessian.ravel()
+    size = layout.free.size, layout.fixed.size
+    return (
+        2.0 * np.take(flat, layout.free_free),
+        np.take(flat, layout.free_fixed).reshape(size),
+        np.take(flat, layout.fixed_fixed),
+    )
+
+
 class _CachedProgram:
-    """One MathematicalProgram of Eq. 15 for a layout, built once and updated per request.
+    """The MathematicalProgram of one knot layout, built once and updated per request.
 
-    Building the program (variables, a 320 x 320 cost, the constraint) took 1.6-2 ms of every
-    solve. Here each dimension has its own cost and constraint binding over its block of ``p``
-    (the same Q and A: Eq. 15's block-diagonal system, without forming the 4x larger matrices),
-    updated in place per request; a binding whose matrix did not change (the feasibility loop's
-    stretches) only gets its new right-hand side. The cost's convexity is known (a sum of
-    squares), so the update skips Drake's check."""
+    One cost binding per dimension over its block of the free unknowns (the dimensions share the
+    Hessian, not the linear term); no constraints. Updating costs ~0.04 ms where building the
+    program cost 1.6-2 ms. The cost's convexity is known (a sum of squares), so the update skips
+    Drake's check."""
 
-    def __init__(self, n: int, m: int, dims: int):
+    def __init__(self, num_free: int, dims: int):
         self.prog = MathematicalProgram()
-        self.p = self.prog.NewContinuousVariables(dims * n, "p")
-        blocks = [self.p[k * n : (k + 1) * n] for k in range(dims)]
+        self.x = self.prog.NewContinuousVariables(dims * num_free, "x")
         self.costs = [
-            self.prog.AddQuadraticCost(np.eye(n), np.zeros(n), block, is_convex=True).evaluator()
-            for block in blocks
+            self.prog.AddQuadraticCost(
+                np.eye(num_free), np.zeros(num_free), 0.0, self.x[k * num_free : (k + 1) * num_free], True
+            ).evaluator()
+            for k in range(dims)
         ]
-        self.constraints = [
-            self.prog.AddLinearEqualityConstraint(np.zeros((m, n)), np.zeros(m), block).evaluator()
-            for block in blocks
-        ]
-        self.q = self.a = None
         self.lock = threading.Lock()
-
-    def update(self, q: np.ndarray, a: np.ndarray, d: np.ndarray) -> None:
-        if self.q is None or not np.array_equal(q, self.q):
-            # Drake's quadratic cost is 0.5 x^T H x: H = 2 Q for the paper's p^T Q p.
-            hessian, zeros = 2.0 * q, np.zeros(q.shape[0])
-            for cost in self.costs:
-                cost.UpdateCoefficients(hessian, zeros, 0.0, True)
-            self.q = q
-        if self.a is None or not np.array_equal(a, self.a):
-            for k, constraint in enumerate(self.constraints):
-                constraint.UpdateCoefficients(a, d[:, k])
-            self.a = a
-        else:
-            for k, constraint in enumerate(self.constraints):
-                constraint.set_bounds(d[:, k], d[:, k])
+        # The Hessian's parts for the last duration ratios: the feasibility loop's stretches
+        # scale every segment alike, which leaves them as they are.
+        self.ratio: np.ndarray | None = None
+        self.parts: tuple[np.ndarray, ...] = ()
 
 
 _PROGRAMS: dict[tuple, _CachedProgram] = {}
 _PROGRAMS_LOCK = threading.Lock()
 
 
-def _program_for(key: tuple, n: int, m: int, dims: int) -> _CachedProgram:
+def _program_for(key: tuple, num_free: int, dims: int) -> _CachedProgram:
     with _PROGRAMS_LOCK:
         program = _PROGRAMS.get((key, dims))
         if program is None:
-            program = _PROGRAMS[(key, dims)] = _CachedProgram(n, m, dims)
+            program = _PROGRAMS[(key, dims)] = _CachedProgram(num_free, dims)
         return program
 
 
@@ -411,35 +498,70 @@ def solve_min_snap(
     continuity: int = SNAP_ORDER,
     solver=None,
 ) -> tuple[np.ndarray, float, str]:
-    """Solves Eq. 15 for all dimensions in one MathematicalProgram.
+    """Solves Eq. 15 for all dimensions in one MathematicalProgram (the knot-derivative form,
+    ``_KnotLayout``: the same minimizer as ``min_snap_qp``'s, which ``solve_min_snap_kkt``
+    solves; the tests check they agree).
 
-    The program of each layout (segments, knots, start derivatives) is built once and its cost
-    and constraint coefficients updated per call (``_CachedProgram``).
+    The program of each layout is built once and its costs updated per call. ``solver`` None lets
+    ``pydrake.solvers.Solve`` choose: for this unconstrained convex QP it picks
+    ``EqConstrainedQP`` (a Cholesky solve). Any pydrake solver can be passed instead (e.g.
+    ``ClarabelSolver()``).
 
-    ``solver`` None lets ``pydrake.solvers.Solve`` choose: it picks ``EqConstrainedQP``, whose
-    null-space branch (taken because Q is only semidefinite: c_0..c_3 have no snap) runs a dense
-    JacobiSVD of A, about 50-65 ms for 10 segments here. Any pydrake solver can be passed instead;
-    ``ClarabelSolver()`` solves the same program in about 0.5 ms (sparse interior point; 1e-8
-    relative agreement).
-
+    Args:
+        continuity: at most 6 (the optimum's own smoothness) or (degree - 1) / 2 (the form's).
     Returns:
         ``(coefficients, cost, solver_name)``: coefficients (M, dims, n + 1) in normalized time,
         the physical snap cost J summed over dimensions, and the name of the solver used.
     Raises:
+        ValueError: an even degree, or a continuity this form does not give.
         RuntimeError: if the solver fails.
     """
-    q, a, d, scale, key = _qp_and_key(durations, waypoints, start_derivatives, degree, continuity)
-    program = _program_for(key, q.shape[0], a.shape[0], d.shape[1])
+    durations, waypoints, start_derivatives = _check_layout(
+        durations, waypoints, start_derivatives, degree, continuity
+    )
+    if degree % 2 == 0:
+        raise ValueError(f"the program's knot-derivative form needs an odd degree, got {degree}")
+    if continuity > max(2 * SNAP_ORDER - 2, (degree - 1) // 2):
+        raise ValueError(
+            f"continuity {continuity} is above what the snap optimum gives (C6) for degree {degree}"
+        )
+    free_knots = tuple(bool(f) for f in ~np.isfinite(waypoints).all(axis=1))
+    key = (durations.size, free_knots, start_derivatives.shape[0], degree)
+    layout = _knot_layout(*key)
+    dims = waypoints.shape[1]
+    t_ref = float(np.mean(durations))
+    scale = t_ref ** (2 * SNAP_ORDER - 1)
+    ratio = t_ref / durations
+    to_normalized = ratio[:, None] ** -layout.end_orders[None, :]
+    fixed_values = np.zeros((layout.fixed.size, dims))
+    fixed_values[layout.fixed_by_waypoint] = waypoints[layout.waypoint_of]
+    fixed_values[layout.fixed_by_start] = start_derivatives * t_ref**layout.start_orders
+    program = _program_for(key, layout.free.size, dims)
     with program.lock:
-        program.update(q, a, d)
-        solve = Solve if solver is None else solver.Solve
+        # (Stretched durations give the same ratios up to rounding.)
+        if program.ratio is None or np.abs(ratio - program.ratio).max() > 1e-12 * ratio.max():
+            program.ratio, program.parts = ratio, _knot_hessian_parts(layout, ratio, to_normalized)
+        h_free, h_free_fixed, h_fixed = program.parts
+        linear = 2.0 * h_free_fixed @ fixed_values
+        constant = np.einsum("fd,fg,gd->d", fixed_values, h_fixed, fixed_values)
+        # Drake's quadratic cost is 0.5 x^T H x + b^T x + c: H = 2 R for the cost x^T R x.
+        for k, cost in enumerate(program.costs):
+            cost.UpdateCoefficients(h_free, linear[:, k], float(constant[k]), True)
+        # With no free unknown (one segment from a full start state) the program has no variable
+        # and its cost is the constant: Solve still answers (EqConstrainedQP, success), where
+        # Drake 1.51's ClarabelSolver crashes the process (segmentation fault), so it is not asked.
+        solve = Solve if solver is None or not layout.free.size else solver.Solve
         result = solve(program.prog, None, _SOLVER_OPTIONS)
         solver_name = result.get_solver_id().name()
         if not result.is_success():
             raise RuntimeError(f"min-snap QP failed with {solver_name}: {result.get_solution_result()}")
-        solution = result.get_x_val()  # p is the program's whole decision vector, in order
+        free_values = result.get_x_val().reshape(dims, layout.free.size).T
         cost = result.get_optimal_cost() / scale
-    coefficients = solution.reshape(d.shape[1], len(durations), -1).transpose(1, 0, 2)
+    unknowns = np.empty((layout.num_unknowns, dims))
+    unknowns[layout.fixed] = fixed_values
+    unknowns[layout.free] = free_values
+    ends = unknowns[layout.segment_entries] * to_normalized[:, :, None]  # (M, 2 per_knot, dims)
+    coefficients = np.einsum("jl,mld->mdj", layout.end_to_coefficients, ends)
     return coefficients, cost, solver_name
 
 
@@ -451,11 +573,12 @@ def solve_min_snap_kkt(
     degree: int = 7,
     continuity: int = SNAP_ORDER,
 ) -> tuple[np.ndarray, float]:
-    """Fast path: the same QP as ``solve_min_snap`` solved per dimension by one numpy KKT solve.
+    """The full form of the QP (``min_snap_qp``: the same minimizer as ``solve_min_snap``'s
+    knot-derivative program) solved by one numpy KKT solve.
 
     The four dimensions share ``Q`` and ``A``, so one factorization of ``[[2Q, A^T], [A, 0]]``
-    serves all right-hand sides. For the benchmark (where MathematicalProgram's time goes) and
-    ``plan_min_snap(solver="kkt")``; the default is ``solve_min_snap``. Returns
+    serves all right-hand sides. The independent check of the program (tests), the benchmark,
+    and ``plan_min_snap(solver="kkt")``; the default is ``solve_min_snap``. Returns
     ``(coefficients, cost)`` as it does. (numpy's OpenBLAS threads can slow this 10x on a busy
     2-core machine; ``OPENBLAS_NUM_THREADS=1`` avoids that.)
     """
@@ -483,11 +606,8 @@ def trajectory_from_coefficients(coefficients, durations, start_time: float = 0.
     """
     coefficients = np.asarray(coefficients, dtype=float)
     durations = np.asarray(durations, dtype=float)
-    powers = np.arange(coefficients.shape[2])
-    matrices = []
-    for segment, duration in zip(coefficients, durations, strict=True):
-        local = segment / duration**powers
-        matrices.append(np.array([[Polynomial(row)] for row in local], dtype=object))
+    local = coefficients / durations[:, None, None] ** np.arange(coefficients.shape[2])
+    matrices = [np.array([[Polynomial(row)] for row in segment], dtype=object) for segment in local]
     breaks = start_time + np.concatenate([[0.0], np.cumsum(durations)])
     return PiecewisePolynomial(matrices, breaks.tolist())
 
@@ -569,32 +689,32 @@ def trapezoidal_segment_times(
 
 
 @functools.cache
-def _basis(degree: int, samples: int) -> tuple[np.ndarray, ...]:
-    """(n + 1, samples) matrices of tau^j and its first two tau-derivatives on [0, 1] (transposed,
-    to multiply coefficient rows)."""
+def _basis(degree: int, samples: int) -> np.ndarray:
+    """(n + 1, 3 samples): tau^j and its first two tau-derivatives on a grid of [0, 1], side by side
+    (transposed, to multiply coefficient rows; one matrix product samples all three)."""
     tau = np.linspace(0.0, 1.0, samples)
     j = np.arange(degree + 1)
-    out = []
-    for order in range(3):
-        factor = _falling_factorial(j, order)
-        out.append(_read_only(np.ascontiguousarray((factor * tau[:, None] ** np.maximum(j - order, 0)).T)))
-    return tuple(out)
+    blocks = [_falling_factorial(j, k) * tau[:, None] ** np.maximum(j - k, 0) for k in range(3)]
+    return _read_only(np.ascontiguousarray(np.concatenate(blocks).T))
 
 
-def _peak(values: np.ndarray) -> float:
-    """Maximum of smooth per-segment samples (M, K), refined by a parabola through the samples
-    around each segment's largest interior one, so a peak between grid points is not missed."""
-    best = np.argmax(values, axis=1)
-    interior = (best > 0) & (best < values.shape[1] - 1)
-    k = np.clip(best, 1, values.shape[1] - 2)
-    rows = np.arange(values.shape[0])
-    y0, y1, y2 = values[rows, k - 1], values[rows, k], values[rows, k + 1]
+def _peaks(values: np.ndarray) -> np.ndarray:
+    """Maxima of smooth per-segment samples (C, M, K), one per leading index: the largest sample,
+    refined by a parabola through the samples around each segment's largest interior one, so a
+    peak between grid points is not missed."""
+    kinds, segments, samples = values.shape
+    flat = values.reshape(kinds * segments, samples)
+    best = np.argmax(flat, axis=1)
+    k = np.clip(best, 1, samples - 2)
+    rows = np.arange(flat.shape[0])
+    y0, y1, y2 = flat[rows, k - 1], flat[rows, k], flat[rows, k + 1]
     curvature = 0.5 * (y0 + y2) - y1
     slope = 0.5 * (y2 - y0)
     # y1 is the largest of the three at an interior maximum, so the vertex lies within +-1 sample.
+    interior = (best == k) & (curvature < 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        vertex = np.where(interior & (curvature < 0.0), y1 - slope * slope / (4.0 * curvature), -np.inf)
-    return float(max(values.max(), vertex.max()))
+        vertex = np.where(interior, y1 - slope * slope / (4.0 * curvature), -np.inf)
+    return np.maximum(flat.max(axis=1), vertex).reshape(kinds, segments).max(axis=1)
 
 
 @dataclass(frozen=True)
@@ -654,23 +774,32 @@ def _check_limits(
     samples_per_segment: int,
 ) -> _Check:
     """Samples x, y, z of every segment on a tau grid (both ends included) and checks the limits."""
-    b0, b1, b2 = _basis(coefficients.shape[2] - 1, samples_per_segment)
+    k = samples_per_segment
     xyz = coefficients[:, :3, :]
-    # (M, 3, n + 1) @ (n + 1, K) -> (M, 3, K) -> (M, K, 3): samples of every segment.
-    position = (xyz @ b0).transpose(0, 2, 1)
-    velocity = (xyz @ b1).transpose(0, 2, 1) / durations[:, None, None]
-    acceleration = (xyz @ b2).transpose(0, 2, 1) / durations[:, None, None] ** 2
-    max_speed = _peak(np.linalg.norm(velocity, axis=2))
-    max_accel = _peak(np.linalg.norm(acceleration, axis=2))
+    # (M, 3, n + 1) @ (n + 1, 3K) -> (M, 3, 3K): positions, tau-velocities, tau-accelerations.
+    samples = xyz @ _basis(coefficients.shape[2] - 1, k)
+    position = samples[:, :, :k]
+    per_second = 1.0 / durations[:, None, None]
+    velocity = samples[:, :, k : 2 * k] * per_second
+    acceleration = samples[:, :, 2 * k :] * per_second**2
+    # Peaks of speed, acceleration norm, -z and -distance to the keep-out centre: one call.
+    kinds = [
+        np.sqrt(np.einsum("mdk,mdk->mk", velocity, velocity)),
+        np.sqrt(np.einsum("mdk,mdk->mk", acceleration, acceleration)),
+        -position[:, 2, :],
+    ]
     start = xyz[0, :, 0]
-    min_z = -_peak(-position[..., 2])
+    keep_out = keep_out_center is not None and keep_out_radius > 0.0
+    if keep_out:
+        offset = position - np.asarray(keep_out_center, dtype=float)[None, :, None]
+        kinds.append(-np.sqrt(np.einsum("mdk,mdk->mk", offset, offset)))
+    peaks = _peaks(np.stack(kinds))
+    max_speed, max_accel, min_z = float(peaks[0]), float(peaks[1]), -float(peaks[2])
     altitude_floor = min(limits.min_altitude, float(start[2]))
-    min_distance = float("inf")
-    distance_floor = 0.0
-    if keep_out_center is not None and keep_out_radius > 0.0:
-        center = np.asarray(keep_out_center, dtype=float)
-        min_distance = -_peak(-np.linalg.norm(position - center, axis=2))
-        distance_floor = min(keep_out_radius, float(np.linalg.norm(start - center)))
+    min_distance, distance_floor = float("inf"), 0.0
+    if keep_out:
+        min_distance = -float(peaks[3])
+        distance_floor = min(keep_out_radius, float(np.linalg.norm(start - keep_out_center)))
     reason = _limit_reasons(max_speed, max_accel, min_z, altitude_floor, min_distance, distance_floor, limits)
     return _Check(reason, max_speed, max_accel, min_z, min_distance, altitude_floor, distance_floor)
 

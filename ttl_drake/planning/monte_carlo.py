@@ -24,7 +24,7 @@ from ttl_drake.planning.planner import PlannerConfig, replan
 from ttl_drake.planning.viewpoint import ViewpointLimits, VirtualCamera, to_world
 
 LIMITS = ViewpointLimits(min_altitude=1.0, min_distance=2.0)
-CONFIG = PlannerConfig(min_distance=LIMITS.min_distance, solver="clarabel")
+CONFIG = PlannerConfig(min_distance=LIMITS.min_distance)
 # Slack for the floating-point checks (the planner's own checker uses 1e-6).
 _EPS = 1e-6
 

@@ -45,9 +45,10 @@ class PlannerConfig:
         continuity: highest derivative continuous at interior waypoints.
         max_iterations: QP solves at most (paper: 5).
         time_scale: factor on all segment times per infeasible iteration (paper: 1.2).
-        solver: "clarabel" (the default: the MathematicalProgram given to ClarabelSolver), "program"
-            (the same program through Solve, which picks EqConstrainedQP: exact but ~20x slower), or
-            "kkt" (numpy fast path; the tests check all three agree).
+        solver: "program" (the default: the MathematicalProgram through Solve, which picks
+            EqConstrainedQP, a Cholesky solve), "clarabel" (the same program given to
+            ClarabelSolver: as fast) or "kkt" (the numpy KKT of the full form; the tests check all
+            three agree).
     """
 
     limits: KinematicLimits = field(default_factory=KinematicLimits)
@@ -59,7 +60,7 @@ class PlannerConfig:
     continuity: int = 4
     max_iterations: int = 5
     time_scale: float = 1.2
-    solver: str = "clarabel"
+    solver: str = "program"
 
 
 def hover_trajectory(position, yaw: float, start_time: float) -> PiecewisePolynomial:
