@@ -12,13 +12,16 @@ training; a salsa of the ACRNN set for both the slow and the fast dance: no Tai 
 shipped), and each one's speed factor is chosen *before* any simulation so that the speed of
 its *true* desired viewpoint (3.5 m in front of the true pelvis, facing the true body heading
 filtered as the mapper does) is within 3 % of the paper's ASDV (``true_asdv``, bisection on the
-factor). The table prints that true ASDV, the ASDV of the viewpoints the system actually asked
-for (which localization noise inflates), the tracking error, and what a viewer sees: the
+factor). The table prints that true ASDV, the ASDV of the desired viewpoints the system computed
+(Eq. 9 from its estimate of the subject; localization noise inflates it, the subject filter
+smooths it), the tracking error against them (the requests themselves lead them by the mapper's
+lookahead and are not the paper's desired viewpoint), and what a viewer sees: the
 subject's offset from the image centre (% of the image height) and its apparent size against the
 size when tracking started.
 
     python scripts/reproduce_table2.py [--duration 40] [--detector projected|blazepose]
-        [--raw-fixes] [--out runs/table2] [--address auto] [--workers N]
+        [--raw-fixes] [--moving-goal] [--lookahead 0.6] [--out runs/table2] [--address auto]
+        [--workers N]
 
 The three simulations run on Ray (ttl_drake.sweeps; OUT/trials.csv holds one row per motion and
 settings, and a rerun only runs what it does not hold).
@@ -104,7 +107,15 @@ def speed_factor(motion: str, duration: float, tolerance: float = 0.03) -> tuple
     return k, asdv
 
 
-def scenario_text(motion: str, k: float, duration: float, detector: str, subject_filter: bool = True) -> str:
+def scenario_text(
+    motion: str,
+    k: float,
+    duration: float,
+    detector: str,
+    subject_filter: bool = True,
+    moving_goal: bool = False,
+    lookahead: float = 0.6,
+) -> str:
     det = (
         "!ProjectedDetector {noise_px: 1.0}" if detector == "projected" else "!BlazePoseDetector {mode: crop}"
     )
@@ -123,6 +134,8 @@ flight: !ThroughTheLens
   max_speed: 1.5
   max_acceleration: 1.0
   min_distance: 2.0
+  tracking_moving_goal: {str(moving_goal).lower()}
+  tracking_lookahead: {lookahead}
   commands: [!Track {{at: {TRACK_AT}}}]
 output: {{video: false}}
 """
@@ -130,27 +143,30 @@ output: {{video: false}}
 
 def table2_trial(config: dict, context=None) -> dict:
     """One motion's simulation (a sweep trial: ``ttl_drake.sweeps``); the metrics of ``run``."""
-    args = (config["motion"], config["speed_factor"], config["duration"], config["detector"])
-    return run((*args, config["subject_filter"]))[1]
+    keys = ("motion", "speed_factor", "duration", "detector", "subject_filter", "moving_goal", "lookahead")
+    return run(tuple(config[key] for key in keys))[1]
 
 
 def run(args):
-    motion, k, duration, detector, subject_filter = args
+    motion, k, duration, detector, subject_filter, moving_goal, lookahead = args
     from ttl_drake.scenario import LoadScenario
     from ttl_drake.simulate import run_simulation
 
     with tempfile.TemporaryDirectory() as out:
         summary = run_simulation(
-            LoadScenario(data=scenario_text(motion, k, duration, detector, subject_filter)),
+            LoadScenario(
+                data=scenario_text(motion, k, duration, detector, subject_filter, moving_goal, lookahead)
+            ),
             out,
             progress=False,
         )
         s = dict(np.load(Path(out) / "signals.npz"))
-    # Desired viewpoint (the mapper's, as requested) at each log time, and the camera position.
-    t_map, desired, modes = s["mapper_state_t"], s["mapper_state_desired_W"], s["mapper_state_mode"]
+    # The desired viewpoint (the paper's: Eq. 9 from the estimated subject at each update, not the
+    # request, which leads it by the mapper's lookahead) at each log time, and the camera position.
+    t_map, desired, modes = s["mapper_state_t"], s["mapper_state_target_W"], s["mapper_state_mode"]
     t, state = s["vehicle_state_t"], s["vehicle_state"]
     track_start = t_map[np.nonzero(modes == "tracking")[0][0]] if np.any(modes == "tracking") else np.inf
-    phase = t_map >= track_start + SETTLE
+    phase = (t_map >= track_start + SETTLE) & np.all(np.isfinite(desired), axis=1)
     idx = np.clip(np.searchsorted(t, t_map[phase]), 0, len(t) - 1)
     camera = state[idx, 0:3]  # the airframe; the gimbal pivot is 10 cm from it
     error = np.linalg.norm(camera - desired[phase], axis=1)
@@ -200,6 +216,12 @@ def main():
         action="store_true",
         help="use the localizer's raw fixes (no subject filter), as the paper",
     )
+    parser.add_argument(
+        "--moving-goal",
+        action="store_true",
+        help="tracking plans pass their request at the viewpoint's velocity (default: end at rest there)",
+    )
+    parser.add_argument("--lookahead", type=float, default=0.6, help="the requests' lead [s]")
     parser.add_argument("--address", default=None, help="a Ray cluster (e.g. auto)")
     parser.add_argument("--workers", type=int, default=None)
     args = parser.parse_args()
@@ -219,6 +241,8 @@ def main():
             "duration": args.duration,
             "detector": args.detector,
             "subject_filter": not args.raw_fixes,
+            "moving_goal": args.moving_goal,
+            "lookahead": args.lookahead,
         }
         for m in PAPER
     ]
@@ -239,6 +263,8 @@ def main():
     for motion, (_, asdv) in factors.items():
         results[motion]["true_asdv_mps"] = asdv
     filtered = "raw fixes (paper)" if args.raw_fixes else "subject filter"
+    filtered += ", moving goal" if args.moving_goal else ", plans end at rest"
+    filtered += f", lookahead {args.lookahead:g} s"
     print(
         f"\nTable II: subject-oriented tracking (3.5 m frontal view, vmax 1.5 m/s, amax 1.0 m/s^2, 1.8 m; "
         f"{args.detector} detector, {filtered})"

@@ -46,7 +46,9 @@ SEPTIC_PEAK_SPEED = npoly.polyval(0.5, npoly.polyder(SEPTIC))
 SEPTIC_PEAK_ACCEL = npoly.polyval((5 - math.sqrt(5)) / 10, npoly.polyder(SEPTIC, 2))
 
 
-def _reference_min_snap(durations, waypoints, start_derivatives, degree=7, continuity=4):
+def _reference_min_snap(
+    durations, waypoints, start_derivatives, degree=7, continuity=4, knot_velocities=None
+):
     """Independent min-snap: per dimension, monomials in seconds, Q by polynomial integration.
 
     Returns (coefficients list per segment of (dims, n + 1) in local seconds, cost J).
@@ -90,6 +92,9 @@ def _reference_min_snap(durations, waypoints, start_derivatives, degree=7, conti
         add([(0, row(k, 0.0))], value)
     for k in range(1, 4):
         add([(num_segments - 1, row(k, durations[-1]))], np.zeros(dims))
+    for knot, velocity in enumerate([] if knot_velocities is None else knot_velocities):
+        if np.all(np.isfinite(velocity)):
+            add([(knot - 1, row(1, durations[knot - 1]))], velocity)
     a, d = np.array(rows), np.array(rhs)
     n, m = q.shape[0], a.shape[0]
     kkt = np.block([[2 * q, a.T], [a, np.zeros((m, m))]])
@@ -213,6 +218,67 @@ def test_imposing_c6_gives_the_same_trajectory():
     np.testing.assert_allclose(c4, program, atol=1e-7)
     np.testing.assert_allclose(c6, program, atol=1e-7)
     assert cost4 == pytest.approx(cost, rel=1e-8) and cost6 == pytest.approx(cost, rel=1e-8)
+
+
+def test_a_velocity_given_at_a_knot_matches_the_independent_solution():
+    # A moving goal: the velocity at knot 3 of 5 is given; program, full-form KKT and the
+    # independent reference must agree, and the trajectory must pass that knot at that velocity.
+    durations, waypoints, start = _random_problem(11, 5)
+    velocities = np.full(waypoints.shape, np.nan)
+    velocities[3] = [0.8, -0.4, 0.2, 0.3]
+    program, cost, _ = solve_min_snap(durations, waypoints, start, knot_velocities=velocities)
+    full, full_cost = solve_min_snap_kkt(durations, waypoints, start, knot_velocities=velocities)
+    reference, reference_cost = _reference_min_snap(durations, waypoints, start, knot_velocities=velocities)
+    times = np.linspace(0.0, durations.sum(), 101)
+    ours = trajectory_from_coefficients(program, durations)
+    np.testing.assert_allclose(
+        ours.vector_values(times).T, _evaluate_reference(reference, durations, times), atol=1e-7
+    )
+    np.testing.assert_allclose(full, program, atol=1e-7)
+    assert cost == pytest.approx(reference_cost, rel=1e-7) and full_cost == pytest.approx(cost, rel=1e-8)
+    knot_time = durations[:3].sum()
+    np.testing.assert_allclose(ours.EvalDerivative(knot_time, 1).ravel(), velocities[3], atol=1e-8)
+    # Without it the optimum passes there at another velocity (the constraint is not idle).
+    free, _, _ = solve_min_snap(durations, waypoints, start)
+    free_velocity = trajectory_from_coefficients(free, durations).EvalDerivative(knot_time, 1).ravel()
+    assert np.abs(free_velocity - velocities[3]).max() > 0.1
+    with pytest.raises(ValueError, match="knot_velocities"):
+        bad = np.full(waypoints.shape, np.nan)
+        bad[-1] = 1.0  # the end is at rest
+        solve_min_snap(durations, waypoints, start, knot_velocities=bad)
+
+
+def test_a_moving_goal_is_passed_at_its_velocity_then_braked_to_rest():
+    # From a hover 4 m before the goal: pass the goal at 0.8 m/s along +y, then brake along +y
+    # and stop at goal + v t / 2 with t = |v| / (0.5 a_max) (hand calculation: t = 0.64 s,
+    # 0.256 m further), within the limits throughout.
+    limits = KinematicLimits()
+    waypoints = np.array([[0, 0, 2, 0], [0, 2, 2, 0], [0, 4, 2, 0]], float)
+    velocity = np.array([0.0, 0.8, 0.0, 0.0])
+    result = plan_min_snap(waypoints, np.zeros((3, 4)), goal_velocity=velocity)
+    assert result.feasible, result.reason
+    trajectory = result.trajectory
+    braking = 0.8 / (limits.timing_acceleration_fraction * limits.max_acceleration)
+    assert result.segment_times.size == 3 and result.segment_times[-1] >= braking - 1e-12
+    goal_time = trajectory.end_time() - result.segment_times[-1]
+    np.testing.assert_allclose(trajectory.value(goal_time).ravel(), waypoints[-1], atol=1e-7)
+    np.testing.assert_allclose(trajectory.EvalDerivative(goal_time, 1).ravel(), velocity, atol=1e-7)
+    stop = waypoints[-1] + 0.5 * braking * velocity
+    np.testing.assert_allclose(trajectory.value(trajectory.end_time()).ravel(), stop, atol=1e-7)
+    for k in (1, 2, 3):
+        np.testing.assert_allclose(trajectory.EvalDerivative(trajectory.end_time(), k).ravel(), 0, atol=1e-7)
+    samples = sample_kinematics(trajectory, 0.01)
+    assert samples.speed.max() <= limits.max_speed + 1e-6
+    assert samples.acceleration_norm.max() <= limits.max_acceleration + 1e-6
+    # The same on the other paths.
+    for solver in ("clarabel", "kkt"):
+        other = plan_min_snap(waypoints, np.zeros((3, 4)), goal_velocity=velocity, solver=solver)
+        times = np.linspace(0, trajectory.end_time(), 60)
+        np.testing.assert_allclose(
+            other.trajectory.vector_values(times), trajectory.vector_values(times), atol=1e-6
+        )
+    with pytest.raises(ValueError, match="goal velocity"):
+        plan_min_snap(waypoints, goal_velocity=[np.nan, 0, 0, 0])
 
 
 def test_the_programs_form_refuses_what_it_cannot_give():
@@ -460,6 +526,28 @@ def test_replan_with_latency_keeps_the_old_trajectory_until_it_takes_effect(late
             setpoint_from_trajectory(new, t), setpoint_from_trajectory(old, t), atol=1e-12
         )
     np.testing.assert_allclose(commanded_state(new, switch + 1e-9), commanded_state(old, switch), atol=1e-6)
+
+
+def test_a_request_with_a_velocity_is_passed_moving_capped_and_a_nan_one_refused():
+    # Tracking a subject walking north: from a hover, pass the request at its 0.6 m/s (then
+    # brake); a 3 m/s request is capped at the timing speed 0.9 x 1.5 m/s; a NaN one is refused.
+    hover = PiecewisePolynomial.ZeroOrderHold([0.0, 1.0], np.array([[4.0, 4.0], [0, 0], [2, 2], [np.pi] * 2]))
+    subject = np.array([0.0, 0.0, 1.0])
+    for speed, expected in ((0.6, 0.6), (3.0, 0.9 * 1.5)):
+        north = np.array([0.0, speed, 0.0])
+        request = ViewpointRequest(np.array([4.0, 1.5, 2.0]), np.pi, subject, 0, 0.0, north)
+        trajectory, status = replan(hover, 0.0, request, FAST)
+        assert status.feasible, status.reason
+        times = np.linspace(trajectory.start_time(), trajectory.end_time(), 2001)
+        values = trajectory.vector_values(times)
+        at = np.argmin(np.linalg.norm(values[:3].T - request.camera_position_W, axis=1))
+        np.testing.assert_allclose(values[:3, at], request.camera_position_W, atol=2e-3)
+        velocity = trajectory.EvalDerivative(times[at], 1).ravel()[:3]
+        np.testing.assert_allclose(velocity, [0.0, expected, 0.0], atol=0.01)
+        assert trajectory.value(trajectory.end_time())[1, 0] > 1.5  # brakes beyond it
+    bad = ViewpointRequest(np.array([4.0, 1.5, 2.0]), np.pi, subject, 1, 0.0, np.array([np.nan, 0, 0]))
+    kept, status = replan(hover, 0.0, bad, FAST, active_request_id=0)
+    assert kept is hover and not status.feasible and "velocity" in status.reason
 
 
 # ---------------------------------------------------------------- planner: LeafSystem in isolation

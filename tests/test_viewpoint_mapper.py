@@ -168,6 +168,33 @@ def test_tracking_moves_the_view_with_the_subject():
     np.testing.assert_allclose(last.subject_position_W, SUBJECT + step)
 
 
+@pytest.mark.parametrize("moving_goal", [True, False])
+def test_tracking_requests_carry_the_viewpoints_velocity_and_lead_it(moving_goal):
+    """A subject walking north at 0.5 m/s without turning: its view moves at the same velocity.
+    After 3.5 s (the velocity filter's 0.8 s time constant: 1.3 % left) a request is the view
+    0.6 s ahead (the lookahead) and carries (0, 0.5, 0) m/s, or nothing with moving_goal off."""
+    dut, context = _setup(command=UserCommand("track", command_id=0), moving_goal=moving_goal)
+    simulator = Simulator(dut, context)
+    simulator.AdvanceTo(0.35)
+    first = dut.GetOutputPort("viewpoint_request").Eval(context)
+    velocity = np.array([0.0, 0.5, 0.0])
+    for k in range(1, 41):
+        t = 0.35 + 0.1 * k
+        dut.GetInputPort("localization").FixValue(
+            context, [*(SUBJECT + velocity * 0.1 * k), 1.8, LocalizationStatus.LOCALIZED, t]
+        )
+        simulator.AdvanceTo(t)
+    last = dut.GetOutputPort("viewpoint_request").Eval(context)
+    # About the subject's fix it used: the view's offset plus the lead (the estimated velocity
+    # lags the true one by 1.3 %, the lead with it: 4 mm).
+    offset = first.camera_position_W - SUBJECT
+    np.testing.assert_allclose(
+        last.camera_position_W - last.subject_position_W, offset + 0.6 * velocity, atol=0.01
+    )
+    expected = velocity if moving_goal else np.zeros(3)
+    np.testing.assert_allclose(last.camera_velocity_W, expected, atol=0.02)
+
+
 def _published_at(dut, context, command, until):
     """Fixes ``command`` at 1.03 s (between the 0.1 s frames) and returns the time its request first
     shows on ``viewpoint_request`` (stepping 1 ms), and that request."""

@@ -387,6 +387,8 @@ def _AddPipeline(
                 f.tracking_replan_distance,
                 offset=times["viewpoint"][0],
                 mount_offset=scenario.gimbal.mount_offset,
+                lookahead=f.tracking_lookahead,
+                moving_goal=f.tracking_moving_goal,
                 # Half a poll after the UI's latch, so the click is seen at once.
                 command_period=poll,
                 command_offset=None if poll is None else 0.5 * poll,

@@ -204,6 +204,13 @@ class ThroughTheLens:
     min_distance: float = _bounded(2.0, 1.0, 50.0)
     # Subject-oriented tracking replans when the desired viewpoint moves more than this [m].
     tracking_replan_distance: float = _bounded(0.15, 0.01, 5.0)
+    # Tracking requests lead the moving viewpoint by this [s] and, with tracking_moving_goal,
+    # carry its velocity: each plan passes the request moving with it (then brakes, if no newer
+    # plan replaces it) instead of stopping there. Off by default: on Table II's motions it
+    # tracked no better (dance 0.70 against 0.68 m) and a subject that stops leaves the drone
+    # its braking distance past the view.
+    tracking_lookahead: float = _bounded(0.6, 0.0, 3.0)
+    tracking_moving_goal: bool = False
     # The user's commands, by time.
     commands: list[View | Track | Hold] = field(default_factory=list)
 

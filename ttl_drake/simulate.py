@@ -149,6 +149,11 @@ def _abstract_signals(name: str, samples) -> dict[str, np.ndarray]:
         out[f"{name}_desired_W"] = np.array([v.request.camera_position_W for v in values]).reshape(
             len(values), 3
         )
+        # Tracking: the viewpoint Eq. 9 gives at each update (requests lead it); NaN otherwise.
+        nan3 = np.full(3, np.nan)
+        out[f"{name}_target_W"] = np.array(
+            [nan3 if v.target_W is None or v.mode != "tracking" else v.target_W for v in values]
+        ).reshape(len(values), 3)
         out[f"{name}_note"] = np.array([v.note for v in values])
     return out
 

@@ -53,6 +53,8 @@ class ViewpointRequest:
         subject_position_W: (3,) subject position the waypoints orbit (Eq. 10), m.
         request_id: increments with every new user command; ``NO_REQUEST`` (-1) before the first.
         time: when the request was issued, s.
+        camera_velocity_W: (3,) velocity to pass the viewpoint with, m/s: the viewpoint's own when
+            it moves with a tracked subject (a moving goal); zero: arrive at rest.
     """
 
     camera_position_W: np.ndarray = field(default_factory=_nan3)
@@ -60,6 +62,7 @@ class ViewpointRequest:
     subject_position_W: np.ndarray = field(default_factory=_nan3)
     request_id: int = NO_REQUEST
     time: float = float("nan")
+    camera_velocity_W: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 @shared_when_copied

@@ -214,7 +214,8 @@ def _derivative_row(degree: int, order: int, tau: float) -> np.ndarray:
     return _read_only(factor * float(tau) ** exponent)
 
 
-def _check_layout(durations, waypoints, start_derivatives, degree, continuity):
+def _check_layout(durations, waypoints, start_derivatives, degree, continuity, knot_velocities=None):
+    """The arguments as arrays, checked; ``knot_velocities`` as (M + 1, dims), NaN where free."""
     durations = np.asarray(durations, dtype=float)
     waypoints = np.asarray(waypoints, dtype=float)
     if waypoints.ndim != 2 or waypoints.shape[0] != durations.size + 1:
@@ -240,7 +241,27 @@ def _check_layout(durations, waypoints, start_derivatives, degree, continuity):
         raise ValueError(
             f"at most {BOUNDARY_ORDER} start derivatives (v, a, j), got {start_derivatives.shape[0]}"
         )
-    return durations, waypoints, start_derivatives
+    if knot_velocities is None:
+        knot_velocities = np.full(waypoints.shape, np.nan)
+    knot_velocities = np.asarray(knot_velocities, dtype=float)
+    given = np.isfinite(knot_velocities)
+    if (
+        knot_velocities.shape != waypoints.shape
+        or not np.all(given.all(axis=1) | ~given.any(axis=1))
+        or given[0].any()
+        or given[-1].any()
+    ):
+        raise ValueError(
+            "knot_velocities must be (M + 1, dims) like the waypoints, each interior row finite or all"
+            " NaN, the first and last all NaN (the start's velocity is a start derivative; the end is"
+            " at rest)"
+        )
+    return durations, waypoints, start_derivatives, knot_velocities
+
+
+def _row_flags(rows: np.ndarray) -> tuple:
+    """Which rows are all-NaN (a layout key: knots without a waypoint, or without a velocity)."""
+    return tuple(bool(f) for f in ~np.isfinite(rows).all(axis=1))
 
 
 @dataclass(frozen=True, eq=False)
@@ -259,14 +280,19 @@ class _Layout:
     position_rows: np.ndarray  # rows fixed by a waypoint (Eq. 13) ...
     position_waypoints: np.ndarray  # ... and that waypoint's index
     start_rows: np.ndarray  # rows of the start's velocity, acceleration, jerk
+    velocity_rows: np.ndarray  # rows fixing a knot's velocity ...
+    velocity_knots: np.ndarray  # ... and that knot's index
     width: int  # n + 1
 
 
 @functools.cache
-def _layout(num_segments: int, free: tuple, num_start: int, degree: int, continuity: int) -> _Layout:
+def _layout(
+    num_segments: int, free: tuple, num_start: int, degree: int, continuity: int, no_velocity: tuple
+) -> _Layout:
     width = degree + 1
     at = {(k, tau): _derivative_row(degree, k, tau) for k in range(continuity + 1) for tau in (0, 1)}
     rows, orders, position_rows, position_waypoints, start_rows = [], [], [], [], []
+    velocity_rows, velocity_knots = [], []
 
     def add(order, *blocks):
         row = np.zeros(num_segments * width)
@@ -288,6 +314,10 @@ def _layout(num_segments: int, free: tuple, num_start: int, degree: int, continu
         start_rows.append(add(k, (0, at[(k, 0)])))
     for k in range(1, BOUNDARY_ORDER + 1):  # end at rest
         add(k, (num_segments - 1, at[(k, 1)]))
+    for knot in range(1, num_segments):  # a velocity given at an interior knot
+        if not no_velocity[knot]:
+            velocity_rows.append(add(1, (knot - 1, at[(1, 1)])))
+            velocity_knots.append(knot)
     column_segment = np.repeat(np.arange(num_segments), width)
     return _Layout(
         a0=_read_only(np.array(rows)),
@@ -296,13 +326,10 @@ def _layout(num_segments: int, free: tuple, num_start: int, degree: int, continu
         position_rows=_read_only(np.array(position_rows, dtype=int)),
         position_waypoints=_read_only(np.array(position_waypoints, dtype=int)),
         start_rows=_read_only(np.array(start_rows, dtype=int)),
+        velocity_rows=_read_only(np.array(velocity_rows, dtype=int)),
+        velocity_knots=_read_only(np.array(velocity_knots, dtype=int)),
         width=width,
     )
-
-
-def _layout_key(durations, waypoints, start_derivatives, degree, continuity) -> tuple:
-    free = tuple(bool(f) for f in ~np.isfinite(waypoints).all(axis=1))
-    return (durations.size, free, start_derivatives.shape[0], degree, continuity)
 
 
 def min_snap_qp(
@@ -312,6 +339,7 @@ def min_snap_qp(
     *,
     degree: int = 7,
     continuity: int = SNAP_ORDER,
+    knot_velocities=None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """The QP of Eq. 15 for ONE dimension in normalized time: ``(Q, A, D, scale)``.
 
@@ -328,17 +356,20 @@ def min_snap_qp(
             ones left free when omitted). The end is at rest.
         degree: polynomial degree n (>= 7).
         continuity: highest derivative continuous at interior waypoints (4..n-1).
+        knot_velocities: (M + 1, dims), NaN but at interior knots whose velocity is given (a
+            moving goal: ``plan_min_snap(goal_velocity=...)``).
     """
-    return _qp_and_key(durations, waypoints, start_derivatives, degree, continuity)[:4]
-
-
-def _qp_and_key(durations, waypoints, start_derivatives, degree, continuity):
-    """``min_snap_qp`` and the layout key of its program (``_CachedProgram``)."""
-    durations, waypoints, start_derivatives = _check_layout(
-        durations, waypoints, start_derivatives, degree, continuity
+    durations, waypoints, start_derivatives, knot_velocities = _check_layout(
+        durations, waypoints, start_derivatives, degree, continuity, knot_velocities
     )
-    key = _layout_key(durations, waypoints, start_derivatives, degree, continuity)
-    layout = _layout(*key)
+    layout = _layout(
+        durations.size,
+        _row_flags(waypoints),
+        start_derivatives.shape[0],
+        degree,
+        continuity,
+        _row_flags(knot_velocities),
+    )
     num_segments, width = durations.size, layout.width
     t_ref = float(np.mean(durations))
     scale = t_ref ** (2 * SNAP_ORDER - 1)
@@ -353,9 +384,10 @@ def _qp_and_key(durations, waypoints, start_derivatives, degree, continuity):
     d[layout.position_rows] = waypoints[layout.position_waypoints]
     orders = np.arange(1, start_derivatives.shape[0] + 1)[:, None]
     d[layout.start_rows] = start_derivatives * t_ref**orders
+    d[layout.velocity_rows] = knot_velocities[layout.velocity_knots] * t_ref
     # Unit rows (same feasible set): the derivative rows carry factors up to 7!/1! otherwise.
     norms = np.linalg.norm(a, axis=1)
-    return q.reshape(num_segments * width, -1), a / norms[:, None], d / norms[:, None], scale, key
+    return q.reshape(num_segments * width, -1), a / norms[:, None], d / norms[:, None], scale
 
 
 @dataclass(frozen=True, eq=False)
@@ -382,8 +414,10 @@ class _KnotLayout:
     fixed: np.ndarray  # unknowns a request fixes: ...
     fixed_by_waypoint: np.ndarray  # ... positions (index into fixed) ...
     waypoint_of: np.ndarray  # ... of these waypoints ...
-    fixed_by_start: np.ndarray  # ... the start's derivatives (index into fixed; the rest are 0)
-    start_orders: np.ndarray  # (r_start, 1) their orders
+    fixed_by_start: np.ndarray  # ... the start's derivatives (index into fixed) ...
+    start_orders: np.ndarray  # (r_start, 1) their orders ...
+    fixed_by_velocity: np.ndarray  # ... velocities given at knots (index into fixed) ...
+    velocity_of: np.ndarray  # ... of these knots (the rest are 0: the end at rest)
     num_unknowns: int
     # Flat indices into the (unknowns x unknowns) Hessian of its free-free, free-fixed and
     # fixed-fixed parts.
@@ -393,12 +427,14 @@ class _KnotLayout:
 
 
 @functools.cache
-def _knot_layout(num_segments: int, free_knots: tuple, num_start: int, degree: int) -> _KnotLayout:
+def _knot_layout(
+    num_segments: int, free_knots: tuple, num_start: int, degree: int, no_velocity: tuple
+) -> _KnotLayout:
     per_knot = (degree + 1) // 2
     ends = [_derivative_row(degree, k, tau) for tau in (0, 1) for k in range(per_knot)]
     end_to_coefficients = np.linalg.inv(np.array(ends))
     segment_hessian = end_to_coefficients.T @ snap_hessian(degree) @ end_to_coefficients
-    free, fixed, by_waypoint, waypoint_of, by_start = [], [], [], [], []
+    free, fixed, by_waypoint, waypoint_of, by_start, by_velocity, velocity_of = [], [], [], [], [], [], []
     for knot in range(num_segments + 1):
         for k in range(per_knot):
             entry = knot * per_knot + k
@@ -407,6 +443,9 @@ def _knot_layout(num_segments: int, free_knots: tuple, num_start: int, degree: i
                 waypoint_of.append(knot)
             elif knot == 0 and 1 <= k <= num_start:
                 by_start.append(len(fixed))
+            elif k == 1 and not no_velocity[knot]:
+                by_velocity.append(len(fixed))
+                velocity_of.append(knot)
             elif not (knot == num_segments and 1 <= k <= BOUNDARY_ORDER):  # the end at rest
                 free.append(entry)
                 continue
@@ -426,6 +465,8 @@ def _knot_layout(num_segments: int, free_knots: tuple, num_start: int, degree: i
         waypoint_of=_read_only(np.array(waypoint_of, dtype=int)),
         fixed_by_start=_read_only(np.array(by_start, dtype=int)),
         start_orders=_read_only(np.arange(1, num_start + 1, dtype=float)[:, None]),
+        fixed_by_velocity=_read_only(np.array(by_velocity, dtype=int)),
+        velocity_of=_read_only(np.array(velocity_of, dtype=int)),
         num_unknowns=size,
         free_free=_read_only(free[:, None] * size + free[None, :]),
         free_fixed=_read_only(free[:, None] * size + fixed[None, :]),
@@ -497,6 +538,7 @@ def solve_min_snap(
     degree: int = 7,
     continuity: int = SNAP_ORDER,
     solver=None,
+    knot_velocities=None,
 ) -> tuple[np.ndarray, float, str]:
     """Solves Eq. 15 for all dimensions in one MathematicalProgram (the knot-derivative form,
     ``_KnotLayout``: the same minimizer as ``min_snap_qp``'s, which ``solve_min_snap_kkt``
@@ -507,8 +549,8 @@ def solve_min_snap(
     ``EqConstrainedQP`` (a Cholesky solve). Any pydrake solver can be passed instead (e.g.
     ``ClarabelSolver()``).
 
-    Args:
-        continuity: at most 6 (the optimum's own smoothness) or (degree - 1) / 2 (the form's).
+    Args: as ``min_snap_qp``'s; ``continuity`` at most 6 (the optimum's own smoothness) or
+        (degree - 1) / 2 (the form's).
     Returns:
         ``(coefficients, cost, solver_name)``: coefficients (M, dims, n + 1) in normalized time,
         the physical snap cost J summed over dimensions, and the name of the solver used.
@@ -516,8 +558,8 @@ def solve_min_snap(
         ValueError: an even degree, or a continuity this form does not give.
         RuntimeError: if the solver fails.
     """
-    durations, waypoints, start_derivatives = _check_layout(
-        durations, waypoints, start_derivatives, degree, continuity
+    durations, waypoints, start_derivatives, knot_velocities = _check_layout(
+        durations, waypoints, start_derivatives, degree, continuity, knot_velocities
     )
     if degree % 2 == 0:
         raise ValueError(f"the program's knot-derivative form needs an odd degree, got {degree}")
@@ -525,8 +567,13 @@ def solve_min_snap(
         raise ValueError(
             f"continuity {continuity} is above what the snap optimum gives (C6) for degree {degree}"
         )
-    free_knots = tuple(bool(f) for f in ~np.isfinite(waypoints).all(axis=1))
-    key = (durations.size, free_knots, start_derivatives.shape[0], degree)
+    key = (
+        durations.size,
+        _row_flags(waypoints),
+        start_derivatives.shape[0],
+        degree,
+        _row_flags(knot_velocities),
+    )
     layout = _knot_layout(*key)
     dims = waypoints.shape[1]
     t_ref = float(np.mean(durations))
@@ -536,6 +583,7 @@ def solve_min_snap(
     fixed_values = np.zeros((layout.fixed.size, dims))
     fixed_values[layout.fixed_by_waypoint] = waypoints[layout.waypoint_of]
     fixed_values[layout.fixed_by_start] = start_derivatives * t_ref**layout.start_orders
+    fixed_values[layout.fixed_by_velocity] = knot_velocities[layout.velocity_of] * t_ref
     program = _program_for(key, layout.free.size, dims)
     with program.lock:
         # (Stretched durations give the same ratios up to rounding.)
@@ -572,6 +620,7 @@ def solve_min_snap_kkt(
     *,
     degree: int = 7,
     continuity: int = SNAP_ORDER,
+    knot_velocities=None,
 ) -> tuple[np.ndarray, float]:
     """The full form of the QP (``min_snap_qp``: the same minimizer as ``solve_min_snap``'s
     knot-derivative program) solved by one numpy KKT solve.
@@ -583,7 +632,12 @@ def solve_min_snap_kkt(
     2-core machine; ``OPENBLAS_NUM_THREADS=1`` avoids that.)
     """
     q, a, d, scale = min_snap_qp(
-        durations, waypoints, start_derivatives, degree=degree, continuity=continuity
+        durations,
+        waypoints,
+        start_derivatives,
+        degree=degree,
+        continuity=continuity,
+        knot_velocities=knot_velocities,
     )
     n, m = q.shape[0], a.shape[0]
     kkt = np.zeros((n + m, n + m))
@@ -849,6 +903,7 @@ def plan_min_snap(
     time_scale: float = 1.2,
     samples_per_segment: int = 64,
     solver: str = "program",
+    goal_velocity=None,
 ) -> MinSnapResult:
     """Min-snap trajectory through ``waypoints`` with the paper's feasibility loop.
 
@@ -870,6 +925,12 @@ def plan_min_snap(
         solver: "program" (the documented path: ``solve_min_snap``, one MathematicalProgram
             solved by ``Solve``), "clarabel" (the same program given to ClarabelSolver) or "kkt"
             (the numpy fast path ``solve_min_snap_kkt``); same QP, same answer.
+        goal_velocity: (4,) x, y, z, yaw rate at the last waypoint: a moving goal (tracking). The
+            trajectory passes the last waypoint with this velocity (its acceleration and jerk
+            free), then brakes to rest along it: one more segment of ``|v| / a`` (``a`` the timing
+            acceleration) to ``goal + v t / 2``, the braking distance. So it still ends at rest,
+            a plan nobody replaces stops by itself, and every limit is checked over the braking
+            too. None or zero: arrive at rest. Not with ``segment_times``.
     """
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
@@ -881,16 +942,34 @@ def plan_min_snap(
     waypoints[1:, 2] = np.maximum(waypoints[1:, 2], limits.min_altitude + _ALTITUDE_MARGIN)
     if start_derivatives is not None:
         start_derivatives = np.asarray(start_derivatives, dtype=float).reshape(-1, NUM_DIMS)
+    moving_goal = goal_velocity is not None and bool(np.any(goal_velocity))
+    if moving_goal:
+        goal_velocity = np.asarray(goal_velocity, dtype=float).reshape(NUM_DIMS)
+        if segment_times is not None or not np.all(np.isfinite(goal_velocity)):
+            raise ValueError("a goal velocity must be finite, and its braking segment is timed here")
+        braking = max(
+            float(np.linalg.norm(goal_velocity[:3]))
+            / (limits.timing_acceleration_fraction * limits.max_acceleration),
+            limits.min_segment_time,
+        )
+        stop = waypoints[-1] + 0.5 * braking * goal_velocity
+        stop[2] = max(stop[2], limits.min_altitude + _ALTITUDE_MARGIN)
+        waypoints = np.vstack([waypoints, stop])
     if segment_times is None:
         if not np.all(np.isfinite(waypoints)):
             raise ValueError("knots without a waypoint (NaN rows) need explicit segment_times")
         waypoints, segment_times = _initial_timing(waypoints, start_derivatives, limits)
     durations = np.asarray(segment_times, dtype=float).copy()
+    knot_velocities = None
+    if moving_goal:  # the goal is the knot before the stop (after any braking knot at the start)
+        knot_velocities = np.full(waypoints.shape, np.nan)
+        knot_velocities[-2] = goal_velocity
     # Stretching every segment by the same factor leaves the normalized-time QP's Q and A as they
     # are (they depend on the durations' ratios) and its right-hand side too unless the start
     # moves (its rows carry v t_ref, a t_ref^2, j t_ref^3): from rest the first solution is the
     # solution of every stretch, in normalized time; only its cost scales, by t_ref^-7.
-    stretch_keeps_solution = start_derivatives is None or not np.any(start_derivatives)
+    # (A goal velocity's rows carry v t_ref too.)
+    stretch_keeps_solution = not moving_goal and (start_derivatives is None or not np.any(start_derivatives))
     cost, check = float("nan"), None
     for iteration in range(1, max_iterations + 1):
         if iteration > 1 and stretch_keeps_solution:
@@ -903,10 +982,16 @@ def plan_min_snap(
                 degree=degree,
                 continuity=continuity,
                 solver=ClarabelSolver() if solver == "clarabel" else None,
+                knot_velocities=knot_velocities,
             )
         else:
             coefficients, cost = solve_min_snap_kkt(
-                durations, waypoints, start_derivatives, degree=degree, continuity=continuity
+                durations,
+                waypoints,
+                start_derivatives,
+                degree=degree,
+                continuity=continuity,
+                knot_velocities=knot_velocities,
             )
             solver_name = KKT_SOLVER_NAME
         if iteration > 1 and stretch_keeps_solution:

@@ -98,7 +98,9 @@ def plan_viewpoint(
     """Slerp waypoints (Eq. 10) and a min-snap trajectory (Eq. 11-15) from ``commanded`` at ``t``.
 
     Yaw goes linearly in the waypoints' arc fraction from the commanded yaw to the request's yaw
-    unwrapped to be nearest it.
+    unwrapped to be nearest it. A request with a velocity (a moving goal) is passed at that
+    velocity, capped at the timing speed (``timing_speed_fraction`` of ``max_speed``: a viewpoint
+    faster than the drone may fly can only be followed that fast), then braked to rest.
     """
     p_now, yaw_now = commanded[0, :3], float(commanded[0, 3])
     p_des = np.asarray(request.camera_position_W, dtype=float)
@@ -117,11 +119,17 @@ def plan_viewpoint(
     waypoints = np.vstack(
         [np.append(p_now, yaw_now), np.column_stack([positions, yaw_now + (yaw_des - yaw_now) * fraction])]
     )
+    velocity = np.asarray(request.camera_velocity_W, dtype=float)
+    cap = config.limits.timing_speed_fraction * config.limits.max_speed
+    speed = float(np.linalg.norm(velocity))
+    if speed > cap:
+        velocity = velocity * (cap / speed)
     return plan_min_snap(
         waypoints,
         commanded[1:],
         t,
         config.limits,
+        goal_velocity=np.append(velocity, 0.0) if speed > 0.0 else None,
         degree=config.degree,
         continuity=config.continuity,
         keep_out_center=p_subject,
@@ -171,9 +179,16 @@ def replan(
     t is in effect from t + latency). An infeasible or invalid request returns ``trajectory``
     unchanged and a status that keeps ``active_request_id`` (the request it flies to).
     """
-    values = np.concatenate([request.camera_position_W, [request.camera_yaw], request.subject_position_W])
+    values = np.concatenate(
+        [
+            request.camera_position_W,
+            [request.camera_yaw],
+            request.subject_position_W,
+            request.camera_velocity_W,
+        ]
+    )
     if not np.all(np.isfinite(values)):
-        reason = "invalid request (non-finite camera position, yaw or subject position)"
+        reason = "invalid request (non-finite camera position, yaw, subject position or velocity)"
         return trajectory, _rejected(active_request_id, request, reason)
     t_start = t + latency
     commanded = commanded_state(trajectory, t_start)

@@ -108,13 +108,16 @@ class ViewpointMapper(LeafSystem):
         mount_offset=(0.0, 0.0, 0.0),
         init_retry: float = 5.0,
         lookahead: float = 0.6,
+        moving_goal: bool = False,
         command_period: float | None = None,
         latency: float = 0.0,
         command_offset: float | None = None,
     ):
         """``command_period``: how often new user commands and due requests are polled [s] (None:
         only at the frame updates), from ``command_offset`` (None: ``offset``); ``latency``: from
-        issuing a request to publishing it [s]."""
+        issuing a request to publishing it [s]; ``lookahead``: how far ahead of the moving
+        viewpoint tracking requests are [s]; ``moving_goal``: tracking requests carry the
+        viewpoint's velocity, to be passed with it (False: every plan ends at rest there)."""
         super().__init__()
         if latency > 0.0 and command_period is None:
             raise ValueError(
@@ -135,6 +138,7 @@ class ViewpointMapper(LeafSystem):
         # Low-pass on the subject's heading: the lifted shoulders jitter by a few degrees a frame.
         self._heading_time_constant = heading_time_constant
         self._lookahead = lookahead
+        self._moving_goal = bool(moving_goal)
         self._velocity_gain = 1.0 - np.exp(-period / 0.8)
         self._command = self.DeclareAbstractInputPort("user_command", AbstractValue.Make(UserCommand()))
         self._localization = self.DeclareVectorInputPort("localization", LOC_SIZE)
@@ -177,7 +181,7 @@ class ViewpointMapper(LeafSystem):
             state.get_mutable_abstract_state(self._previous).set_value(self._visible(context, old))
         state.get_mutable_abstract_state(self._state).set_value(new)
 
-    def _issue(self, s: MapperState, t, p_WC, yaw, p_WS, note, adjusted=()) -> MapperState:
+    def _issue(self, s: MapperState, t, p_WC, yaw, p_WS, note, adjusted=(), velocity=None) -> MapperState:
         p_WB = np.asarray(p_WC, float) - rotation_z(yaw) @ self._mount
         request = ViewpointRequest(
             camera_position_W=p_WB,
@@ -185,6 +189,7 @@ class ViewpointMapper(LeafSystem):
             subject_position_W=np.asarray(p_WS, float),
             request_id=s.request.request_id + 1,
             time=t,
+            camera_velocity_W=np.zeros(3) if velocity is None else np.asarray(velocity, float),
         )
         return replace(
             s, request=request, desired_camera_W=np.asarray(p_WC, float), note=note, adjusted=tuple(adjusted)
@@ -281,8 +286,10 @@ class ViewpointMapper(LeafSystem):
         self._store(context, state, new)
 
     def _track(self, s: MapperState, t: float, p_WS: np.ndarray) -> MapperState:
-        """Eq. 9 every update; requests lead the moving viewpoint by ``lookahead`` seconds, since
-        each plan ends at rest and the pipeline's latency puts the drone behind."""
+        """Eq. 9 every update; requests lead the moving viewpoint by ``lookahead`` seconds (the
+        pipeline's latency and the flight to the request put the drone behind) and, with
+        ``moving_goal``, carry its filtered velocity: the plan passes the request moving with the
+        viewpoint instead of stopping there."""
         target = to_world(s.tracking_view, p_WS, s.subject_heading, 1.0, self._fov, self._limits)
         velocity = np.zeros(3) if s.target_velocity_W is None else s.target_velocity_W
         if s.target_W is not None and t > s.target_time:
@@ -294,7 +301,8 @@ class ViewpointMapper(LeafSystem):
         previous = s.desired_camera_W
         moved = np.inf if previous is None else np.linalg.norm(lead - previous)
         if moved > self._replan_distance:
-            s = self._issue(s, t, lead, target.yaw, p_WS, "tracking", target.adjusted)
+            goal_velocity = velocity if self._moving_goal else None
+            s = self._issue(s, t, lead, target.yaw, p_WS, "tracking", target.adjusted, goal_velocity)
         return s
 
     def _initialization_request(self, s, t, p_cam, axis) -> MapperState:
