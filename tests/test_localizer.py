@@ -91,6 +91,69 @@ def test_out_of_range_height_slides_the_window():
     assert len(state.window) == 14  # slid by one frame, as the paper restarts
 
 
+def _two_passes(second_nav_scale, second_frames=15):
+    """Two manoeuvres one after the other: 15 frames with true navigation, then
+    ``second_frames`` whose navigation scales the motion (implying a subject second_nav_scale x
+    1.75 m tall)."""
+    poses, history, _ = _views(height=1.75)
+    more, second, _ = _views(height=1.75, nav_scale=second_nav_scale, frames=second_frames)
+    shift = len(poses) * PERIOD
+    rows = second.rows.copy()
+    rows[:, 0] += shift
+    history = PoseHistory(np.vstack([history.rows, rows]))
+    for pose in more:
+        t = pose.time + shift
+        source = Skeleton2d(
+            uv=pose.source.uv, confidence=np.ones(14), observed=np.ones(14, bool), person_found=True, time=t
+        )
+        poses.append(Skeleton3d(joints=pose.joints, valid=True, time=t, source=source))
+    return poses, history
+
+
+def test_windows_inconsistent_with_the_running_estimate_are_rejected_however_many():
+    # Window 1: 1.75 m. Window 2's navigation is scaled by 0.85: it implies 1.49 m, a valid height
+    # but many sigmas from the first; it is rejected and the estimate stays at window 1's.
+    poses, history = _two_passes(0.85)
+    dut = ScaleEstimator(K, PERIOD)
+    context = _run(dut, poses, history)
+    state = dut.state_of(context)
+    first = state.history[0][2]
+    assert first == pytest.approx(1.75, rel=0.025) and state.windows_accepted == 1
+    assert state.last_reason.startswith("inconsistent") and state.inconsistent == 1
+    assert dut.GetOutputPort("scale").Eval(context)[SCALE_HEIGHT] == first
+    # Without the gate the running estimate takes it in (the behaviour this guards against).
+    ungated = ScaleEstimator(K, PERIOD, consistency_sigma=np.inf)
+    blended = ungated.GetOutputPort("scale").Eval(_run(ungated, poses, history))[SCALE_HEIGHT]
+    assert blended < first - 0.05
+    # Three more frames: the window slides on, each attempt as inconsistent (a camera moved by
+    # the subject biases every window alike), and the first estimate stays.
+    poses, history = _two_passes(0.85, second_frames=18)
+    dut = ScaleEstimator(K, PERIOD)
+    context = _run(dut, poses, history)
+    state = dut.state_of(context)
+    assert [r[4].split(":")[0] for r in state.history] == ["ok"] + ["inconsistent"] * 4
+    assert state.windows_accepted == 1 and state.inconsistent == 4
+    assert dut.GetOutputPort("scale").Eval(context)[SCALE_HEIGHT] == first
+
+
+def test_no_window_is_taken_while_the_camera_follows_the_subject():
+    # Two good manoeuvres: both windows count, unless the mapper says the camera follows the
+    # subject (tracking) after the first; before any estimate the flag does not stop the first.
+    poses, history = _two_passes(1.0)
+    for follows, accepted in ((None, 2), (0.0, 2), (1.0, 1)):
+        dut = ScaleEstimator(K, PERIOD)
+
+        def fix(context, follows=follows, dut=dut):
+            if follows is not None:
+                dut.GetInputPort("camera_follows_subject").FixValue(context, [follows])
+
+        context = _run(dut, poses, history, fix)
+        state = dut.state_of(context)
+        assert state.windows_accepted == accepted, follows
+        if follows == 1.0:
+            assert state.last_reason.startswith("the camera follows the subject") and state.window == ()
+
+
 def test_nan_navigation_pose_is_rejected_not_propagated():
     poses, good, _ = _views()
     rows = good.rows.copy()

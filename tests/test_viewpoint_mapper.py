@@ -54,6 +54,7 @@ def test_view_command_orbits_the_virtual_camera():
     dut, context = _setup(command=UserCommand("view", azimuth_deg=90.0, command_id=0))
     request, state = _step(dut, context, 0.25)
     assert state.mode == "view"
+    assert dut.GetOutputPort("camera_follows_subject").Eval(context)[0] == 0.0
     # Frame o's x points from the subject to the camera (+x here): azimuth 90 deg is due north,
     # same distance and elevation, facing the subject (worked out by hand).
     d = CAMERA - SUBJECT
@@ -151,6 +152,8 @@ def test_tracking_moves_the_view_with_the_subject():
     simulator.AdvanceTo(0.35)
     state = dut.GetOutputPort("mapper_state").Eval(context)
     assert state.mode == "tracking"
+    # ... which tells the scale estimator that the camera now follows the subject.
+    assert dut.GetOutputPort("camera_follows_subject").Eval(context)[0] == 1.0
     # The view recorded is the one last asked for (here the initialization manoeuvre's).
     first = dut.GetOutputPort("viewpoint_request").Eval(context)
     step = np.array([0.0, 1.0, 0.0])
@@ -193,6 +196,27 @@ def test_tracking_requests_carry_the_viewpoints_velocity_and_lead_it(moving_goal
     )
     expected = velocity if moving_goal else np.zeros(3)
     np.testing.assert_allclose(last.camera_velocity_W, expected, atol=0.02)
+
+
+def test_tracking_requests_step_at_most_the_limit_and_then_arrive():
+    """The subject's estimate jumps 1 m north at once: the requests walk there in steps of at
+    most 0.2 m (1 / 0.2 = 5 requests, then within the replan distance of the new view)."""
+    dut, context = _setup(command=UserCommand("track", command_id=0), lookahead=0.0)
+    simulator = Simulator(dut, context)
+    simulator.AdvanceTo(0.35)
+    first = dut.GetOutputPort("viewpoint_request").Eval(context)
+    dut.GetInputPort("localization").FixValue(
+        context, [*(SUBJECT + [0.0, 1.0, 0.0]), 1.8, LocalizationStatus.LOCALIZED, 0.4]
+    )
+    positions = [first.camera_position_W]
+    for k in range(1, 31):
+        simulator.AdvanceTo(0.35 + 0.1 * k)
+        request = dut.GetOutputPort("viewpoint_request").Eval(context)
+        if not np.array_equal(request.camera_position_W, positions[-1]):
+            positions.append(request.camera_position_W)
+    steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+    assert len(steps) == 5 and np.all(steps <= 0.2 + 1e-9), steps
+    np.testing.assert_allclose(positions[-1], first.camera_position_W + [0.0, 1.0, 0.0], atol=1e-9)
 
 
 def _published_at(dut, context, command, until):

@@ -389,6 +389,7 @@ def _AddPipeline(
                 mount_offset=scenario.gimbal.mount_offset,
                 lookahead=f.tracking_lookahead,
                 moving_goal=f.tracking_moving_goal,
+                max_request_step=f.tracking_max_request_step,
                 # Half a poll after the UI's latch, so the click is seen at once.
                 command_period=poll,
                 command_offset=None if poll is None else 0.5 * poll,
@@ -396,6 +397,9 @@ def _AddPipeline(
             ),
         )
         builder.Connect(commands.GetOutputPort("user_command"), mapper.GetInputPort("user_command"))
+        builder.Connect(
+            mapper.GetOutputPort("camera_follows_subject"), scale.GetInputPort("camera_follows_subject")
+        )
         engagement = vehicle.GetOutputPort("engagement")
         builder.Connect(engagement, mapper.GetInputPort("engagement"))
         if commands.HasInputPort("engagement"):

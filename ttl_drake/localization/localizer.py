@@ -88,6 +88,10 @@ class ScaleState:
     rejected_inputs: int = 0
     last_input_time: float = -np.inf  # newest pose looked at, used or not
     history: tuple = field(default=())  # (time, alpha, height, valid, reason) per window attempt
+    inconsistent: int = 0  # windows rejected for disagreeing with the running estimate
+
+
+_FOLLOWING = "the camera follows the subject (tracking): no windows"
 
 
 class ScaleEstimator(LeafSystem):
@@ -99,6 +103,7 @@ class ScaleEstimator(LeafSystem):
         input_ports:
         - pose_3d_normalized
         - camera_pose_history
+        - camera_follows_subject (optional)
         output_ports:
         - scale
 
@@ -109,7 +114,16 @@ class ScaleEstimator(LeafSystem):
     camera hardly moved is rejected and slides on by one frame (paper). Accepted windows keep
     refining the estimate: their alphas are averaged by inverse variance (the errors-in-variables
     fit's sigma; the output's uncertainty is then the running estimate's), or for the
-    least-squares methods weighted by the squared camera travel (the window's spread).
+    least-squares methods weighted by the squared camera travel (the window's spread). A window
+    whose alpha differs from the running estimate by more than ``consistency_sigma`` combined
+    sigmas is rejected like an invalid one (a subject dancing through a window flown during
+    tracking gave 1.44 +- 0.03 m against 1.68 +- 0.02 m, and pulled the height 10 cm down).
+    Such windows are not believed even when they keep coming: a camera that follows a moving
+    subject is moved *by* the subject, which biases every window the same way (restarting from
+    three in a row gave 1.53 m on the default run), so the first, static-subject estimate stays.
+    For the same reason no window is taken while ``camera_follows_subject`` (the mapper's, 1 in
+    tracking; unconnected: never) is set once there is an estimate: the paper estimates the
+    scale while "the subject is fairly static" and the drone flies its own manoeuvre.
 
     With ``min_step`` [m] a frame also joins the window, sooner than the time spacing, once the
     camera has moved that far since the window's last frame: windows by baseline, so a short,
@@ -127,8 +141,10 @@ class ScaleEstimator(LeafSystem):
         offset: float = 0.0,
         min_step: float | None = None,
         nav_sigma: float = DEFAULT_NAV_SIGMA,
+        consistency_sigma: float = 3.0,
     ):
         super().__init__()
+        self._consistency_sigma = consistency_sigma
         self._K = np.asarray(K, float)
         self._window_size = window_size
         self._min_spacing = 0.9 * window_duration / (window_size - 1)
@@ -139,6 +155,7 @@ class ScaleEstimator(LeafSystem):
         self._history = self.DeclareAbstractInputPort(
             "camera_pose_history", AbstractValue.Make(PoseHistory())
         )
+        self._follows = self.DeclareVectorInputPort("camera_follows_subject", 1)
         self._state = self.DeclareAbstractState(AbstractValue.Make(ScaleState()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, offset, self._update)
         self.DeclareVectorOutputPort(
@@ -180,6 +197,16 @@ class ScaleEstimator(LeafSystem):
         pose = self._pose.Eval(context)
         if not pose.time > s.last_input_time:
             return  # nothing new
+        if (
+            s.windows_accepted > 0
+            and self._follows.HasValue(context)
+            and self._follows.Eval(context)[0] > 0.5
+        ):
+            if s.window or s.last_reason != _FOLLOWING:
+                state.get_mutable_abstract_state(self._state).set_value(
+                    replace(s, window=(), last_reason=_FOLLOWING, last_input_time=pose.time)
+                )
+            return
         history = self._history.Eval(context)
         if self._too_soon(pose, s.window, history):
             return  # wait for a later frame
@@ -218,6 +245,21 @@ class ScaleEstimator(LeafSystem):
         inverse_variance = (
             np.isfinite(est.uncertainty) and est.uncertainty > 0 and self._method == ("errors_in_variables")
         )
+        if inverse_variance and s.windows_accepted > 0:
+            combined = float(np.hypot(est.uncertainty, s.uncertainty))
+            if abs(est.alpha - s.alpha) > self._consistency_sigma * combined:
+                reason = (
+                    f"inconsistent: alpha {est.alpha:.3f} against the running {s.alpha:.3f}"
+                    f" (more than {self._consistency_sigma:g} x {combined:.3f})"
+                )
+                record = (window[-1].time, est.alpha, est.height, False, reason)
+                return replace(
+                    s,
+                    window=window[1:],
+                    last_reason=reason,
+                    history=(*s.history, record),
+                    inconsistent=s.inconsistent + 1,
+                )
         w = est.uncertainty**-2 if inverse_variance else camera_travel(T_w) ** 2
         alpha = est.alpha if s.weight == 0 else (s.alpha * s.weight + est.alpha * w) / (s.weight + w)
         height = est.height if s.weight == 0 else (s.height * s.weight + est.height * w) / (s.weight + w)

@@ -92,6 +92,7 @@ class ViewpointMapper(LeafSystem):
         output_ports:
         - viewpoint_request
         - mapper_state
+        - camera_follows_subject
     """
 
     def __init__(
@@ -109,6 +110,7 @@ class ViewpointMapper(LeafSystem):
         init_retry: float = 5.0,
         lookahead: float = 0.6,
         moving_goal: bool = False,
+        max_request_step: float = 0.2,
         command_period: float | None = None,
         latency: float = 0.0,
         command_offset: float | None = None,
@@ -117,7 +119,8 @@ class ViewpointMapper(LeafSystem):
         only at the frame updates), from ``command_offset`` (None: ``offset``); ``latency``: from
         issuing a request to publishing it [s]; ``lookahead``: how far ahead of the moving
         viewpoint tracking requests are [s]; ``moving_goal``: tracking requests carry the
-        viewpoint's velocity, to be passed with it (False: every plan ends at rest there)."""
+        viewpoint's velocity, to be passed with it (False: every plan ends at rest there);
+        ``max_request_step``: a tracking request moves at most this far from the last one [m]."""
         super().__init__()
         if latency > 0.0 and command_period is None:
             raise ValueError(
@@ -139,6 +142,7 @@ class ViewpointMapper(LeafSystem):
         self._heading_time_constant = heading_time_constant
         self._lookahead = lookahead
         self._moving_goal = bool(moving_goal)
+        self._max_request_step = float(max_request_step)
         self._velocity_gain = 1.0 - np.exp(-period / 0.8)
         self._command = self.DeclareAbstractInputPort("user_command", AbstractValue.Make(UserCommand()))
         self._localization = self.DeclareVectorInputPort("localization", LOC_SIZE)
@@ -162,12 +166,24 @@ class ViewpointMapper(LeafSystem):
             prerequisites_of_calc={self.time_ticket(), self.all_state_ticket()},
         )
         self.DeclareStateOutputPort("mapper_state", self._state)
+        # 1 while tracking: the camera's motion then follows the subject's, and the scale
+        # estimator must not take windows (they cannot tell the two motions apart).
+        self.DeclareVectorOutputPort(
+            "camera_follows_subject",
+            1,
+            self._calc_follows,
+            prerequisites_of_calc={self.abstract_state_ticket(self._state)},
+        )
 
     def _visible(self, context, s: MapperState) -> ViewpointRequest:
         """The request consumers see at the context's time when the state is ``s``."""
         if s.request.time + self._latency <= context.get_time() + 1e-9:
             return s.request
         return context.get_abstract_state(self._previous).get_value()
+
+    def _calc_follows(self, context, output) -> None:
+        s: MapperState = context.get_abstract_state(self._state).get_value()
+        output.SetAtIndex(0, 1.0 if s.mode == TRACKING else 0.0)
 
     def _calc_request(self, context, output) -> None:
         output.set_value(self._visible(context, context.get_abstract_state(self._state).get_value()))
@@ -301,6 +317,10 @@ class ViewpointMapper(LeafSystem):
         previous = s.desired_camera_W
         moved = np.inf if previous is None else np.linalg.norm(lead - previous)
         if moved > self._replan_distance:
+            if np.isfinite(moved) and moved > self._max_request_step:
+                # The estimate's frame-to-frame noise (decimetres for a dancer) must not make the
+                # requests, and with them the flight, jump about: at most this far per request.
+                lead = previous + (lead - previous) * (self._max_request_step / moved)
             goal_velocity = velocity if self._moving_goal else None
             s = self._issue(s, t, lead, target.yaw, p_WS, "tracking", target.adjusted, goal_velocity)
         return s
