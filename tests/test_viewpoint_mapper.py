@@ -200,8 +200,8 @@ def test_tracking_requests_carry_the_viewpoints_velocity_and_lead_it(moving_goal
 
 def test_tracking_requests_step_at_most_the_limit_and_then_arrive():
     """The subject's estimate jumps 1 m north at once: the requests walk there in steps of at
-    most 0.2 m (1 / 0.2 = 5 requests, then within the replan distance of the new view)."""
-    dut, context = _setup(command=UserCommand("track", command_id=0), lookahead=0.0)
+    most 0.25 m (1 / 0.25 = 4 requests, then none: the view is reached)."""
+    dut, context = _setup(command=UserCommand("track", command_id=0), lookahead=0.0, max_request_step=0.25)
     simulator = Simulator(dut, context)
     simulator.AdvanceTo(0.35)
     first = dut.GetOutputPort("viewpoint_request").Eval(context)
@@ -215,7 +215,7 @@ def test_tracking_requests_step_at_most_the_limit_and_then_arrive():
         if not np.array_equal(request.camera_position_W, positions[-1]):
             positions.append(request.camera_position_W)
     steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
-    assert len(steps) == 5 and np.all(steps <= 0.2 + 1e-9), steps
+    assert len(steps) == 4 and np.all(steps <= 0.25 + 1e-9), steps
     np.testing.assert_allclose(positions[-1], first.camera_position_W + [0.0, 1.0, 0.0], atol=1e-9)
 
 

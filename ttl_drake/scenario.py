@@ -211,9 +211,11 @@ class ThroughTheLens:
     # its braking distance past the view.
     tracking_lookahead: float = _bounded(0.6, 0.0, 3.0)
     tracking_moving_goal: bool = False
-    # A tracking request moves at most this far from the last one [m] (at the paper's 4.6 Hz,
-    # 0.2 m lets the requests follow a viewpoint at up to 0.9 m/s).
-    tracking_max_request_step: float = _bounded(0.2, 0.05, 5.0)
+    # A tracking request moves at most this far from the last one [m]: the estimate's noise
+    # does not make the flight jump about. At the paper's 4.6 Hz, 0.3 m lets the requests follow
+    # a viewpoint at up to 1.4 m/s (0.2 m: 0.9 m/s, too slow for a subject turning 15 deg/s
+    # filmed from 5 m).
+    tracking_max_request_step: float = _bounded(0.3, 0.05, 5.0)
     # The user's commands, by time.
     commands: list[View | Track | Hold] = field(default_factory=list)
 

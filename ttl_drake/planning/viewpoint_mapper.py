@@ -110,7 +110,7 @@ class ViewpointMapper(LeafSystem):
         init_retry: float = 5.0,
         lookahead: float = 0.6,
         moving_goal: bool = False,
-        max_request_step: float = 0.2,
+        max_request_step: float = 0.3,
         command_period: float | None = None,
         latency: float = 0.0,
         command_offset: float | None = None,
