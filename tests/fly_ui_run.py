@@ -233,6 +233,11 @@ def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
             "document.getElementById('vehicle').textContent.includes('armed')", timeout=60_000
         )
         s = fly.wait_status(lambda s: s["vehicle"] and s["vehicle"]["phase"] == "engaged", 90, "engaged")
+        # The page polls the status: wait for its next poll to show the engaged vehicle (reading
+        # it at once raced that poll; "disarmed" also contains "armed").
+        page.wait_for_function(
+            "document.getElementById('vehicle').textContent.includes(', armed')", timeout=10_000
+        )
         report["vehicle_text"] = page.inner_text("#vehicle")
         report["vehicle_status"] = s["vehicle"]
         report["vehicle_side"] = vehicle.status()

@@ -74,11 +74,13 @@ KKT_SOLVER_NAME = "numpy KKT"
 # The choices of plan_min_snap's ``solver``.
 SOLVERS = ("program", "clarabel", "kkt")
 # EqConstrainedQP accepts a solution when ||A x - b|| <= tol ||b||; its default (Eigen's dummy
-# precision, 1e-12) rejects exact solutions of the square (unique-solution) cases at cond(A) ~ 1e3.
+# precision, 1e-12) rejects exact solutions of the full form's square (unique-solution) cases at
+# cond(A) ~ 1e3 (the benchmark's program of the full form; the knot form has no constraint).
 _SOLVER_OPTIONS = SolverOptions()
 _SOLVER_OPTIONS.SetOption(SolverId("EqConstrainedQP"), "FeasibilityTol", 1e-9)
-# Clarabel's default tolerances (1e-8) leave ~1e-6 errors in the start constraints' higher
-# derivatives: tighten them so a replan starts exactly on the commanded state.
+# Clarabel's default tolerances (1e-8) left ~1e-6 errors in the full form's start constraints'
+# higher derivatives (the knot form fixes them exactly) and leave ~1e-8 relative in its optimum:
+# tighten them so the solver paths agree.
 for _name in ("tol_feas", "tol_gap_abs", "tol_gap_rel"):
     _SOLVER_OPTIONS.SetOption(ClarabelSolver.id(), _name, 1e-12)
 
@@ -400,10 +402,11 @@ class _KnotLayout:
     entry ``j per_knot + k`` is derivative k at knot j, in units of ``t_ref^k``). Sharing them makes
     the trajectory C^r by construction (Eq. 14); the optimum of the snap functional is C6 anyway
     (its natural conditions at a knot whose derivatives 1..3 are free). Positions at waypoints
-    (Eq. 13), the start's derivatives and the rest at the end are fixed; the QP chooses the rest,
-    without constraints. Segment ``i``'s end values are the entries ``segment_entries[i]``
-    (contiguous); in normalized time they are ``e * ratio_i^-k`` and its coefficients
-    ``end_to_coefficients @ e`` (the inverse of the end-derivative rows)."""
+    (Eq. 13), the start's derivatives, velocities given at knots (a moving goal) and the rest at
+    the end are fixed; the QP chooses the rest, without constraints. Segment ``i``'s end values
+    are the entries ``segment_entries[i]`` (contiguous); in normalized time they are
+    ``e * ratio_i^-k`` and its coefficients ``end_to_coefficients @ e`` (the inverse of the
+    end-derivative rows)."""
 
     per_knot: int
     end_to_coefficients: np.ndarray  # (n + 1, 2 per_knot)
