@@ -244,7 +244,7 @@ def _check_layout(durations, waypoints, start_derivatives, degree, continuity, k
             f"at most {BOUNDARY_ORDER} start derivatives (v, a, j), got {start_derivatives.shape[0]}"
         )
     if knot_velocities is None:
-        knot_velocities = np.full(waypoints.shape, np.nan)
+        return durations, waypoints, start_derivatives, np.full(waypoints.shape, np.nan)
     knot_velocities = np.asarray(knot_velocities, dtype=float)
     given = np.isfinite(knot_velocities)
     if (
@@ -262,8 +262,9 @@ def _check_layout(durations, waypoints, start_derivatives, degree, continuity, k
 
 
 def _row_flags(rows: np.ndarray) -> tuple:
-    """Which rows are all-NaN (a layout key: knots without a waypoint, or without a velocity)."""
-    return tuple(bool(f) for f in ~np.isfinite(rows).all(axis=1))
+    """Which rows are all-NaN (a layout key: knots without a waypoint, or without a velocity;
+    checked rows are all finite or all NaN, so the first column tells)."""
+    return tuple(np.isnan(rows[:, 0]).tolist())
 
 
 @dataclass(frozen=True, eq=False)
@@ -422,8 +423,10 @@ class _KnotLayout:
     fixed_by_velocity: np.ndarray  # ... velocities given at knots (index into fixed) ...
     velocity_of: np.ndarray  # ... of these knots (the rest are 0: the end at rest)
     num_unknowns: int
-    # Flat indices into the (unknowns x unknowns) Hessian of its free-free, free-fixed and
-    # fixed-fixed parts.
+    # Flat indices into the (unknowns x unknowns) Hessian: of each segment's block (M, 2 per_knot,
+    # 2 per_knot; consecutive segments' blocks overlap at their shared knot), and of its
+    # free-free, free-fixed and fixed-fixed parts.
+    block_index: np.ndarray
     free_free: np.ndarray
     free_fixed: np.ndarray
     fixed_fixed: np.ndarray
@@ -471,6 +474,10 @@ def _knot_layout(
         fixed_by_velocity=_read_only(np.array(by_velocity, dtype=int)),
         velocity_of=_read_only(np.array(velocity_of, dtype=int)),
         num_unknowns=size,
+        block_index=_read_only(
+            (first + np.arange(2 * per_knot)[None, :])[:, :, None] * size
+            + (first + np.arange(2 * per_knot)[None, :])[:, None, :]
+        ),
         free_free=_read_only(free[:, None] * size + free[None, :]),
         free_fixed=_read_only(free[:, None] * size + fixed[None, :]),
         fixed_fixed=_read_only(fixed[:, None] * size + fixed[None, :]),
@@ -483,12 +490,9 @@ def _knot_hessian_parts(layout: _KnotLayout, ratio: np.ndarray, to_normalized: n
     blocks = (ratio ** (2 * SNAP_ORDER - 1))[:, None, None] * (
         to_normalized[:, :, None] * to_normalized[:, None, :] * layout.segment_hessian
     )
-    hessian = np.zeros((layout.num_unknowns, layout.num_unknowns))
-    width = 2 * layout.per_knot
-    for i, block in enumerate(blocks):  # overlapping blocks: consecutive segments share a knot
-        start = i * layout.per_knot
-        hessian[start : start + width, start : start + width] += block
-    flat = hessian.ravel()
+    flat = np.bincount(
+        layout.block_index.ravel(), weights=blocks.ravel(), minlength=layout.num_unknowns**2
+    )  # the blocks summed where they overlap
     size = layout.free.size, layout.fixed.size
     return (
         2.0 * np.take(flat, layout.free_free),
@@ -561,15 +565,23 @@ def solve_min_snap(
         ValueError: an even degree, or a continuity this form does not give.
         RuntimeError: if the solver fails.
     """
-    durations, waypoints, start_derivatives, knot_velocities = _check_layout(
-        durations, waypoints, start_derivatives, degree, continuity, knot_velocities
-    )
+    checked = _check_layout(durations, waypoints, start_derivatives, degree, continuity, knot_velocities)
+    _check_knot_form(degree, continuity)
+    return _solve_knot_form(*checked, degree, solver)
+
+
+def _check_knot_form(degree: int, continuity: int) -> None:
     if degree % 2 == 0:
         raise ValueError(f"the program's knot-derivative form needs an odd degree, got {degree}")
     if continuity > max(2 * SNAP_ORDER - 2, (degree - 1) // 2):
         raise ValueError(
             f"continuity {continuity} is above what the snap optimum gives (C6) for degree {degree}"
         )
+
+
+def _solve_knot_form(durations, waypoints, start_derivatives, knot_velocities, degree: int, solver):
+    """``solve_min_snap`` on arguments ``_check_layout`` checked (the feasibility loop checks
+    them once for all its solves)."""
     key = (
         durations.size,
         _row_flags(waypoints),
@@ -836,21 +848,20 @@ def _check_limits(
     # (M, 3, n + 1) @ (n + 1, 3K) -> (M, 3, 3K): positions, tau-velocities, tau-accelerations.
     samples = xyz @ _basis(coefficients.shape[2] - 1, k)
     position = samples[:, :, :k]
-    per_second = 1.0 / durations[:, None, None]
-    velocity = samples[:, :, k : 2 * k] * per_second
-    acceleration = samples[:, :, 2 * k :] * per_second**2
-    # Peaks of speed, acceleration norm, -z and -distance to the keep-out centre: one call.
-    kinds = [
-        np.sqrt(np.einsum("mdk,mdk->mk", velocity, velocity)),
-        np.sqrt(np.einsum("mdk,mdk->mk", acceleration, acceleration)),
-        -position[:, 2, :],
-    ]
-    start = xyz[0, :, 0]
+    # Norms in tau units, then per second: d/dt = d/dtau / T.
+    norms = np.sqrt(np.einsum("mdk,mdk->mk", samples[:, :, k:], samples[:, :, k:]))
+    per_second = 1.0 / durations[:, None]
     keep_out = keep_out_center is not None and keep_out_radius > 0.0
+    # Peaks of speed, acceleration norm, -z and -distance to the keep-out centre: one call.
+    kinds = np.empty((4 if keep_out else 3, *position[:, 0].shape))
+    np.multiply(norms[:, :k], per_second, out=kinds[0])
+    np.multiply(norms[:, k:], per_second**2, out=kinds[1])
+    np.negative(position[:, 2], out=kinds[2])
+    start = xyz[0, :, 0]
     if keep_out:
         offset = position - np.asarray(keep_out_center, dtype=float)[None, :, None]
-        kinds.append(-np.sqrt(np.einsum("mdk,mdk->mk", offset, offset)))
-    peaks = _peaks(np.stack(kinds))
+        np.negative(np.sqrt(np.einsum("mdk,mdk->mk", offset, offset)), out=kinds[3])
+    peaks = _peaks(kinds)
     max_speed, max_accel, min_z = float(peaks[0]), float(peaks[1]), -float(peaks[2])
     altitude_floor = min(limits.min_altitude, float(start[2]))
     min_distance, distance_floor = float("inf"), 0.0
@@ -973,19 +984,23 @@ def plan_min_snap(
     # solution of every stretch, in normalized time; only its cost scales, by t_ref^-7.
     # (A goal velocity's rows carry v t_ref too.)
     stretch_keeps_solution = not moving_goal and (start_derivatives is None or not np.any(start_derivatives))
+    durations, waypoints, start_derivatives, knot_velocities = _check_layout(
+        durations, waypoints, start_derivatives, degree, continuity, knot_velocities
+    )
+    if solver != "kkt":
+        _check_knot_form(degree, continuity)
     cost, check = float("nan"), None
     for iteration in range(1, max_iterations + 1):
         if iteration > 1 and stretch_keeps_solution:
             cost /= time_scale ** (2 * SNAP_ORDER - 1)
         elif solver != "kkt":
-            coefficients, cost, solver_name = solve_min_snap(
+            coefficients, cost, solver_name = _solve_knot_form(
                 durations,
                 waypoints,
                 start_derivatives,
-                degree=degree,
-                continuity=continuity,
-                solver=ClarabelSolver() if solver == "clarabel" else None,
-                knot_velocities=knot_velocities,
+                knot_velocities,
+                degree,
+                ClarabelSolver() if solver == "clarabel" else None,
             )
         else:
             coefficients, cost = solve_min_snap_kkt(
