@@ -152,14 +152,11 @@ def run(args):
     from ttl_drake.scenario import LoadScenario
     from ttl_drake.simulate import run_simulation
 
+    scenario = LoadScenario(
+        data=scenario_text(motion, k, duration, detector, subject_filter, moving_goal, lookahead)
+    )
     with tempfile.TemporaryDirectory() as out:
-        summary = run_simulation(
-            LoadScenario(
-                data=scenario_text(motion, k, duration, detector, subject_filter, moving_goal, lookahead)
-            ),
-            out,
-            progress=False,
-        )
+        summary = run_simulation(scenario, out, progress=False)
         s = dict(np.load(Path(out) / "signals.npz"))
     # The desired viewpoint (the paper's: Eq. 9 from the estimated subject at each update, not the
     # request, which leads it by the mapper's lookahead) at each log time, and the camera position.
@@ -168,7 +165,17 @@ def run(args):
     track_start = t_map[np.nonzero(modes == "tracking")[0][0]] if np.any(modes == "tracking") else np.inf
     phase = (t_map >= track_start + SETTLE) & np.all(np.isfinite(desired), axis=1)
     idx = np.clip(np.searchsorted(t, t_map[phase]), 0, len(t) - 1)
-    camera = state[idx, 0:3]  # the airframe; the gimbal pivot is 10 cm from it
+    # The camera (the gimbal's pivot, which the desired viewpoint places): the airframe plus the
+    # mount offset turned by the heading (level flight, as the mapper converts them).
+    yaw = state[idx, 5]
+    mount = np.asarray(scenario.gimbal.mount_offset, float)
+    camera = state[idx, 0:3] + np.column_stack(
+        [
+            np.cos(yaw) * mount[0] - np.sin(yaw) * mount[1],
+            np.sin(yaw) * mount[0] + np.cos(yaw) * mount[1],
+            np.full_like(yaw, mount[2]),
+        ]
+    )
     error = np.linalg.norm(camera - desired[phase], axis=1)
     steps = np.diff(desired[phase], axis=0)
     asdv = (

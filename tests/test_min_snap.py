@@ -246,6 +246,12 @@ def test_a_velocity_given_at_a_knot_matches_the_independent_solution():
         bad = np.full(waypoints.shape, np.nan)
         bad[-1] = 1.0  # the end is at rest
         solve_min_snap(durations, waypoints, start, knot_velocities=bad)
+    # At a knot with a given velocity the optimum is C5, not C6: the full form imposing C6 is
+    # another problem, which the program refuses rather than answer differently.
+    c6, _ = solve_min_snap_kkt(durations, waypoints, start, continuity=6, knot_velocities=velocities)
+    assert np.abs(c6 - program).max() > 1e-4
+    with pytest.raises(ValueError, match="C5"):
+        solve_min_snap(durations, waypoints, start, continuity=6, knot_velocities=velocities)
 
 
 def test_a_moving_goal_is_passed_at_its_velocity_then_braked_to_rest():
@@ -287,6 +293,8 @@ def test_the_programs_form_refuses_what_it_cannot_give():
         solve_min_snap(durations, waypoints, start, degree=8)
     with pytest.raises(ValueError, match="continuity 7"):
         solve_min_snap(durations, waypoints, start, degree=9, continuity=7)
+    with pytest.raises(ValueError, match="start derivatives must be finite"):
+        solve_min_snap(durations, waypoints, np.full((3, 4), np.nan))
     # Degree 9 (derivatives 0..4 shared) is the same min-snap problem with more freedom: the
     # full form's KKT at degree 9 agrees.
     ours, cost, _ = solve_min_snap(durations, waypoints, start, degree=9)

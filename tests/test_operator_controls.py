@@ -259,6 +259,48 @@ def test_the_links_stop_is_retried_at_once_when_lost_and_sent_while_the_link_thr
         link.close()
 
 
+def test_a_stop_while_already_holding_sends_nothing_asked_before_it():
+    # In BRAKE, Engage asks for GUIDED and Stop follows before the link thread sent it: the Stop,
+    # sent from the caller's thread, must not send that GUIDED itself (the vehicle holds already).
+    import threading
+    import time
+
+    from mavlink_emulator import VehicleEmulator
+
+    from ttl_drake.hardware.mavlink_link import MavlinkLink
+    from ttl_drake.hardware.mavlink_protocol import mavlink as m
+
+    link = MavlinkLink("udpin:127.0.0.1:0").start()
+    emu = VehicleEmulator(link.local_port, position_ned=(0, 0, -3), armed=True, mode="BRAKE").start()
+    try:
+        assert link.wait_for(lambda s: s.connected and s.mode == "BRAKE", 5)
+        time.sleep(0.5)  # the telemetry requests are answered
+        stuck, release = threading.Event(), threading.Event()
+        drain = link._drain
+
+        def blocked_drain(*args):
+            stuck.set()
+            release.wait(5)
+            return drain(*args)
+
+        link._drain = blocked_drain
+        assert stuck.wait(2)
+        try:
+            n = len(emu.commands)
+            link.set_intents(mode="GUIDED", engagement=1)
+            assert link.operator_hold()
+            time.sleep(0.3)
+            assert [c for c, _ in emu.commands[n:] if c == m.MAV_CMD_DO_SET_MODE] == []
+        finally:
+            release.set()
+            link._drain = drain
+        time.sleep(0.5)
+        assert emu.mode_history == ["BRAKE"], emu.mode_history
+    finally:
+        emu.stop()
+        link.close()
+
+
 def test_a_stop_with_an_engage_is_never_an_engage():
     # In hold (after a Stop), Engage and Stop arrive before the same update: it stays in hold.
     held = _step(_step(_engaged(), _snap(0.05), hold=1), _snap(0.1, mode="BRAKE"), hold=1)

@@ -319,7 +319,8 @@ class MavlinkLink:
         # pymavlink's setup_logfile, which its UDP connections ignore.
         self._telemetry_log = Path(telemetry_log) if telemetry_log else None
         self._telemetry_file = None
-        # Builds message objects anywhere; packing (sequence, signing) happens in the thread's send.
+        # Builds message objects anywhere; packing (sequence, signing) happens in _send, always
+        # under the lock (the link thread's loop, and an operator's Stop from its own thread).
         self._encoder = mavlink.MAVLink(None, srcSystem=self._ids[0], srcComponent=self._ids[1])
 
         self._lock = threading.RLock()  # everything below, shared with callers
@@ -684,6 +685,8 @@ class MavlinkLink:
             if hold != self._heard_mode:
                 self._mode_request, self._mode_requested_at = hold, now
                 self._mode_next_try, self._mode_backoff = 0.0, 0.5
+            else:
+                self._mode_request = None  # already holding: nothing asked before the Stop goes out
             self._event(now, f"operator stop: asking for mode {hold}")
             if self._connected:
                 # Sent from this thread, now: the Stop must not wait for the link thread's next
@@ -752,7 +755,7 @@ class MavlinkLink:
         with self._lock:
             self._stream_target = None
 
-    # --- internals: sending (the thread only) ---------------------------------------------------
+    # --- internals: sending (under the lock: the link thread, or operator_hold's caller) ---------
     def _time_boot_ms(self) -> int:
         return int((self._clock() - self._t0) * 1000) & 0xFFFFFFFF
 

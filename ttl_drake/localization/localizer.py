@@ -278,6 +278,7 @@ class ScaleEstimator(LeafSystem):
             rejected_inputs=s.rejected_inputs,
             last_input_time=s.last_input_time,
             history=(*s.history, record),
+            inconsistent=s.inconsistent,
         )
 
     def _calc_scale(self, context, output):

@@ -14,7 +14,8 @@ Formulation (the choices the paper leaves open):
   continuity of derivatives 1..``continuity`` (default 4, i.e. C4) at interior waypoints (Eq. 14);
   the current velocity, acceleration and jerk at the start; rest (v = a = j = 0) at the end.
   For degree 7 the optimum is C6 whatever is imposed from C3 up (the natural conditions of the
-  snap functional make the jumps of derivatives 4..6 vanish), which the tests check. An interior
+  snap functional make the jumps of derivatives 4..6 vanish; 4..5 at a knot whose velocity is
+  given), which the tests check. An interior
   waypoint row of NaN is a knot without a waypoint (Eq. 13's "if there exists a waypoint"): only
   continuity holds there.
 * Two forms of that QP, the same minimizer (the tests check they agree):
@@ -243,6 +244,8 @@ def _check_layout(durations, waypoints, start_derivatives, degree, continuity, k
         raise ValueError(
             f"at most {BOUNDARY_ORDER} start derivatives (v, a, j), got {start_derivatives.shape[0]}"
         )
+    if not np.all(np.isfinite(start_derivatives)):
+        raise ValueError(f"start derivatives must be finite, got {start_derivatives.tolist()}")
     if knot_velocities is None:
         return durations, waypoints, start_derivatives, np.full(waypoints.shape, np.nan)
     knot_velocities = np.asarray(knot_velocities, dtype=float)
@@ -264,13 +267,14 @@ def _check_layout(durations, waypoints, start_derivatives, degree, continuity, k
 def _row_flags(rows: np.ndarray) -> tuple:
     """Which rows are all-NaN (a layout key: knots without a waypoint, or without a velocity;
     checked rows are all finite or all NaN, so the first column tells)."""
-    return tuple(np.isnan(rows[:, 0]).tolist())
+    return tuple((~np.isfinite(rows[:, 0])).tolist())
 
 
 @dataclass(frozen=True, eq=False)
 class _Layout:
     """Everything of Eq. 13-15's QP that depends only on its shape (segments, knots without a
-    waypoint, start derivatives, degree, continuity), so a request only fills in numbers.
+    waypoint, start derivatives, degree, continuity, knots with a given velocity), so a request
+    only fills in numbers.
 
     Every row of ``A`` is a derivative row of some order ``k`` at a segment end; in normalized time
     it carries ``ratio_i^k`` of the segment ``i`` its column belongs to:
@@ -396,7 +400,8 @@ def min_snap_qp(
 @dataclass(frozen=True, eq=False)
 class _KnotLayout:
     """Eq. 15 in its knot-derivative form, for one layout (segments, knots without a waypoint,
-    start derivatives, degree): everything but the numbers of a request.
+    start derivatives, degree, knots with a given velocity): everything but the numbers of a
+    request.
 
     A segment of odd degree n = 2r + 1 is fixed by its derivatives 0..r at both ends, so the
     unknowns of a dimension are the derivatives 0..r at every knot (``per_knot`` = r + 1 of them;
@@ -566,16 +571,19 @@ def solve_min_snap(
         RuntimeError: if the solver fails.
     """
     checked = _check_layout(durations, waypoints, start_derivatives, degree, continuity, knot_velocities)
-    _check_knot_form(degree, continuity)
+    _check_knot_form(degree, continuity, checked[3])
     return _solve_knot_form(*checked, degree, solver)
 
 
-def _check_knot_form(degree: int, continuity: int) -> None:
+def _check_knot_form(degree: int, continuity: int, knot_velocities: np.ndarray) -> None:
     if degree % 2 == 0:
         raise ValueError(f"the program's knot-derivative form needs an odd degree, got {degree}")
-    if continuity > max(2 * SNAP_ORDER - 2, (degree - 1) // 2):
+    # The optimum's own smoothness: C6 where the knot's derivatives 1..3 are free, C5 where its
+    # velocity is given (the natural condition of derivative 6 pairs with the velocity's).
+    natural = 2 * SNAP_ORDER - (3 if np.isfinite(knot_velocities).any() else 2)
+    if continuity > max(natural, (degree - 1) // 2):
         raise ValueError(
-            f"continuity {continuity} is above what the snap optimum gives (C6) for degree {degree}"
+            f"continuity {continuity} is above what the snap optimum gives (C{natural}) for degree {degree}"
         )
 
 
@@ -941,8 +949,9 @@ def plan_min_snap(
             (the numpy fast path ``solve_min_snap_kkt``); same QP, same answer.
         goal_velocity: (4,) x, y, z, yaw rate at the last waypoint: a moving goal (tracking). The
             trajectory passes the last waypoint with this velocity (its acceleration and jerk
-            free), then brakes to rest along it: one more segment of ``|v| / a`` (``a`` the timing
-            acceleration) to ``goal + v t / 2``, the braking distance. So it still ends at rest,
+            free), then brakes to rest along it: one more segment to ``goal + v t / 2``, the
+            braking distance at ``t = |v| / a`` (``a`` the timing acceleration; the segment is
+            timed with the others, so it lasts about t, longer after stretches). It still ends at rest,
             a plan nobody replaces stops by itself, and every limit is checked over the braking
             too. None or zero: arrive at rest. Not with ``segment_times``.
     """
@@ -988,7 +997,7 @@ def plan_min_snap(
         durations, waypoints, start_derivatives, degree, continuity, knot_velocities
     )
     if solver != "kkt":
-        _check_knot_form(degree, continuity)
+        _check_knot_form(degree, continuity, knot_velocities)
     cost, check = float("nan"), None
     for iteration in range(1, max_iterations + 1):
         if iteration > 1 and stretch_keeps_solution:
