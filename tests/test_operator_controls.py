@@ -203,6 +203,7 @@ def test_the_links_stop_is_retried_at_once_when_lost_and_sent_while_the_link_thr
     from mavlink_emulator import VehicleEmulator
 
     from ttl_drake.hardware.mavlink_link import MavlinkLink
+    from ttl_drake.hardware.mavlink_protocol import mavlink as m
 
     link = MavlinkLink("udpin:127.0.0.1:0", ack_timeout=0.5).start()
     emu = VehicleEmulator(link.local_port, position_ned=(0, 0, -3), armed=True, mode="GUIDED").start()
@@ -234,9 +235,24 @@ def test_the_links_stop_is_retried_at_once_when_lost_and_sent_while_the_link_thr
         emu.drop_commands = 1
         lost = stop_to_brake()
         assert 0.09 <= lost <= 0.3, lost
+        # 1b. Lost, and an "accepted" DO_SET_MODE ack arrives (a late one for a command the Stop
+        #     cancelled: acks carry only the command's id). The Stop asks again after a HEARTBEAT
+        #     period (0.3 s), not after the second an accepted mode change waits.
+        engage(2)
+        emu.drop_commands = 1
+        before = len(emu.mode_times)
+        clicked = time.monotonic()
+        assert link.operator_hold()
+        emu.send(emu.mav.command_ack_encode(m.MAV_CMD_DO_SET_MODE, m.MAV_RESULT_ACCEPTED, 0, 0, 0, 0))
+        deadline = clicked + 3
+        while emu.mode != "BRAKE" and time.monotonic() < deadline:
+            time.sleep(0.002)
+        with emu._lock:
+            braked_at = next((t for t, mode in emu.mode_times[before:] if mode == "BRAKE"), float("inf"))
+        assert 0.25 <= braked_at - clicked <= 0.6, braked_at - clicked
         # 2. The link thread is stuck (here in its receive path, as on a slow disk under the
         #    telemetry log): the Stop goes out from the caller's thread all the same.
-        engage(2)
+        engage(3)
         stuck, release = threading.Event(), threading.Event()
         drain = link._drain
 

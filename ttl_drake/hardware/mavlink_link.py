@@ -92,6 +92,9 @@ _MODE_TIMEOUT = 10.0
 # (then the usual backoff): a lost command costs 0.1 s, not the ack timeout.
 _STOP_ACK_TIMEOUT = 0.1
 _STOP_RETRIES = 5
+# After an accepted Stop, how long the HEARTBEAT may take to show the hold before it is asked for
+# again (we ask for HEARTBEAT at 5 Hz).
+_STOP_HEARTBEAT_WAIT = 0.3
 
 
 @dataclass(frozen=True)
@@ -1116,18 +1119,22 @@ class MavlinkLink:
             self._mode_request = None
             return
 
-        def done(result: CommandResult, want=want):
-            # Accepted: give the next HEARTBEAT time to show it before asking again.
-            delay = 1.0 if result.accepted else self._mode_backoff
+        # The operator's hold is retried after _STOP_ACK_TIMEOUT, not the usual ack timeout: one
+        # lost datagram (a radio link loses some) must not delay a Stop by half a second.
+        # DO_SET_MODE is idempotent, so a retry that crosses a late ack does no harm.
+        stop = self._stopped() and want == self._operator_hold[1]
+
+        def done(result: CommandResult, want=want, stop=stop):
+            # Accepted: give the next HEARTBEAT time to show it before asking again. Acks carry
+            # only the command's id, so the Stop's "accepted" may be a late ack of the DO_SET_MODE
+            # it cancelled: it asks again after a HEARTBEAT period (5 Hz), not a second.
+            accepted_delay = _STOP_HEARTBEAT_WAIT if stop else 1.0
+            delay = accepted_delay if result.accepted else self._mode_backoff
             self._mode_backoff = 0.5 if result.accepted else min(2 * self._mode_backoff, 5.0)
             self._mode_next_try = self._clock() + delay
             if not result.accepted and result.note != "link lost":
                 self._last_error = f"mode {want}: {result.describe()}"
 
-        # The operator's hold is retried after _STOP_ACK_TIMEOUT, not the usual ack timeout: one
-        # lost datagram (a radio link loses some) must not delay a Stop by half a second.
-        # DO_SET_MODE is idempotent, so a retry that crosses a late ack does no harm.
-        stop = self._stopped() and want == self._operator_hold[1]
         timeout = min(self._ack_timeout, _STOP_ACK_TIMEOUT) if stop else self._ack_timeout
         retries = max(self._retries, _STOP_RETRIES) if stop else self._retries
         self._event(now, f"asking for mode {want}")
