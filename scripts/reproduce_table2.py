@@ -149,6 +149,7 @@ def table2_trial(config: dict, context=None) -> dict:
 
 def run(args):
     motion, k, duration, detector, subject_filter, moving_goal, lookahead = args
+    from ttl_drake.geometry import rotation_z
     from ttl_drake.scenario import LoadScenario
     from ttl_drake.simulate import run_simulation
 
@@ -167,15 +168,8 @@ def run(args):
     idx = np.clip(np.searchsorted(t, t_map[phase]), 0, len(t) - 1)
     # The camera (the gimbal's pivot, which the desired viewpoint places): the airframe plus the
     # mount offset turned by the heading (level flight, as the mapper converts them).
-    yaw = state[idx, 5]
     mount = np.asarray(scenario.gimbal.mount_offset, float)
-    camera = state[idx, 0:3] + np.column_stack(
-        [
-            np.cos(yaw) * mount[0] - np.sin(yaw) * mount[1],
-            np.sin(yaw) * mount[0] + np.cos(yaw) * mount[1],
-            np.full_like(yaw, mount[2]),
-        ]
-    )
+    camera = state[idx, 0:3] + np.array([rotation_z(yaw) @ mount for yaw in state[idx, 5]]).reshape(-1, 3)
     error = np.linalg.norm(camera - desired[phase], axis=1)
     steps = np.diff(desired[phase], axis=0)
     asdv = (

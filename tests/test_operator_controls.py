@@ -7,7 +7,9 @@ mode; the pilot's mode is never commanded."""
 
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 
 import numpy as np
 from test_safety_edges import _snap
@@ -194,10 +196,30 @@ def test_the_links_stop_holds_at_once_and_a_stale_publish_cannot_undo_it():
         link.close()
 
 
+@contextlib.contextmanager
+def _link_thread_blocked(link):
+    """The link's own thread held in its receive path (as on a slow disk under the telemetry log)
+    while the block runs: only the caller's thread can send."""
+    stuck, release = threading.Event(), threading.Event()
+    drain = link._drain
+
+    def blocked_drain(*args):
+        stuck.set()
+        release.wait(5)
+        return drain(*args)
+
+    link._drain = blocked_drain
+    assert stuck.wait(2)
+    try:
+        yield
+    finally:
+        release.set()
+        link._drain = drain
+
+
 def test_the_links_stop_is_retried_at_once_when_lost_and_sent_while_the_link_thread_is_stuck():
     # CI once measured 0.55 s from Stop to BRAKE: one command lost or the link thread held up, then
     # the usual 0.5 s ack timeout. A Stop must not depend on either.
-    import threading
     import time
 
     from mavlink_emulator import VehicleEmulator
@@ -253,23 +275,10 @@ def test_the_links_stop_is_retried_at_once_when_lost_and_sent_while_the_link_thr
         # 2. The link thread is stuck (here in its receive path, as on a slow disk under the
         #    telemetry log): the Stop goes out from the caller's thread all the same.
         engage(3)
-        stuck, release = threading.Event(), threading.Event()
-        drain = link._drain
-
-        def blocked_drain(*args):
-            stuck.set()
-            release.wait(5)
-            return drain(*args)
-
         snap = link.snapshot()
         assert snap.in_control and not snap.takeover, snap.takeover
-        link._drain = blocked_drain
-        assert stuck.wait(2)
-        try:
+        with _link_thread_blocked(link):
             assert stop_to_brake() <= 0.05
-        finally:
-            release.set()
-            link._drain = drain
     finally:
         emu.stop()
         link.close()
@@ -278,7 +287,6 @@ def test_the_links_stop_is_retried_at_once_when_lost_and_sent_while_the_link_thr
 def test_a_stop_while_already_holding_sends_nothing_asked_before_it():
     # In BRAKE, Engage asks for GUIDED and Stop follows before the link thread sent it: the Stop,
     # sent from the caller's thread, must not send that GUIDED itself (the vehicle holds already).
-    import threading
     import time
 
     from mavlink_emulator import VehicleEmulator
@@ -291,25 +299,12 @@ def test_a_stop_while_already_holding_sends_nothing_asked_before_it():
     try:
         assert link.wait_for(lambda s: s.connected and s.mode == "BRAKE", 5)
         time.sleep(0.5)  # the telemetry requests are answered
-        stuck, release = threading.Event(), threading.Event()
-        drain = link._drain
-
-        def blocked_drain(*args):
-            stuck.set()
-            release.wait(5)
-            return drain(*args)
-
-        link._drain = blocked_drain
-        assert stuck.wait(2)
-        try:
+        with _link_thread_blocked(link):
             n = len(emu.commands)
             link.set_intents(mode="GUIDED", engagement=1)
             assert link.operator_hold()
             time.sleep(0.3)
             assert [c for c, _ in emu.commands[n:] if c == m.MAV_CMD_DO_SET_MODE] == []
-        finally:
-            release.set()
-            link._drain = drain
         time.sleep(0.5)
         assert emu.mode_history == ["BRAKE"], emu.mode_history
     finally:

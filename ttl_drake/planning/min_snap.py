@@ -961,8 +961,6 @@ def plan_min_snap(
     waypoints = np.array(waypoints, dtype=float)
     if waypoints.ndim != 2 or waypoints.shape[1] != NUM_DIMS or waypoints.shape[0] < 2:
         raise ValueError(f"waypoints must be (M + 1, 4) with M >= 1, got {waypoints.shape}")
-    # A millimetre above the floor: the solver's ~1e-6 m errors must not dip a waypoint below it.
-    waypoints[1:, 2] = np.maximum(waypoints[1:, 2], limits.min_altitude + _ALTITUDE_MARGIN)
     if start_derivatives is not None:
         start_derivatives = np.asarray(start_derivatives, dtype=float).reshape(-1, NUM_DIMS)
     moving_goal = goal_velocity is not None and bool(np.any(goal_velocity))
@@ -975,9 +973,9 @@ def plan_min_snap(
             / (limits.timing_acceleration_fraction * limits.max_acceleration),
             limits.min_segment_time,
         )
-        stop = waypoints[-1] + 0.5 * braking * goal_velocity
-        stop[2] = max(stop[2], limits.min_altitude + _ALTITUDE_MARGIN)
-        waypoints = np.vstack([waypoints, stop])
+        waypoints = np.vstack([waypoints, waypoints[-1] + 0.5 * braking * goal_velocity])
+    # A millimetre above the floor: the solver's ~1e-6 m errors must not dip a waypoint below it.
+    waypoints[1:, 2] = np.maximum(waypoints[1:, 2], limits.min_altitude + _ALTITUDE_MARGIN)
     if segment_times is None:
         if not np.all(np.isfinite(waypoints)):
             raise ValueError("knots without a waypoint (NaN rows) need explicit segment_times")
