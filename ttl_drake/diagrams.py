@@ -125,11 +125,17 @@ def StageTimes(budgets: Budgets) -> dict[str, tuple[float, float]]:
 
     A stage samples its inputs just after the previous stage's result is released and its own
     result is released ``latency`` later (the Manifold runs one stage after another on each frame).
+
+    A stage that runs back to back (latency = period: the detector) is released 2 epsilon before
+    its next sample, not at it: the two periodic events' times are computed apart (offset + n
+    period) and rounding decides which comes first when they are due together, so the release
+    sometimes showed the new sample at once and the one before it was never released.
     """
     times, t = {}, 0.0
     for name in STAGES:
-        latency = budgets.stage(name).latency
-        times[name] = (t, t + max(latency, _EPSILON))
+        stage = budgets.stage(name)
+        latency = min(max(stage.latency, _EPSILON), stage.period - 2 * _EPSILON)
+        times[name] = (t, t + latency)
         t = times[name][1] + _EPSILON
     return times
 
