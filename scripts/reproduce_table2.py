@@ -68,11 +68,15 @@ def motion_text(motion: str, k: float) -> str:
 TRACK_AT = 8.0
 SETTLE = 4.0
 VIEW_DISTANCE = 3.5
+V_MAX, A_MAX = 1.5, 1.0  # the paper's limits
 
 
-def true_asdv(motion: str, k: float, duration: float, heading_time_constant: float = 1.2) -> float:
-    """Average speed of the true desired viewpoint over the tracking phase: 3.5 m in front of the
-    true pelvis, facing the true body heading low-passed as the mapper's heading filter."""
+@functools.cache
+def true_desired_path(
+    motion: str, k: float, duration: float, heading_time_constant: float = 1.2
+) -> tuple[np.ndarray, np.ndarray]:
+    """Times and positions of the true desired viewpoint over the tracking phase: 3.5 m in front
+    of the true pelvis, facing the true body heading low-passed as the mapper's heading filter."""
     from ttl_drake import skeleton as sk
     from ttl_drake.motion.human_motion import HumanMotion
     from ttl_drake.scenario import LoadScenario
@@ -91,7 +95,21 @@ def true_asdv(motion: str, k: float, duration: float, heading_time_constant: flo
         views.append(
             sk.mid_hip(joints) + VIEW_DISTANCE * np.array([math.cos(heading), math.sin(heading), 0.0])
         )
+    return times, np.array(views)
+
+
+def true_asdv(motion: str, k: float, duration: float) -> float:
+    """Average speed of the true desired viewpoint (``true_desired_path``) [m/s]."""
+    times, views = true_desired_path(motion, k, duration)
     return float(np.linalg.norm(np.diff(views, axis=0), axis=1).sum() / (times[-1] - times[0]))
+
+
+def tracking_floor(times: np.ndarray, desired: np.ndarray) -> float:
+    """The smallest mean tracking error [m] any flight within the paper's limits could reach on
+    this desired path, knowing all of it in advance (``tracking_bound``)."""
+    from ttl_drake.planning.tracking_bound import best_possible_tracking
+
+    return float(np.mean(best_possible_tracking(times, desired, V_MAX, A_MAX)))
 
 
 def speed_factor(motion: str, duration: float, tolerance: float = 0.03) -> tuple[float, float]:
@@ -131,8 +149,8 @@ localization: {{nav_noise_std: 0.02, subject_filter: {str(subject_filter).lower(
 budget: {{preset: paper}}
 flight: !ThroughTheLens
   start_distance: 3.5
-  max_speed: 1.5
-  max_acceleration: 1.0
+  max_speed: {V_MAX}
+  max_acceleration: {A_MAX}
   min_distance: 2.0
   tracking_moving_goal: {str(moving_goal).lower()}
   tracking_lookahead: {lookahead}
@@ -193,6 +211,8 @@ def run(args):
         "asdv_mps": float(asdv),
         "tracking_error_m": float(np.mean(error)) if len(error) else float("nan"),
         "tracking_error_median_m": float(np.median(error)) if len(error) else float("nan"),
+        # The same desired path followed by the best flight within the limits (hindsight).
+        "tracking_floor_m": tracking_floor(t_map[phase], desired[phase]) if phase.sum() > 2 else float("nan"),
         "camera_subject_distance_m": float(np.mean(distance)) if len(distance) else float("nan"),
         "image_centre_offset_median_pct": 100 * float(np.median(centre_offset)) if len(uv) else float("nan"),
         "apparent_size_error_median_pct": 100 * float(np.median(size_error))
@@ -261,8 +281,9 @@ def main():
         if r["error"]:
             raise SystemExit(f"{r['motion']}: the simulation failed: {r['error']} (rerun to retry)")
     results = {r["motion"]: r for r in rows}
-    for motion, (_, asdv) in factors.items():
+    for motion, (k, asdv) in factors.items():
         results[motion]["true_asdv_mps"] = asdv
+        results[motion]["true_path_floor_m"] = tracking_floor(*true_desired_path(motion, k, args.duration))
     filtered = "raw fixes (paper)" if args.raw_fixes else "subject filter"
     filtered += ", moving goal" if args.moving_goal else ", plans end at rest"
     filtered += f", lookahead {args.lookahead:g} s"
@@ -272,17 +293,23 @@ def main():
     )
     print(
         f"{'motion':30s} {'ASDV true':>9s} {'asked':>6s} {'error':>6s} {'target':>6s} {'paper':>6s} |"
-        f" {'centre off':>10s} {'size err':>8s}"
+        f" {'floor':>5s} {'true':>5s} | {'centre off':>10s} {'size err':>8s}"
     )
     for motion in PAPER:
         r = results[motion]
         paper_asdv, paper_error = PAPER[motion]
         print(
             f"{motion:30s} {r['true_asdv_mps']:9.2f} {r['asdv_mps']:6.2f} {r['tracking_error_m']:6.2f} "
-            f"{TARGET[motion]:6.2f} {paper_error:6.2f} | {r['image_centre_offset_median_pct']:9.1f}% "
+            f"{TARGET[motion]:6.2f} {paper_error:6.2f} | "
+            f"{r['tracking_floor_m']:5.2f} {r['true_path_floor_m']:5.2f} | "
+            f"{r['image_centre_offset_median_pct']:9.1f}% "
             f"{r['apparent_size_error_median_pct']:7.1f}%"
         )
     print("(paper ASDV: " + ", ".join(f"{m} {a:.2f}" for m, (a, _) in PAPER.items()) + " m/s)")
+    print(
+        "(floor: the smallest mean error any flight within vmax/amax could reach, knowing the whole path in"
+        " advance, on the desired path the system computed; true: on the true desired path)"
+    )
     (out / "table2.json").write_text(
         json.dumps(
             {"detector": args.detector, "subject_filter": not args.raw_fixes, "results": results}, indent=2
