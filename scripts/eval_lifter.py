@@ -44,7 +44,7 @@ import train_lifter  # noqa: E402  (a sibling script, not a package)
 from ttl_drake import skeleton as sk  # noqa: E402
 from ttl_drake.localization.scale_math import subject_reference  # noqa: E402
 from ttl_drake.motion import bodies  # noqa: E402
-from ttl_drake.perception.lifter import LIFTER_WEIGHTS, load_lifter  # noqa: E402
+from ttl_drake.perception.lifter import LIFTER_WEIGHTS, load_lifter, normalize_poses  # noqa: E402
 
 TARGET_GT_2D_MM = 45.0
 TARGET_NOISY_2D_MM = 60.0
@@ -83,6 +83,15 @@ def depth_ratios(model, data: dict, use_true_2d: bool) -> np.ndarray:
     return out
 
 
+def exact_depth_lift(data: dict, use_true_2d: bool) -> np.ndarray:
+    """(n, 14, 3) the last frame's detected joints back-projected at their true depths: a lift
+    that knows depth exactly, so its MPJPE is the share of the 2D error alone (a floor for any
+    lifter that does not remove the detector's errors)."""
+    uv = (data["uv_true"] if use_true_2d else data["uv"])[:, -1] - np.array(train_lifter.CENTER)
+    z = data["p_C"][:, -1, :, 2:3]
+    return np.concatenate([uv / data["focal"][:, None, None] * z, z], axis=-1)
+
+
 def group_trial(config: dict, context=None) -> dict:
     """One held-out group evaluated with one set of weights (a sweep trial, ``ttl_drake.sweeps``):
     the group's windows are the very ones ``train_lifter.make_eval_sets`` makes for it (same seed,
@@ -103,6 +112,13 @@ def group_trial(config: dict, context=None) -> dict:
         truth = data["p_C"][:, -1]
         out[f"mpjpe_{kind}_mm"] = 1000 * float(train_lifter.scaled_errors(pred, truth).mean())
         out[f"mpjpe_{kind}_procrustes_mm"] = 1000 * float(train_lifter.procrustes_errors(pred, truth).mean())
+        # Footage without attitude: the same windows with the up input unknown.
+        pred = train_lifter.predict_last(model, data, true_2d, use_up=False)
+        out[f"mpjpe_{kind}_no_up_mm"] = 1000 * float(train_lifter.scaled_errors(pred, truth).mean())
+        # What the 2D error alone costs: each detected joint put back at its true depth.
+        out[f"mpjpe_{kind}_exact_depth_mm"] = 1000 * float(
+            train_lifter.scaled_errors(normalize_poses(exact_depth_lift(data, true_2d)), truth).mean()
+        )
         ratios, views = depth_ratios(model, data, true_2d), view_direction(truth)
         for view in VIEWS:
             r = ratios[views == view]
@@ -185,6 +201,21 @@ def main(argv=None):
             f"{'MPJPE, BlazePose-like 2D [mm]':46s}{noisy[0]:10.1f}{TARGET_NOISY_2D_MM:10.0f}"
             f"   (Procrustes {noisy[1]:.1f})"
         )
+        for key, label_, note in (
+            ("mpjpe_gt2d_no_up_mm", "MPJPE, GT 2D, up input unknown [mm]", "footage without attitude"),
+            (
+                "mpjpe_noisy2d_no_up_mm",
+                "MPJPE, BlazePose-like 2D, up unknown [mm]",
+                "footage without attitude",
+            ),
+            (
+                "mpjpe_noisy2d_exact_depth_mm",
+                "BlazePose-like 2D at the true depths [mm]",
+                "the 2D error's own share",
+            ),
+        ):
+            value = np.average([r[key] for r in mine.values()], weights=n)
+            print(f"{label_:46s}{value:10.1f}{'':10s}   ({note})")
         for kind, name in (("gt2d", "GT 2D"), ("noisy2d", "BlazePose-like 2D")):
             for view in VIEWS:
                 medians = [r[f"depth_{kind}_{view}_median"] for r in mine.values()]

@@ -68,7 +68,9 @@ from ttl_drake.perception.lifter import (
     DEFAULT_WINDOW,
     LIFTER_WEIGHTS,
     MAX_TRAINED_FRAME_INTERVAL,
+    Lifter,
     Seq2SeqLifter,
+    WindowMlpLifter,
     lift_window,
     normalize_poses,
     save_lifter,
@@ -432,12 +434,14 @@ def synth_windows(
     focal = (IMAGE_HEIGHT / 2) / np.tan(np.radians(rng.uniform(*view.fov_y_deg, size=n)) / 2)
     # p_C = R_WC^T (p_W - p_cam), with points as rows.
     p_C = (p_W - p_cam[:, :, None]) @ R_WC
+    up_C = R_WC[..., 2, :].copy()  # the world's up in the camera frame (the gimbal's IMU knows it)
     z = p_C[..., 2:3]
     uv_true = focal[:, None, None, None] * p_C[..., :2] / np.maximum(z, 1e-3) + np.array(CENTER)
 
     if noise.mirror_probability > 0:
         flip = rng.random(n) < noise.mirror_probability
         p_C[flip] = p_C[flip][:, :, MIRROR] * np.array([-1.0, 1.0, 1.0])
+        up_C[flip] *= np.array([-1.0, 1.0, 1.0])
         uv_true[flip] = uv_true[flip][:, :, MIRROR] * np.array([-1.0, 1.0]) + np.array([2 * CENTER[0], 0.0])
 
     sigma = rng.uniform(*noise.sigma_px, size=n) * (rng.random(n) >= noise.clean_fraction)
@@ -470,6 +474,7 @@ def synth_windows(
         "observed": observed[:, 1:],
         "uv_true": uv_true[:, 1:],
         "p_C": p_C[:, 1:],
+        "up_C": up_C[:, 1:],
         "clip": clip_idx,
         "interval": interval,
         "focal": focal,
@@ -477,13 +482,28 @@ def synth_windows(
     }
 
 
-def batch_tensors(data: dict, use_true_2d: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(normalized 2D input, observed mask, normalized 3D target) tensors of a synth_windows dict."""
+def batch_tensors(data: dict, use_true_2d: bool = False) -> tuple[torch.Tensor, ...]:
+    """(normalized 2D input, observed mask, normalized 3D target, camera-frame up) tensors of a
+    synth_windows dict."""
     uv = data["uv_true"] if use_true_2d else data["uv"]
     observed = np.ones_like(data["observed"]) if use_true_2d else data["observed"]
     x = torch.as_tensor(normalize_poses(uv), dtype=torch.float32)
     y = torch.as_tensor(normalize_poses(data["p_C"]), dtype=torch.float32)
-    return x, torch.as_tensor(observed), y
+    return x, torch.as_tensor(observed), y, torch.as_tensor(data["up_C"], dtype=torch.float32)
+
+
+# Training: the attitude behind the up input is an estimate (about a degree), and some footage
+# has none; a window's up is then zeros (``lifter.known_up``).
+UP_NOISE_RAD = math.radians(1.0)
+UP_UNKNOWN_FRACTION = 0.1
+
+
+def perturb_up(up: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """Training's up input: ~1 deg of attitude error, and unknown (zeros) for a tenth of windows."""
+    noisy = up + UP_NOISE_RAD * torch.as_tensor(rng.standard_normal(up.shape), dtype=up.dtype)
+    noisy = noisy / noisy.norm(dim=-1, keepdim=True)
+    unknown = torch.as_tensor(rng.random(up.shape[0]) < UP_UNKNOWN_FRACTION)
+    return torch.where(unknown[:, None, None], torch.zeros_like(noisy), noisy)
 
 
 def scaled_errors(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -585,18 +605,22 @@ def make_eval_sets(window: int, n_per_clip: int, seed: int, groups: dict | None 
     return sets
 
 
-def predict_last(model: Seq2SeqLifter, data: dict, use_true_2d: bool, batch: int = 512) -> np.ndarray:
-    """(n, 14, 3) normalized predictions of the last frame of each window."""
-    x, m, _ = batch_tensors(data, use_true_2d)
+def predict_last(
+    model: Lifter, data: dict, use_true_2d: bool, batch: int = 512, use_up: bool = True
+) -> np.ndarray:
+    """(n, 14, 3) normalized predictions of the last frame of each window; ``use_up`` False
+    lifts them with the up input unknown (zeros, as footage without attitude)."""
+    x, m, _, g = batch_tensors(data, use_true_2d)
+    g = g if use_up else torch.zeros_like(g)
     model.eval()
     out = []
     with torch.inference_mode():
         for i in range(0, x.shape[0], batch):
-            out.append(model(x[i : i + batch], m[i : i + batch])[:, -1].double().numpy())
+            out.append(model(x[i : i + batch], m[i : i + batch], g[i : i + batch])[:, -1].double().numpy())
     return np.concatenate(out)
 
 
-def evaluate(model: Seq2SeqLifter, eval_sets: dict) -> dict:
+def evaluate(model: Lifter, eval_sets: dict) -> dict:
     """MPJPE [mm] per clip and overall: {"<clip>|all": {"gt2d"|"noisy2d": (scaled, procrustes)}}."""
     results, pooled = {}, {"gt2d": ([], []), "noisy2d": ([], [])}
     for name, sets in eval_sets.items():
@@ -627,7 +651,9 @@ def lifter_loss(pred: torch.Tensor, target: torch.Tensor, bone_weight: float = 0
     """Mean per-joint distance over all frames plus the same for the last frame alone (the
     frame PoseLifter outputs counts twice), plus ``bone_weight`` times the mean error of the bone
     lengths: the height comes from the lifted pose's bone lengths (``bodies.upright_stature``),
-    and a pose that is close joint by joint can still have every limb a little short."""
+    and a pose that is close joint by joint can still have every limb a little short. A network
+    that outputs only the last frame, (B, 1, 14, 3), is compared with the last frame alone."""
+    target = target[:, -pred.shape[1] :]
     err = (pred - target).pow(2).sum(-1).add(1e-9).sqrt()
     loss = err.mean() + err[:, -1].mean()
     if bone_weight:
@@ -646,7 +672,7 @@ def format_results(results: dict) -> str:
     return "\n".join(lines)
 
 
-def plot_curve(history: list[dict], path: Path) -> None:
+def plot_curve(history: list[dict], path: Path, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -667,23 +693,23 @@ def plot_curve(history: list[dict], path: Path) -> None:
     ax2.set_ylim(0, max(150, 1.1 * min(max(h["noisy2d"] for h in history), 400)))
     lines = ax1.get_lines() + ax2.get_lines()[:2]
     ax1.legend(lines, [ln.get_label() for ln in lines], loc="upper right", fontsize=8)
-    ax1.set_title("Seq2SeqLifter training")
+    ax1.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def runtime_per_call(model: Seq2SeqLifter, calls: int = 300) -> float:
+def runtime_per_call(model: Lifter, calls: int = 300) -> float:
     """Median wall time [ms] of one ``lift_window`` call (normalization + network), as PoseLifter
     makes it, on however many threads torch has (the scripts set one)."""
     data = synth_windows(ClipBank(["walk"]), np.random.default_rng(0), 1, model.window, EVAL_DETECTOR)
-    uv, observed = data["uv"][0], data["observed"][0]
+    uv, observed, up = data["uv"][0], data["observed"][0], data["up_C"][0]
     for _ in range(20):
-        lift_window(model, uv, observed)
+        lift_window(model, uv, observed, up)
     times = []
     for _ in range(calls):
         t = time.perf_counter()
-        lift_window(model, uv, observed)
+        lift_window(model, uv, observed, up)
         times.append(time.perf_counter() - t)
     return 1000 * float(np.median(times))
 
@@ -691,6 +717,7 @@ def runtime_per_call(model: Seq2SeqLifter, calls: int = 300) -> float:
 def write_readme(
     path: Path,
     args,
+    model,
     train_clips,
     info: dict,
     results: dict,
@@ -704,17 +731,31 @@ def write_readme(
         else ", body augmentation (limb mixing, elbow/knee bends, limb turns, bone scaling, reversal)"
     )
     seen = train_results["all"]
+    if args.arch == "window_mlp":
+        up = "" if args.no_gravity else " and the world's up in camera coordinates"
+        model_text = (
+            f"Residual MLP over the whole window of W = {args.window} frames (after Martinez et al.,"
+            f" ICCV 2017): width {args.width}, {args.blocks} residual blocks, dropout {args.dropout}."
+            f" Per frame it reads the normalized 2D pose, the observed flags{up}; it outputs the last"
+            " frame's normalized 3D pose."
+            + ("" if args.no_gravity else " Training: ~1 deg attitude noise, up unknown for 10 % of windows.")
+        )
+    else:
+        model_text = (
+            f"LSTM encoder-decoder over a window of W = {args.window} frames (paper Sec. III-A, after"
+            f" Hossain & Little, ECCV 2018); hidden size {args.hidden}, {args.layers} layer(s); observed"
+            f" mask as input: {not args.no_mask}; decoder also sees frame t's 2D pose:"
+            f" {not args.no_decoder_2d}. Residual decoder steps y_t = normalize(y_(t-1) + A h_t)."
+        )
     text = f"""# 2D-to-3D pose lifter weights
 
-`lifter.pt` holds the weights of `ttl_drake.perception.lifter.Seq2SeqLifter` (paper Sec. III-A,
-after Hossain & Little, ECCV 2018) and its config; `load_lifter()` reads it. Made by
+`lifter.pt` holds the weights of `ttl_drake.perception.lifter.{type(model).__name__}` and its
+config; `load_lifter()` reads it. Made by
 
-    /work/venv/bin/python scripts/train_lifter.py {info["argv"]}
+    .venv/bin/python scripts/train_lifter.py {info["argv"]}
 
 ## Model
-LSTM encoder-decoder over a window of W = {args.window} frames; hidden size {args.hidden},
-{args.layers} layer(s); observed mask as input: {not args.no_mask}; decoder also sees frame t's
-2D pose: {not args.no_decoder_2d}. Residual decoder steps y_t = normalize(y_(t-1) + A h_t).
+{model_text}
 {info["params"]} parameters, {size_bytes / 1e6:.2f} MB.
 
 ## Data (synthetic, on the fly; see the docstring of scripts/train_lifter.py)
@@ -734,7 +775,7 @@ left/right swapped) at 0.25-1.25x per window, plus sigma U(0.5, 3) px (20 % with
 to {1.5 * _M["dropout"]:.0%} (30 % none), mirror augmentation{body}.
 
 ## Training
-{args.steps} steps, batch {args.batch}, Adam lr {args.lr} with cosine decay, seed {args.seed},
+{args.steps} steps, batch {args.batch}, Adam(W) lr {args.lr} with cosine decay, seed {args.seed},
 bone-length loss weight {args.bone_weight},
 one CPU thread, {info["minutes"]:.1f} min. Final training loss (mean of the last 200 steps,
 normalized units): {info["final_loss"]:.4f}.
@@ -770,12 +811,19 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=20000)
     parser.add_argument("--batch", type=int, default=128)
-    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--arch", choices=("window_mlp", "seq2seq"), default="window_mlp")
+    parser.add_argument("--lr", type=float, default=None, help="default 1e-3 (window_mlp), 2e-3 (seq2seq)")
     parser.add_argument("--window", type=int, default=DEFAULT_WINDOW)
-    parser.add_argument("--hidden", type=int, default=192)
-    parser.add_argument("--layers", type=int, default=1)
-    parser.add_argument("--no-mask", action="store_true", help="do not feed the observed mask")
-    parser.add_argument("--no-decoder-2d", action="store_true", help="decoder sees only its last output")
+    parser.add_argument("--width", type=int, default=1024, help="window_mlp: layer width")
+    parser.add_argument("--blocks", type=int, default=2, help="window_mlp: residual blocks")
+    parser.add_argument("--dropout", type=float, default=0.1, help="window_mlp: dropout")
+    parser.add_argument("--no-gravity", action="store_true", help="window_mlp: no up input")
+    parser.add_argument("--hidden", type=int, default=192, help="seq2seq: LSTM size")
+    parser.add_argument("--layers", type=int, default=1, help="seq2seq: LSTM layers")
+    parser.add_argument("--no-mask", action="store_true", help="seq2seq: do not feed the observed mask")
+    parser.add_argument(
+        "--no-decoder-2d", action="store_true", help="seq2seq: decoder sees only its last output"
+    )
     parser.add_argument("--no-body-augmentation", action="store_true", help="no limb mixing etc.")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--bone-weight", type=float, default=0.0, help="weight of the bone-length loss")
@@ -804,15 +852,22 @@ def main(argv=None):
         f"held out: {', '.join(groups)} on {', '.join(held_names) or 'their own bodies'}"
     )
 
-    model = Seq2SeqLifter(
-        window=args.window,
-        hidden_size=args.hidden,
-        num_layers=args.layers,
-        use_observed_mask=not args.no_mask,
-        decoder_sees_2d=not args.no_decoder_2d,
-    )
+    if args.arch == "window_mlp":
+        model = WindowMlpLifter(args.window, args.width, args.blocks, args.dropout, not args.no_gravity)
+        args.lr = args.lr or 1e-3
+    else:
+        model = Seq2SeqLifter(
+            window=args.window,
+            hidden_size=args.hidden,
+            num_layers=args.layers,
+            use_observed_mask=not args.no_mask,
+            decoder_sees_2d=not args.no_decoder_2d,
+        )
+        args.lr = args.lr or 2e-3
     model.train()
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=args.lr, weight_decay=1e-4 if args.arch == "window_mlp" else 0.0
+    )
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(s / max(args.steps, 1), 1.0)))
     )
@@ -821,8 +876,8 @@ def main(argv=None):
     bar = tqdm(range(1, args.steps + 1), disable=args.quiet, desc="train lifter", mininterval=2.0)
     for step in bar:
         data = synth_windows(bank, rng, args.batch, args.window, TRAIN_NOISE, body, train_people)
-        x, m, y = batch_tensors(data)
-        loss = lifter_loss(model(x, m), y, args.bone_weight)
+        x, m, y, g = batch_tensors(data)
+        loss = lifter_loss(model(x, m, perturb_up(g, rng)), y, args.bone_weight)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -870,10 +925,11 @@ def main(argv=None):
     }
     weights = args.out / "lifter.pt"
     save_lifter(model, weights, training)
-    plot_curve(history, args.out / "learning_curve.png")
+    plot_curve(history, args.out / "learning_curve.png", f"{type(model).__name__} training")
     write_readme(
         args.out / "README.md",
         args,
+        model,
         train_clips,
         info,
         results,

@@ -20,11 +20,14 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.sensors import CameraInfo
 
 from ttl_drake.camera import intrinsic_matrix, project_points
+from ttl_drake.localization.camera_pose_history import PoseHistory
 from ttl_drake.motion import load_clip, retarget_height, sample
 from ttl_drake.perception.lifter import (
     LIFTER_WEIGHTS,
     PoseLifter,
     Seq2SeqLifter,
+    WindowMlpLifter,
+    known_up,
     lift_window,
     load_lifter,
     save_lifter,
@@ -56,7 +59,8 @@ def _train_lifter_module():
 
 def drone_view(clip_name, height, distance, cam_height, bearing, rate, n_frames, t0=0.0):
     """Ground truth made here: the clip at ``rate`` Hz seen from a hovering drone whose gimbal
-    aims at the subject's mean joint each frame. Returns uv (F, 14, 2) and p_C (F, 14, 3)."""
+    aims at the subject's mean joint each frame. Returns uv (F, 14, 2), p_C (F, 14, 3) and the
+    world's up in camera coordinates (F, 3): R_CW's z column, written out from the camera pose."""
     clip = retarget_height(load_clip(clip_name), height)
     times = t0 + np.arange(n_frames) / rate
     p_W = np.array([sample(clip, t) for t in times])
@@ -64,13 +68,14 @@ def drone_view(clip_name, height, distance, cam_height, bearing, rate, n_frames,
     p_cam = centre0 + np.array(
         [distance * np.cos(bearing), distance * np.sin(bearing), cam_height - centre0[2]]
     )
-    uvs, pcs = [], []
+    uvs, pcs, ups = [], [], []
     for p in p_W:
         X_WC = RigidTransform(camera_rotation(*look_angles(p_cam, p.mean(axis=0))), p_cam)
         uv, _ = project_points(K, X_WC, p)
         uvs.append(uv)
         pcs.append(X_WC.inverse().multiply(p.T).T)
-    return np.array(uvs), np.array(pcs)
+        ups.append(X_WC.rotation().inverse().multiply([0.0, 0.0, 1.0]))
+    return np.array(uvs), np.array(pcs), np.array(ups)
 
 
 def scaled_mpjpe(pred_normalized, truth):
@@ -100,23 +105,33 @@ def test_training_script_runs_end_to_end(tmp_path):
     states = []
     for run in ("a", "b"):
         out = tmp_path / run
-        cmd = [sys.executable, str(TRAIN_SCRIPT), "--steps", "3", "--batch", "8", "--hidden", "16"]
+        cmd = [sys.executable, str(TRAIN_SCRIPT), "--steps", "3", "--batch", "8", "--width", "16"]
         cmd += ["--eval-every", "2", "--eval-windows", "8", "--seed", "5", "--quiet", "--out", str(out)]
         subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=REPO, timeout=120)
         for name in ("lifter.pt", "learning_curve.png", "README.md"):
             assert (out / name).is_file(), name
         model = load_lifter(out / "lifter.pt")
-        assert model.hidden_size == 16 and model.window == 10
+        assert isinstance(model, WindowMlpLifter) and model.width == 16 and model.window == 10
         assert "dance_b" in (out / "README.md").read_text()
         states.append(model.state_dict())
     for key, value in states[0].items():
         assert torch.equal(value, states[1][key]), key
 
 
+def test_a_last_frame_lifter_is_trained_against_the_last_frame():
+    # The window MLP outputs the last frame only: its loss must compare it with the last frame,
+    # not broadcast it against every frame of the window (it then learns the window's mean pose).
+    tl = _train_lifter_module()
+    target = torch.randn(4, 10, 14, 3)
+    assert float(tl.lifter_loss(target[:, -1:], target)) < 1e-3
+    assert float(tl.lifter_loss(target.mean(dim=1, keepdim=True), target)) > 0.5
+    assert float(tl.lifter_loss(target, target)) < 1e-3  # the seq2seq lifter's whole window
+
+
 def test_output_is_normalized():
     torch.manual_seed(0)
     model = Seq2SeqLifter(hidden_size=16).eval()
-    uv, _ = drone_view("walk", 1.8, 6.0, 3.0, 0.5, 15.0, model.window)
+    uv, _, _ = drone_view("walk", 1.8, 6.0, 3.0, 0.5, 15.0, model.window)
     y = lift_window(model, uv)
     assert y.shape == (14, 3)
     np.testing.assert_allclose(y.mean(axis=0), 0.0, atol=1e-9)
@@ -162,13 +177,11 @@ def test_training_geometry_matches_project_camera():
     assert not set(tl.HELD_OUT_CLIPS) & {n for n in tl.available_clips() if n not in tl.HELD_OUT_CLIPS}
 
 
-@pytest.mark.parametrize("clip_name", HELD_OUT_CLIPS)
-def test_shipped_weights_accuracy_on_held_out_clip(shipped, clip_name):
-    """Held-out motion, exact 2D, a few drone viewpoints: MPJPE of the lifted last frame."""
-    errors, baseline = [], []
+def _held_out_views(shipped, clip_name):
+    """Windows of a held-out clip from six drone viewpoints: (uv, up, p_C of the last frame)."""
     rng = np.random.default_rng(3)
     for _ in range(6):
-        uv, p_C = drone_view(
+        uv, p_C, up = drone_view(
             clip_name,
             height=rng.uniform(1.5, 2.0),
             distance=rng.uniform(4.0, 9.0),
@@ -178,12 +191,60 @@ def test_shipped_weights_accuracy_on_held_out_clip(shipped, clip_name):
             n_frames=3 * shipped.window,
         )
         for end in range(shipped.window, len(uv) + 1, 4):
-            pred = lift_window(shipped, uv[end - shipped.window : end])
-            errors.append(scaled_mpjpe(pred, p_C[end - 1]))
-            baseline.append(scaled_mpjpe(flat_baseline(uv[end - 1]), p_C[end - 1]))
+            yield uv[end - shipped.window : end], up[end - shipped.window : end], p_C[end - 1]
+
+
+@pytest.mark.parametrize("clip_name", HELD_OUT_CLIPS)
+def test_shipped_weights_accuracy_on_held_out_clip(shipped, clip_name):
+    """Held-out motion, exact 2D, a few drone viewpoints: MPJPE of the lifted last frame."""
+    errors, baseline = [], []
+    for uv, up, truth in _held_out_views(shipped, clip_name):
+        errors.append(scaled_mpjpe(lift_window(shipped, uv, up=up), truth))
+        baseline.append(scaled_mpjpe(flat_baseline(uv[-1]), truth))
     mpjpe = float(np.mean(errors))
     assert mpjpe < MAX_HELD_OUT_MPJPE_M
     assert mpjpe < MAX_SHARE_OF_FLAT_BASELINE * float(np.mean(baseline))
+
+
+def test_knowing_which_way_is_up_makes_the_shipped_lift_better(shipped):
+    """The same held-out windows lifted with and without the camera's up: against the truth,
+    the up input must help (it tells leaning from a view from above), and without it the lift
+    must still be usable (footage without attitude: the bounds above, on the pooled clips)."""
+    if not shipped.use_gravity:
+        pytest.skip("the shipped weights have no up input")
+    with_up, without, baseline = [], [], []
+    for clip_name in HELD_OUT_CLIPS:
+        for uv, up, truth in _held_out_views(shipped, clip_name):
+            with_up.append(scaled_mpjpe(lift_window(shipped, uv, up=up), truth))
+            without.append(scaled_mpjpe(lift_window(shipped, uv), truth))
+            baseline.append(scaled_mpjpe(flat_baseline(uv[-1]), truth))
+    assert np.mean(with_up) < 0.95 * np.mean(without)
+    assert np.mean(without) < MAX_HELD_OUT_MPJPE_M
+    assert np.mean(without) < MAX_SHARE_OF_FLAT_BASELINE * np.mean(baseline)
+
+
+def test_a_window_with_an_unknown_up_is_lifted_without_any():
+    up = np.tile([0.0, -0.6, 0.8], (2, 3, 1))  # two windows of three frames
+    up[1, 1] = np.nan  # one frame of the second window has no attitude
+    up[0] *= 2.0  # not unit length: normalized
+    out = known_up(up, (2, 3))
+    np.testing.assert_allclose(out[0], np.tile([0.0, -0.6, 0.8], (3, 1)))
+    np.testing.assert_array_equal(out[1], 0.0)  # the whole window: training had all or none
+    with pytest.raises(ValueError, match="shape"):
+        known_up(up, (2, 4))
+    # A network without the up input gives the same lift whatever up says.
+    torch.manual_seed(0)
+    old = Seq2SeqLifter(hidden_size=8, window=3).eval()
+    uv = np.random.default_rng(0).normal(size=(3, 14, 2))
+    np.testing.assert_array_equal(lift_window(old, uv, up=up[0]), lift_window(old, uv))
+
+
+def _rotation_with_third_row(up):
+    """A rotation matrix R_WC whose third row is ``up`` (the world's z in camera coordinates)."""
+    z = np.asarray(up, float) / np.linalg.norm(up)
+    y = np.cross(z, [1.0, 0.0, 0.0])  # up has almost no x in a level camera: never parallel
+    y /= np.linalg.norm(y)
+    return np.array([np.cross(y, z), y, z])
 
 
 def _detections(uv, rate, t0=0.0):
@@ -202,12 +263,17 @@ def _detections(uv, rate, t0=0.0):
 def test_pose_lifter_system(shipped):
     """Detections at 7.5 Hz sampled by a 30 Hz PoseLifter through a Simulator."""
     W, rate, period = shipped.window, 7.5, 1.0 / 30.0
-    uv, p_C = drone_view("dance_b", 1.75, 6.0, 3.0, 2.0, rate, W + 2, t0=0.4)
+    uv, p_C, up = drone_view("dance_b", 1.75, 6.0, 3.0, 2.0, rate, W + 2, t0=0.4)
     dets = _detections(uv, rate)
     dut = PoseLifter(shipped, period=period, max_misses=3)
     context = dut.CreateDefaultContext()
     port = dut.GetInputPort("joints_2d")
     out = dut.GetOutputPort("pose_3d_normalized")
+    # The navigation's camera attitude at each capture time: a rotation whose third row is up.
+    history = PoseHistory()
+    for det, u in zip(dets, up, strict=True):
+        history = history.appended(det.time, _rotation_with_third_row(u), np.zeros(3), horizon=10.0)
+    dut.GetInputPort("camera_pose_history").FixValue(context, history)
     assert isinstance(out.Eval(context), Skeleton3d) and not out.Eval(context).valid
     sim = Simulator(dut, context)
 
@@ -222,6 +288,10 @@ def test_pose_lifter_system(shipped):
         assert not feed(det).valid, f"valid after only {k + 1} detections"
     pose = feed(dets[W - 1])
     assert pose.valid and pose.time == pytest.approx(dets[W - 1].time)
+    # The window's attitudes reached the network: the lift is the one made with them.
+    np.testing.assert_allclose(pose.joints, lift_window(shipped, uv[:W], up=up[:W]), atol=1e-9)
+    if shipped.use_gravity:
+        assert np.abs(pose.joints - lift_window(shipped, uv[:W])).max() > 1e-3
     assert pose.depth_bias == shipped.depth_bias  # localization divides by the weights' own
     np.testing.assert_allclose(pose.joints.mean(axis=0), 0.0, atol=1e-9)
     # One frame of a held-out clip: a looser bound than the averages above.
@@ -245,7 +315,7 @@ def test_pose_lifter_system(shipped):
 def test_pose_lifter_gap_restarts_window(shipped):
     """A gap longer than max_frame_interval between detections starts a new window."""
     W, rate = shipped.window, 15.0
-    uv, _ = drone_view("walk", 1.75, 6.0, 3.0, 0.0, rate, 2 * W)
+    uv, _, _ = drone_view("walk", 1.75, 6.0, 3.0, 0.0, rate, 2 * W)
     dut = PoseLifter(shipped, period=1.0 / 30.0, max_frame_interval=0.3)
     context = dut.CreateDefaultContext()
     sim = Simulator(dut, context)
@@ -259,6 +329,29 @@ def test_pose_lifter_gap_restarts_window(shipped):
     port.FixValue(context, late[W - 1])
     sim.AdvanceTo(late[W - 1].time + 1.0 / rate - 1e-4)
     assert out.Eval(context).valid
+
+
+def test_both_architectures_round_trip_and_an_unknown_one_is_named(tmp_path):
+    path = tmp_path / "lifter.pt"
+    torch.manual_seed(0)
+    mlp = WindowMlpLifter(window=4, width=16, blocks=1).eval()
+    save_lifter(mlp, path)
+    back = load_lifter(path)
+    assert isinstance(back, WindowMlpLifter) and back.config() == mlp.config()
+    uv, up = torch.randn(2, 4, 14, 2), torch.randn(2, 4, 3)
+    with torch.inference_mode():
+        torch.testing.assert_close(back(uv, None, up), mlp(uv, None, up))
+    data = torch.load(path, weights_only=True)
+    data["config"]["architecture"] = "transformer"
+    torch.save(data, path)
+    with pytest.raises(ValueError, match="transformer"):
+        load_lifter(path)
+    # Files from before the MLP have no architecture key: they are seq2seq weights.
+    save_lifter(Seq2SeqLifter(hidden_size=8), path)
+    data = torch.load(path, weights_only=True)
+    del data["config"]["architecture"]
+    torch.save(data, path)
+    assert isinstance(load_lifter(path), Seq2SeqLifter)
 
 
 def test_depth_bias_travels_with_the_weights(tmp_path):

@@ -303,6 +303,8 @@ def _AddPipeline(
     )
     builder.Connect(vehicle.GetOutputPort("vehicle_state"), history.GetInputPort("vehicle_state"))
     builder.Connect(vehicle.GetOutputPort("gimbal_angles"), history.GetInputPort("gimbal_angles"))
+    # The lifter reads the camera's attitude at each frame's capture time (which way is up).
+    builder.Connect(history.GetOutputPort("camera_pose_history"), lifter.GetInputPort("camera_pose_history"))
     scale = builder.AddNamedSystem(
         "scale_estimator",
         ScaleEstimator(

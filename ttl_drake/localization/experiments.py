@@ -90,7 +90,9 @@ def run_trial(trial: Trial, lifter=None) -> dict:
         from ttl_drake.perception.lifter import lift_windows
 
         windows = np.stack([uv[k - window + 1 : k + 1] for k in range(window - 1, n)])
-        P_hat = lift_windows(lifter, windows)
+        up = np.array(R_w)[:, 2]  # the world's up in camera coordinates (rows of R_WC)
+        ups = np.stack([up[k - window + 1 : k + 1] for k in range(window - 1, n)])
+        P_hat = lift_windows(lifter, windows, up=ups)
     depth_bias = 1.0 if lifter is None else lifter.depth_bias  # Skeleton3d.depth_bias
     T_hat = np.array(
         [subject_reference(u - [CX, CY], P, F, F, depth_bias) for u, P in zip(uv[last], P_hat, strict=True)]

@@ -546,6 +546,7 @@ def LocalizeRecording(folder, out: Path, mode: str = "crop", lifter_weights=None
         builder.Connect(
             player.GetOutputPort("camera_pose_history"), system.GetInputPort("camera_pose_history")
         )
+    builder.Connect(player.GetOutputPort("camera_pose_history"), lifter.GetInputPort("camera_pose_history"))
     builder.Connect(scale.GetOutputPort("scale"), localizer.GetInputPort("scale"))
     log = LogVectorOutput(localizer.GetOutputPort("localization"), builder, period)
     detections = builder.AddNamedSystem(

@@ -9,7 +9,9 @@ those from the subject's height.
 
 Three layers, as elsewhere in ttl_drake:
 
-* ``Seq2SeqLifter``: the torch network (LSTM encoder-decoder with residual decoder steps).
+* the torch networks: ``WindowMlpLifter`` (the shipped one: a residual MLP over the whole
+  window that also sees which way is up in the camera frame) and ``Seq2SeqLifter`` (the paper's
+  LSTM encoder-decoder with residual decoder steps, which the first weights used);
 * ``lift_window`` / ``lift_windows`` / ``load_lifter``: plain functions over numpy arrays.
 * ``PoseLifter``: the LeafSystem that keeps the window of detections in abstract state.
 
@@ -30,6 +32,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 from torch import nn
 
+from ttl_drake.localization.camera_pose_history import PoseHistory
 from ttl_drake.perception.messages import Skeleton2d, Skeleton3d
 from ttl_drake.skeleton import JOINT_NAMES, NUM_JOINTS
 
@@ -39,9 +42,6 @@ LIFTER_WEIGHTS = REPO_ROOT / "models" / "lifter" / "lifter.pt"
 DEFAULT_WINDOW = 10
 # Detector output is 5-30 Hz; training draws frame intervals in that range (scripts/train_lifter.py).
 MAX_TRAINED_FRAME_INTERVAL = 0.2
-
-# Keys of the config dict saved beside the state dict; they fully determine the module's shapes.
-_ARCH_KEYS = ("window", "hidden_size", "num_layers", "use_observed_mask", "decoder_sees_2d")
 
 
 def normalize_poses(joints: np.ndarray) -> np.ndarray:
@@ -86,6 +86,11 @@ class Seq2SeqLifter(nn.Module):
     rest of the body instead of trusting a stale value.
     """
 
+    ARCHITECTURE = "seq2seq"
+    # Keys of the config saved beside the state dict; they fully determine the module's shapes.
+    ARCH_KEYS = ("window", "hidden_size", "num_layers", "use_observed_mask", "decoder_sees_2d")
+    use_gravity = False  # it predates the camera's up input (``forward`` ignores ``up``)
+
     def __init__(
         self,
         window: int = DEFAULT_WINDOW,
@@ -117,7 +122,7 @@ class Seq2SeqLifter(nn.Module):
         nn.init.normal_(self.head.weight, std=1e-2)
         nn.init.zeros_(self.head.bias)
 
-    def infer(self, uv: torch.Tensor, observed: torch.Tensor | None = None) -> torch.Tensor:
+    def infer(self, uv: torch.Tensor, observed: torch.Tensor | None = None, up=None) -> torch.Tensor:
         """``forward`` for inference. One window (the live pipeline's case) runs through a trace
         of the forward pass, its decoder loop unrolled: 2.2 ms instead of 3.1 ms here, the time
         being op dispatch, not arithmetic. The trace shares the module's parameters, so it stays
@@ -138,13 +143,14 @@ class Seq2SeqLifter(nn.Module):
 
     def config(self) -> dict:
         """The architecture keys saved with the weights (``load_lifter`` checks them)."""
-        return {k: getattr(self, k) for k in _ARCH_KEYS}
+        return {"architecture": self.ARCHITECTURE, **{k: getattr(self, k) for k in self.ARCH_KEYS}}
 
-    def forward(self, uv: torch.Tensor, observed: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, uv: torch.Tensor, observed: torch.Tensor | None = None, up=None) -> torch.Tensor:
         """
         Args:
             uv: (B, W, 14, 2) 2D poses, each frame normalized (``normalize_poses``).
             observed: (B, W, 14) True/1 where the joint was seen in that frame; None = all seen.
+            up: ignored (this network has no gravity input).
         Returns:
             (B, W, 14, 3) normalized 3D poses in camera coordinates, oldest frame first.
         """
@@ -168,13 +174,101 @@ class Seq2SeqLifter(nn.Module):
         return torch.stack(outputs, dim=1).view(b, w, NUM_JOINTS, 3)
 
 
-def lift_windows(model: Seq2SeqLifter, uv: np.ndarray, observed: np.ndarray | None = None) -> np.ndarray:
+class WindowMlpLifter(nn.Module):
+    """Residual MLP from a window of W normalized 2D poses to the last frame's normalized 3D pose.
+
+    The lifter of Martinez et al. (ICCV 2017, "A simple yet effective baseline for 3D human pose
+    estimation": Linear-LayerNorm-ReLU blocks with residual connections) fed the whole window at
+    once: every frame's 28 normalized coordinates, its 14 ``observed`` flags (see
+    ``Seq2SeqLifter``) and, with ``use_gravity``, the world's up direction in that frame's camera
+    coordinates. The drone knows that direction (its attitude estimate and the gimbal angles)
+    and a person stands in gravity: it tells a body leaning towards the camera from one seen
+    from above, which the 2D pose alone cannot. Zeros mean "not known" (footage without
+    attitude); training shows the network such windows too.
+
+    Trained on the same data as the seq2seq lifter it reached the same accuracy without the
+    gravity input and about 10 % lower MPJPE with it (issue 11, models/lifter/README.md), and
+    one window takes about a millisecond instead of two: one matrix product per layer instead
+    of 2 W LSTM steps.
+    """
+
+    ARCHITECTURE = "window_mlp"
+    ARCH_KEYS = ("window", "width", "blocks", "dropout", "use_gravity")
+
+    def __init__(
+        self,
+        window: int = DEFAULT_WINDOW,
+        width: int = 1024,
+        blocks: int = 2,
+        dropout: float = 0.1,
+        use_gravity: bool = True,
+    ):
+        super().__init__()
+        if window < 1 or width < 1 or blocks < 0 or not 0.0 <= dropout < 1.0:
+            raise ValueError(
+                f"bad lifter sizes: window={window} width={width} blocks={blocks} dropout={dropout}"
+            )
+        self.window, self.width, self.blocks = int(window), int(width), int(blocks)
+        self.dropout, self.use_gravity = float(dropout), bool(use_gravity)
+        self.depth_bias = 1.0  # as Seq2SeqLifter.depth_bias
+        per_frame = NUM_JOINTS * 3 + (3 if self.use_gravity else 0)  # uv, observed flag, up
+
+        def layer():
+            return [nn.Linear(width, width), nn.LayerNorm(width), nn.ReLU(), nn.Dropout(dropout)]
+
+        self.inp = nn.Sequential(nn.Linear(self.window * per_frame, width), nn.LayerNorm(width), nn.ReLU())
+        self.residual = nn.ModuleList([nn.Sequential(*layer(), *layer()) for _ in range(self.blocks)])
+        self.head = nn.Linear(width, NUM_JOINTS * 3)
+
+    def config(self) -> dict:
+        """The architecture keys saved with the weights (``load_lifter`` checks them)."""
+        return {"architecture": self.ARCHITECTURE, **{k: getattr(self, k) for k in self.ARCH_KEYS}}
+
+    def forward(
+        self, uv: torch.Tensor, observed: torch.Tensor | None = None, up: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """
+        Args:
+            uv: (B, W, 14, 2) 2D poses, each frame normalized (``normalize_poses``).
+            observed: (B, W, 14) True/1 where the joint was seen in that frame; None = all seen.
+            up: (B, W, 3) the world's up (+z) in each frame's camera coordinates (x right, y down,
+                z forward), unit length, or zeros where unknown; None = unknown.
+        Returns:
+            (B, 1, 14, 3) the normalized 3D pose of the last frame in camera coordinates.
+        """
+        b, w = uv.shape[0], uv.shape[1]
+        m = torch.ones(b, w, NUM_JOINTS, dtype=uv.dtype) if observed is None else observed.to(uv.dtype)
+        parts = [uv.reshape(b, -1), m.reshape(b, -1)]
+        if self.use_gravity:
+            parts.append(
+                torch.zeros(b, w * 3, dtype=uv.dtype) if up is None else up.to(uv.dtype).reshape(b, -1)
+            )
+        h = self.inp(torch.cat(parts, dim=-1))
+        for block in self.residual:
+            h = h + block(h)
+        return _normalize_torch(self.head(h).view(b, 1, NUM_JOINTS, 3))
+
+    def infer(self, uv, observed=None, up=None) -> torch.Tensor:
+        """``forward`` for inference (a few layers: nothing to gain from a trace)."""
+        return self(uv, observed, up)
+
+
+LIFTERS = {cls.ARCHITECTURE: cls for cls in (Seq2SeqLifter, WindowMlpLifter)}
+Lifter = Seq2SeqLifter | WindowMlpLifter
+
+
+def lift_windows(
+    model: Lifter, uv: np.ndarray, observed: np.ndarray | None = None, up: np.ndarray | None = None
+) -> np.ndarray:
     """Lifts a batch of windows; returns the normalized 3D pose of each window's last frame.
 
     Args:
         model: the lifter (its ``window`` must equal W).
         uv: (B, W, 14, 2) pixel coordinates (any affine pixel frame: they are normalized here).
         observed: (B, W, 14) bool, or None (all observed).
+        up: (B, W, 3) the world's up in each frame's camera coordinates, or None (unknown). A
+            window with any frame's up unknown (not finite, or zero) is lifted without it, as in
+            training.
     Returns:
         (B, 14, 3) normalized poses in the camera frame (x right, y down, z forward).
     """
@@ -185,22 +279,35 @@ def lift_windows(model: Seq2SeqLifter, uv: np.ndarray, observed: np.ndarray | No
         raise ValueError("uv window has non-finite coordinates (incomplete skeletons cannot be lifted)")
     x = torch.as_tensor(normalize_poses(uv), dtype=torch.float32)
     m = None if observed is None else torch.as_tensor(np.asarray(observed, dtype=bool))
+    g = None if up is None else torch.as_tensor(known_up(up, uv.shape[:2]), dtype=torch.float32)
     with torch.inference_mode():
-        y = model.infer(x, m)[:, -1].double().numpy()
+        y = model.infer(x, m, g)[:, -1].double().numpy()
     # Renormalize in float64 so the result meets normalize_pose's convention to machine precision.
     return normalize_poses(y)
 
 
+def known_up(up: np.ndarray, batch_shape: tuple) -> np.ndarray:
+    """(B, W, 3) up vectors with every window that has an unknown frame (non-finite or zero)
+    set to zeros: the network was trained on windows with all or none."""
+    up = np.asarray(up, dtype=float)
+    if up.shape != (*batch_shape, 3):
+        raise ValueError(f"expected up of shape {(*batch_shape, 3)}, got {up.shape}")
+    norm = np.linalg.norm(np.where(np.isfinite(up), up, 0.0), axis=-1)
+    known = np.all(np.isfinite(up).all(axis=-1) & (norm > 0.5), axis=-1)  # (B,)
+    return np.where(known[:, None, None], up / np.where(norm > 0.5, norm, 1.0)[..., None], 0.0)
+
+
 def lift_window(
-    model: Seq2SeqLifter, uv_window: np.ndarray, observed: np.ndarray | None = None
+    model: Lifter, uv_window: np.ndarray, observed: np.ndarray | None = None, up: np.ndarray | None = None
 ) -> np.ndarray:
-    """The normalized 3D pose (14, 3) of the last frame of one window of 2D poses (W, 14, 2)."""
+    """The normalized 3D pose (14, 3) of the last frame of one window of 2D poses (W, 14, 2);
+    ``up`` (W, 3) as ``lift_windows``."""
     uv_window = np.asarray(uv_window, dtype=float)
     obs = None if observed is None else np.asarray(observed, dtype=bool)[None]
-    return lift_windows(model, uv_window[None], obs)[0]
+    return lift_windows(model, uv_window[None], obs, None if up is None else np.asarray(up)[None])[0]
 
 
-def save_lifter(model: Seq2SeqLifter, path: str | Path, training: dict | None = None) -> None:
+def save_lifter(model: Lifter, path: str | Path, training: dict | None = None) -> None:
     """Writes ``{"config": ..., "state_dict": ...}`` (float32 tensors, plain-type config)."""
     config = dict(
         model.config(),
@@ -214,7 +321,7 @@ def save_lifter(model: Seq2SeqLifter, path: str | Path, training: dict | None = 
     torch.save({"config": config, "state_dict": state}, path)
 
 
-def load_lifter(path: str | Path | None = None) -> Seq2SeqLifter:
+def load_lifter(path: str | Path | None = None) -> Lifter:
     """Loads lifter weights (default ``models/lifter/lifter.pt``) into an eval-mode model.
 
     Raises:
@@ -235,13 +342,20 @@ def load_lifter(path: str | Path | None = None) -> Seq2SeqLifter:
     if not (isinstance(data, dict) and "config" in data and "state_dict" in data):
         raise ValueError(f"lifter weights {path}: expected a dict with 'config' and 'state_dict'")
     config = data["config"]
-    missing = [k for k in _ARCH_KEYS if k not in config]
+    # Files written before the MLP have no "architecture": they are seq2seq weights.
+    architecture = config.get("architecture", Seq2SeqLifter.ARCHITECTURE)
+    if architecture not in LIFTERS:
+        raise ValueError(
+            f"lifter weights {path}: unknown architecture {architecture!r} (know {sorted(LIFTERS)})"
+        )
+    cls = LIFTERS[architecture]
+    missing = [k for k in cls.ARCH_KEYS if k not in config]
     if missing:
         raise ValueError(f"lifter weights {path}: config lacks {missing}")
     names = tuple(config.get("joint_names", ()))
     if names != JOINT_NAMES:
         raise ValueError(f"lifter weights {path}: joint_names {names} != skeleton.JOINT_NAMES {JOINT_NAMES}")
-    model = Seq2SeqLifter(**{k: config[k] for k in _ARCH_KEYS})
+    model = cls(**{k: config[k] for k in cls.ARCH_KEYS})
     try:
         model.load_state_dict(data["state_dict"])
     except RuntimeError as e:
@@ -322,6 +436,7 @@ class PoseLifter(LeafSystem):
         name: PoseLifter
         input_ports:
         - joints_2d
+        - camera_pose_history (optional)
         output_ports:
         - pose_3d_normalized
 
@@ -330,7 +445,10 @@ class PoseLifter(LeafSystem):
     update samples ``joints_2d`` and applies ``update_memory``: a detection is used once, however
     often it is sampled (its ``time`` must advance). When the window holds W frames the network
     lifts it and the output becomes the last frame's pose, ``valid`` True, ``time`` = that
-    frame's capture time.
+    frame's capture time. A lifter with the up input (``WindowMlpLifter``) reads, for each frame
+    of the window, the camera's attitude at that frame's capture time from
+    ``camera_pose_history`` (the navigation estimate the localizer also uses); left unconnected,
+    or with a frame outside the history, the window is lifted without it.
 
     Missed frames (no person, or an incomplete skeleton): for up to ``max_misses - 1``
     consecutive misses the output keeps the last lifted pose, still valid, its ``time`` telling
@@ -345,7 +463,7 @@ class PoseLifter(LeafSystem):
 
     def __init__(
         self,
-        model: Seq2SeqLifter | str | Path | None = None,
+        model: Lifter | str | Path | None = None,
         period: float = 1.0 / 30.0,
         max_misses: int = 3,
         max_frame_interval: float = 2.0 * MAX_TRAINED_FRAME_INTERVAL,
@@ -353,7 +471,7 @@ class PoseLifter(LeafSystem):
     ):
         """
         Args:
-            model: a ``Seq2SeqLifter``, or a path to its weights, or None for the shipped weights.
+            model: a lifter network, or a path to its weights, or None for the shipped weights.
             period: update period [s]; at most the detector's frame interval, so no frame is lost.
             max_misses: consecutive missed frames that invalidate the output (>= 1).
             max_frame_interval: longest gap [s] between two frames of one window.
@@ -368,10 +486,10 @@ class PoseLifter(LeafSystem):
             raise ValueError(f"max_misses must be at least 1, got {max_misses}")
         if not max_frame_interval > 0.0:
             raise ValueError(f"max_frame_interval must be positive, got {max_frame_interval}")
-        # One thread: a 400k-parameter LSTM is fastest single-threaded, and torch's default pool
+        # One thread: one window is too small a job to share, and torch's default pool
         # fights the renderer and BlazePose for the cores (235 ms instead of 2 ms a lift here).
         torch.set_num_threads(1)
-        self._model = model if isinstance(model, Seq2SeqLifter) else load_lifter(model)
+        self._model = model if isinstance(model, nn.Module) else load_lifter(model)
         self._model.eval()
         self._window = self._model.window
         self._max_misses = int(max_misses)
@@ -379,18 +497,30 @@ class PoseLifter(LeafSystem):
         self._period = float(period)
 
         self._joints_2d = self.DeclareAbstractInputPort("joints_2d", AbstractValue.Make(Skeleton2d()))
+        self._history = self.DeclareAbstractInputPort(
+            "camera_pose_history", AbstractValue.Make(PoseHistory())
+        )
         self._memory_index = self.DeclareAbstractState(AbstractValue.Make(LifterMemory()))
         self._pose_index = self.DeclareAbstractState(AbstractValue.Make(Skeleton3d()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, offset, self._update)
         self._pose_3d = self.DeclareStateOutputPort("pose_3d_normalized", self._pose_index)
 
     @property
-    def model(self) -> Seq2SeqLifter:
+    def model(self) -> Lifter:
         return self._model
 
     @property
     def window(self) -> int:
         return self._window
+
+    def _up(self, context, times: np.ndarray) -> np.ndarray | None:
+        """(W, 3) the world's up in the camera frame at each capture time (NaN where the history
+        has no pose), or None if the network has no up input or the port is not connected."""
+        if not (self._model.use_gravity and self._history.HasValue(context)):
+            return None
+        history = self._history.Eval(context)
+        poses = [history.at(float(t)) for t in times]
+        return np.array([[np.nan] * 3 if X is None else X.rotation().matrix()[2] for X in poses])
 
     def _update(self, context, state):
         memory = context.get_abstract_state(self._memory_index).get_value()
@@ -403,7 +533,9 @@ class PoseLifter(LeafSystem):
         state.get_mutable_abstract_state(self._memory_index).set_value(new_memory)
         pose = context.get_abstract_state(self._pose_index).get_value()
         if accepted and new_memory.times.size == self._window:
-            joints = lift_window(self._model, new_memory.uv, new_memory.observed)
+            joints = lift_window(
+                self._model, new_memory.uv, new_memory.observed, self._up(context, new_memory.times)
+            )
             # The detection travels with its pose: localization needs the pair (Eq. 2-3).
             pose = Skeleton3d(
                 joints=joints,
