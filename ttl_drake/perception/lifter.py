@@ -187,9 +187,9 @@ class WindowMlpLifter(nn.Module):
     attitude); training shows the network such windows too.
 
     Trained on the same data as the seq2seq lifter it reached the same accuracy without the
-    gravity input and about 10 % lower MPJPE with it (issue 11, models/lifter/README.md), and
-    one window takes about a millisecond instead of two: one matrix product per layer instead
-    of 2 W LSTM steps.
+    gravity input and about 10 % lower MPJPE with it (issue 11, models/lifter/README.md), in
+    the same 2.3 ms a window (1024-wide layers, memory-bound at batch 1) and with faster
+    training (one matrix product per layer instead of 2 W LSTM steps).
     """
 
     ARCHITECTURE = "window_mlp"
