@@ -33,6 +33,7 @@ from ttl_drake.perception.lifter import (
     save_lifter,
 )
 from ttl_drake.perception.messages import Skeleton2d, Skeleton3d
+from ttl_drake.skeleton import mid_hip, mid_shoulder
 from ttl_drake.world.gimbal import camera_rotation, look_angles
 
 REPO = Path(__file__).resolve().parents[1]
@@ -221,6 +222,22 @@ def test_knowing_which_way_is_up_makes_the_shipped_lift_better(shipped):
     assert np.mean(with_up) < 0.95 * np.mean(without)
     assert np.mean(without) < MAX_HELD_OUT_MPJPE_M
     assert np.mean(without) < MAX_SHARE_OF_FLAT_BASELINE * np.mean(baseline)
+
+
+def test_the_training_windows_up_is_the_way_a_walker_stands():
+    # Independent of the camera code: a walking body's torso (hips to shoulders) points up, so in
+    # camera coordinates it must lie along the windows' up vector, mirrored windows included.
+    tl = _train_lifter_module()
+    noise = tl.NoiseModel(mirror_probability=0.5)
+    data = tl.synth_windows(tl.ClipBank(["walk"]), np.random.default_rng(4), 256, 10, noise)
+    torso = mid_shoulder(data["p_C"]) - mid_hip(data["p_C"])
+    cos = np.sum(torso * data["up_C"], axis=-1) / np.linalg.norm(torso, axis=-1)
+    np.testing.assert_allclose(np.linalg.norm(data["up_C"], axis=-1), 1.0, atol=1e-9)
+    assert np.mean(cos > 0.9) > 0.95, np.percentile(cos, [1, 50])
+    # Sideways, the gimbal's roll tilts both the same way: a mirrored window must mirror its up
+    # too (measured 0.80 with it, -0.08 without).
+    sideways = (torso / np.linalg.norm(torso, axis=-1, keepdims=True))[..., 0]
+    assert np.corrcoef(sideways.ravel(), data["up_C"][..., 0].ravel())[0, 1] > 0.5
 
 
 def test_a_window_with_an_unknown_up_is_lifted_without_any():
