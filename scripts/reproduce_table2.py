@@ -212,7 +212,9 @@ def run(args):
         "tracking_error_m": float(np.mean(error)) if len(error) else float("nan"),
         "tracking_error_median_m": float(np.median(error)) if len(error) else float("nan"),
         # The same desired path followed by the best flight within the limits (hindsight).
-        "tracking_floor_m": tracking_floor(t_map[phase], desired[phase]) if phase.sum() > 2 else float("nan"),
+        "tracking_floor_m": tracking_floor(t_map[phase], desired[phase])
+        if phase.sum() > 2 and np.ptp(t_map[phase]) > 1.0
+        else float("nan"),
         "camera_subject_distance_m": float(np.mean(distance)) if len(distance) else float("nan"),
         "image_centre_offset_median_pct": 100 * float(np.median(centre_offset)) if len(uv) else float("nan"),
         "apparent_size_error_median_pct": 100 * float(np.median(size_error))

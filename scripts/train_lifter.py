@@ -1,4 +1,4 @@
-"""Trains the 2D-to-3D pose lifter (``ttl_drake.perception.lifter.Seq2SeqLifter``, paper Sec. III-A).
+"""Trains the 2D-to-3D pose lifter (``ttl_drake.perception.lifter``, paper Sec. III-A).
 
 Usage::
 
@@ -33,8 +33,10 @@ training sample is a window of W consecutive detector frames of one clip seen fr
   too few motions on their own): limbs swapped between windows in torso coordinates, elbows and
   knees bent or straightened by up to 40 deg, limbs turned rigidly by up to 40 deg (the upper
   body by up to 24 deg), bone groups scaled by +-8 %, windows played backwards (p = 0.3);
-* input: each frame's 2D pose normalized; target: each frame's 3D joints in the camera frame,
-  normalized (``skeleton.normalize_pose``).
+* input: each frame's 2D pose normalized (and, for ``WindowMlpLifter``, the world's up in each
+  frame's camera coordinates, ~1 deg noisy, unknown for a tenth of windows); target: each frame's
+  3D joints in the camera frame, normalized (``skeleton.normalize_pose``); a network that outputs
+  only the last frame is scored on the last frame.
 
 Evaluation (also ``scripts/eval_lifter.py``): MPJPE of the last frame of each window (the one
 ``PoseLifter`` outputs) on the held-out clips, after scaling the normalized prediction to the
@@ -877,7 +879,8 @@ def main(argv=None):
     for step in bar:
         data = synth_windows(bank, rng, args.batch, args.window, TRAIN_NOISE, body, train_people)
         x, m, y, g = batch_tensors(data)
-        loss = lifter_loss(model(x, m, perturb_up(g, rng)), y, args.bone_weight)
+        up = perturb_up(g, rng) if model.use_gravity else None  # no draws for a seq2seq run
+        loss = lifter_loss(model(x, m, up), y, args.bone_weight)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

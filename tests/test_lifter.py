@@ -58,10 +58,11 @@ def _train_lifter_module():
     return module
 
 
-def drone_view(clip_name, height, distance, cam_height, bearing, rate, n_frames, t0=0.0):
+def drone_view(clip_name, height, distance, cam_height, bearing, rate, n_frames, t0=0.0, poses=None):
     """Ground truth made here: the clip at ``rate`` Hz seen from a hovering drone whose gimbal
     aims at the subject's mean joint each frame. Returns uv (F, 14, 2), p_C (F, 14, 3) and the
-    world's up in camera coordinates (F, 3): R_CW's z column, written out from the camera pose."""
+    world's up in camera coordinates (F, 3): R_CW's z column, written out from the camera pose.
+    A list given as ``poses`` receives each frame's X_WC."""
     clip = retarget_height(load_clip(clip_name), height)
     times = t0 + np.arange(n_frames) / rate
     p_W = np.array([sample(clip, t) for t in times])
@@ -76,6 +77,8 @@ def drone_view(clip_name, height, distance, cam_height, bearing, rate, n_frames,
         uvs.append(uv)
         pcs.append(X_WC.inverse().multiply(p.T).T)
         ups.append(X_WC.rotation().inverse().multiply([0.0, 0.0, 1.0]))
+        if poses is not None:
+            poses.append(X_WC)
     return np.array(uvs), np.array(pcs), np.array(ups)
 
 
@@ -256,14 +259,6 @@ def test_a_window_with_an_unknown_up_is_lifted_without_any():
     np.testing.assert_array_equal(lift_window(old, uv, up=up[0]), lift_window(old, uv))
 
 
-def _rotation_with_third_row(up):
-    """A rotation matrix R_WC whose third row is ``up`` (the world's z in camera coordinates)."""
-    z = np.asarray(up, float) / np.linalg.norm(up)
-    y = np.cross(z, [1.0, 0.0, 0.0])  # up has almost no x in a level camera: never parallel
-    y /= np.linalg.norm(y)
-    return np.array([np.cross(y, z), y, z])
-
-
 def _detections(uv, rate, t0=0.0):
     return [
         Skeleton2d(
@@ -280,16 +275,17 @@ def _detections(uv, rate, t0=0.0):
 def test_pose_lifter_system(shipped):
     """Detections at 7.5 Hz sampled by a 30 Hz PoseLifter through a Simulator."""
     W, rate, period = shipped.window, 7.5, 1.0 / 30.0
-    uv, p_C, up = drone_view("dance_b", 1.75, 6.0, 3.0, 2.0, rate, W + 2, t0=0.4)
+    poses = []
+    uv, p_C, up = drone_view("dance_b", 1.75, 6.0, 3.0, 2.0, rate, W + 2, t0=0.4, poses=poses)
     dets = _detections(uv, rate)
     dut = PoseLifter(shipped, period=period, max_misses=3)
     context = dut.CreateDefaultContext()
     port = dut.GetInputPort("joints_2d")
     out = dut.GetOutputPort("pose_3d_normalized")
-    # The navigation's camera attitude at each capture time: a rotation whose third row is up.
+    # The navigation's camera pose at each capture time, as CameraPoseHistory stores it.
     history = PoseHistory()
-    for det, u in zip(dets, up, strict=True):
-        history = history.appended(det.time, _rotation_with_third_row(u), np.zeros(3), horizon=10.0)
+    for det, X_WC in zip(dets, poses, strict=True):
+        history = history.appended(det.time, X_WC.rotation().matrix(), X_WC.translation(), horizon=10.0)
     dut.GetInputPort("camera_pose_history").FixValue(context, history)
     assert isinstance(out.Eval(context), Skeleton3d) and not out.Eval(context).valid
     sim = Simulator(dut, context)

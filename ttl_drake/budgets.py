@@ -26,8 +26,9 @@ PAPER_RUNTIME_MS = {
     "planning": 33.87,
 }
 # This machine (2-core CPU), milliseconds per frame: scripts/bench_runtime.py. Detector (BlazePose
-# in torch, crop mode, region tracking) and lifter (traced) re-measured 2026-12-18 (third
-# session); scale and planning earlier that day; localization and viewpoint from before.
+# in torch, crop mode, region tracking) and lifter re-measured 2026-12-18 (third session; the
+# window MLP that replaced the traced LSTM that evening takes the same 2.3 ms); scale and planning
+# earlier that day; localization and viewpoint from before.
 MEASURED_RUNTIME_MS = {
     "detector": 19.1,
     "lifter": 2.3,

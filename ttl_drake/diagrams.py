@@ -134,6 +134,8 @@ def StageTimes(budgets: Budgets) -> dict[str, tuple[float, float]]:
     times, t = {}, 0.0
     for name in STAGES:
         stage = budgets.stage(name)
+        if stage.period <= 3 * _EPSILON:
+            raise ValueError(f"budget.{name}: period {stage.period} s is too short (> {3 * _EPSILON} s)")
         latency = min(max(stage.latency, _EPSILON), stage.period - 2 * _EPSILON)
         times[name] = (t, t + latency)
         t = times[name][1] + _EPSILON
@@ -297,6 +299,9 @@ def _AddPipeline(
         CameraPoseHistory(
             scenario.gimbal.mount_offset,
             loc_spec.nav_period,
+            # The lifter looks up every frame of its window, up to W frame periods and the
+            # pipeline's latency ago; 3 s did not cover a slow detector's window.
+            horizon=max(3.0, (lifter.window + 2) * budgets.detector.period + 1.0),
             noise_std=loc_spec.nav_noise_std,
             seed=scenario.random_seed,
         ),

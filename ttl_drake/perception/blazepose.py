@@ -244,7 +244,7 @@ class BlazePose:
             ``min_tracking_confidence``).
         threads: torch's intra-op threads while a network runs (None: every core this process
             may use). Set around each call and restored after it, because the rest of the
-            process wants one thread (``PoseLifter``: a small LSTM is fastest single-threaded).
+            process wants one thread (``PoseLifter``: one window is too small a job to share).
             On 2 cores the landmark model takes ~16-19 ms with 2 threads, ~24 ms with one.
     """
 

@@ -2,8 +2,9 @@
 
 The paper lifts the 14 OpenPose joints to 3D with the sequence-to-sequence network of Hossain &
 Little (ECCV 2018, "Exploiting temporal information for 3D human pose estimation"). Both the
-input (each frame's 2D pose) and the output (each frame's 3D pose in camera coordinates) are
-normalized to zero mean and unit standard deviation over all coordinates of the frame
+input (each frame's 2D pose) and the output (the 3D pose in camera coordinates; the pipeline uses
+the window's last frame) are normalized to zero mean and unit standard deviation over all
+coordinates of the frame
 (``skeleton.normalize_pose``), so the 3D pose has no scale and no depth: Sec. III-B recovers
 those from the subject's height.
 
@@ -187,7 +188,8 @@ class WindowMlpLifter(nn.Module):
     attitude); training shows the network such windows too.
 
     Trained on the same data as the seq2seq lifter it reached the same accuracy without the
-    gravity input and about 10 % lower MPJPE with it (issue 11, models/lifter/README.md), in
+    gravity input and with it 10 % / 6 % lower MPJPE from exact / detector-like 2D (issue 11,
+    models/lifter/README.md), in
     the same 2.3 ms a window (1024-wide layers, memory-bound at batch 1) and with faster
     training (one matrix product per layer instead of 2 W LSTM steps).
     """
@@ -516,7 +518,7 @@ class PoseLifter(LeafSystem):
     def _up(self, context, times: np.ndarray) -> np.ndarray | None:
         """(W, 3) the world's up in the camera frame at each capture time (NaN where the history
         has no pose), or None if the network has no up input or the port is not connected."""
-        if not (self._model.use_gravity and self._history.HasValue(context)):
+        if not (getattr(self._model, "use_gravity", False) and self._history.HasValue(context)):
             return None
         history = self._history.Eval(context)
         poses = [history.at(float(t)) for t in times]
