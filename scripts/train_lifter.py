@@ -816,7 +816,7 @@ def main(argv=None):
     parser.add_argument("--arch", choices=("window_mlp", "seq2seq"), default="window_mlp")
     parser.add_argument("--lr", type=float, default=None, help="default 1e-3 (window_mlp), 2e-3 (seq2seq)")
     parser.add_argument("--window", type=int, default=DEFAULT_WINDOW)
-    parser.add_argument("--width", type=int, default=1024, help="window_mlp: layer width")
+    parser.add_argument("--width", type=int, default=512, help="window_mlp: layer width")
     parser.add_argument("--blocks", type=int, default=2, help="window_mlp: residual blocks")
     parser.add_argument("--dropout", type=float, default=0.1, help="window_mlp: dropout")
     parser.add_argument("--no-gravity", action="store_true", help="window_mlp: no up input")

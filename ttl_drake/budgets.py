@@ -27,7 +27,8 @@ PAPER_RUNTIME_MS = {
 }
 # This machine (2-core CPU), milliseconds per frame: scripts/bench_runtime.py. Detector (BlazePose
 # in torch, crop mode, region tracking) and lifter re-measured 2026-12-18 (third session; the
-# window MLP that replaced the traced LSTM that evening takes the same 2.3 ms); scale and planning
+# window MLP that replaced the traced LSTM that evening takes 1.2 ms, kept at 2.3 here until
+# bench_runtime.py is rerun); scale and planning
 # earlier that day; localization and viewpoint from before.
 MEASURED_RUNTIME_MS = {
     "detector": 19.1,

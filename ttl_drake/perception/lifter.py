@@ -188,10 +188,9 @@ class WindowMlpLifter(nn.Module):
     attitude); training shows the network such windows too.
 
     Trained on the same data as the seq2seq lifter it reached the same accuracy without the
-    gravity input and with it 10 % / 6 % lower MPJPE from exact / detector-like 2D (issue 11,
-    models/lifter/README.md), in
-    the same 2.3 ms a window (1024-wide layers, memory-bound at batch 1) and with faster
-    training (one matrix product per layer instead of 2 W LSTM steps).
+    gravity input and with it 7 % / 5 % lower MPJPE from exact / detector-like 2D (issue 11,
+    models/lifter/README.md), in half the time a window (1.2 ms; one matrix product per layer
+    instead of 2 W LSTM steps). 512 wide: 1024 was 2 mm better but 3.6x the file and 2.3 ms.
     """
 
     ARCHITECTURE = "window_mlp"
@@ -200,7 +199,7 @@ class WindowMlpLifter(nn.Module):
     def __init__(
         self,
         window: int = DEFAULT_WINDOW,
-        width: int = 1024,
+        width: int = 512,
         blocks: int = 2,
         dropout: float = 0.1,
         use_gravity: bool = True,
