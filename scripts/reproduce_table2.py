@@ -20,7 +20,8 @@ subject's offset from the image centre (% of the image height) and its apparent 
 size when tracking started.
 
     python scripts/reproduce_table2.py [--duration 40] [--detector projected|blazepose]
-        [--raw-fixes] [--moving-goal] [--lookahead 0.6] [--out runs/table2] [--address auto]
+        [--raw-fixes] [--moving-goal] [--lookahead 0.6] [--intercept 0.5 1 2] [--out runs/table2]
+        [--address auto]
         [--workers N]
 
 The three simulations run on Ray (ttl_drake.sweeps; OUT/trials.csv holds one row per motion and
@@ -112,6 +113,14 @@ def tracking_floor(times: np.ndarray, desired: np.ndarray) -> float:
     return float(np.mean(best_possible_tracking(times, desired, V_MAX, A_MAX)))
 
 
+def causal_reference(times: np.ndarray, desired: np.ndarray) -> float:
+    """The mean tracking error [m] of the best saturated PD follower that knows the desired
+    viewpoint only up to now, with no delay, within the paper's limits (``tracking_bound``)."""
+    from ttl_drake.planning.tracking_bound import best_causal_reference
+
+    return float(np.mean(best_causal_reference(times, desired, V_MAX, A_MAX)[0]))
+
+
 def speed_factor(motion: str, duration: float, tolerance: float = 0.03) -> tuple[float, float]:
     """The factor k whose true ASDV is within ``tolerance`` of the paper's (bisection in log k)."""
     goal = PAPER[motion][0]
@@ -133,7 +142,11 @@ def scenario_text(
     subject_filter: bool = True,
     moving_goal: bool = False,
     lookahead: float = 0.6,
+    intercept: str = "",
 ) -> str:
+    """The scenario of one motion; ``intercept``: the planner's intercept horizons [s], space
+    separated ("" for the limits' own timing)."""
+    horizons = "[" + ", ".join(intercept.split()) + "]"
     det = (
         "!ProjectedDetector {noise_px: 1.0}" if detector == "projected" else "!BlazePoseDetector {mode: crop}"
     )
@@ -153,6 +166,7 @@ flight: !ThroughTheLens
   max_acceleration: {A_MAX}
   min_distance: 2.0
   tracking_moving_goal: {str(moving_goal).lower()}
+  tracking_intercept_horizons: {horizons}
   tracking_lookahead: {lookahead}
   commands: [!Track {{at: {TRACK_AT}}}]
 output: {{video: false}}
@@ -162,17 +176,18 @@ output: {{video: false}}
 def table2_trial(config: dict, context=None) -> dict:
     """One motion's simulation (a sweep trial: ``ttl_drake.sweeps``); the metrics of ``run``."""
     keys = ("motion", "speed_factor", "duration", "detector", "subject_filter", "moving_goal", "lookahead")
+    keys += ("intercept",)
     return run(tuple(config[key] for key in keys))[1]
 
 
 def run(args):
-    motion, k, duration, detector, subject_filter, moving_goal, lookahead = args
+    motion, k, duration, detector, subject_filter, moving_goal, lookahead, intercept = args
     from ttl_drake.geometry import rotation_z
     from ttl_drake.scenario import LoadScenario
     from ttl_drake.simulate import run_simulation
 
     scenario = LoadScenario(
-        data=scenario_text(motion, k, duration, detector, subject_filter, moving_goal, lookahead)
+        data=scenario_text(motion, k, duration, detector, subject_filter, moving_goal, lookahead, intercept)
     )
     with tempfile.TemporaryDirectory() as out:
         summary = run_simulation(scenario, out, progress=False)
@@ -215,6 +230,9 @@ def run(args):
         "tracking_floor_m": tracking_floor(t_map[phase], desired[phase])
         if phase.sum() > 2 and np.ptp(t_map[phase]) > 1.0
         else float("nan"),
+        "causal_reference_m": causal_reference(t_map[phase], desired[phase])
+        if phase.sum() > 2
+        else float("nan"),
         "camera_subject_distance_m": float(np.mean(distance)) if len(distance) else float("nan"),
         "image_centre_offset_median_pct": 100 * float(np.median(centre_offset)) if len(uv) else float("nan"),
         "apparent_size_error_median_pct": 100 * float(np.median(size_error))
@@ -245,6 +263,14 @@ def main():
         help="tracking plans pass their request at the viewpoint's velocity (default: end at rest there)",
     )
     parser.add_argument("--lookahead", type=float, default=0.6, help="the requests' lead [s]")
+    parser.add_argument(
+        "--intercept",
+        type=float,
+        nargs="*",
+        default=[],
+        help="tracking plans reach their request in the shortest feasible of these horizons [s], e.g. 0.5 1 2"
+        " (implies --moving-goal; default: the limits' own timing)",
+    )
     parser.add_argument("--address", default=None, help="a Ray cluster (e.g. auto)")
     parser.add_argument("--workers", type=int, default=None)
     args = parser.parse_args()
@@ -266,6 +292,7 @@ def main():
             "subject_filter": not args.raw_fixes,
             "moving_goal": args.moving_goal,
             "lookahead": args.lookahead,
+            "intercept": " ".join(f"{h:g}" for h in args.intercept),
         }
         for m in PAPER
     ]
@@ -285,17 +312,24 @@ def main():
     results = {r["motion"]: r for r in rows}
     for motion, (k, asdv) in factors.items():
         results[motion]["true_asdv_mps"] = asdv
-        results[motion]["true_path_floor_m"] = tracking_floor(*true_desired_path(motion, k, args.duration))
+        true_path = true_desired_path(motion, k, args.duration)
+        results[motion]["true_path_floor_m"] = tracking_floor(*true_path)
+        results[motion]["true_path_causal_reference_m"] = causal_reference(*true_path)
+        speeds = np.linalg.norm(np.gradient(true_path[1], true_path[0], axis=0), axis=1)
+        results[motion]["true_path_time_over_vmax_pct"] = 100 * float(np.mean(speeds > V_MAX))
     filtered = "raw fixes (paper)" if args.raw_fixes else "subject filter"
-    filtered += ", moving goal" if args.moving_goal else ", plans end at rest"
+    filtered += ", moving goal" if args.moving_goal or args.intercept else ", plans end at rest"
     filtered += f", lookahead {args.lookahead:g} s"
+    if args.intercept:
+        filtered += ", intercept in " + " / ".join(f"{h:g}" for h in args.intercept) + " s"
     print(
         f"\nTable II: subject-oriented tracking (3.5 m frontal view, vmax 1.5 m/s, amax 1.0 m/s^2, 1.8 m; "
         f"{args.detector} detector, {filtered})"
     )
     print(
         f"{'motion':30s} {'ASDV true':>9s} {'asked':>6s} {'error':>6s} {'target':>6s} {'paper':>6s} |"
-        f" {'floor':>5s} {'true':>5s} | {'centre off':>10s} {'size err':>8s}"
+        f" {'floor':>5s} {'true':>5s} | {'causal':>6s} {'true':>5s} {'>vmax':>5s} | {'centre off':>10s}"
+        f" {'size err':>8s}"
     )
     for motion in PAPER:
         r = results[motion]
@@ -304,6 +338,8 @@ def main():
             f"{motion:30s} {r['true_asdv_mps']:9.2f} {r['asdv_mps']:6.2f} {r['tracking_error_m']:6.2f} "
             f"{TARGET[motion]:6.2f} {paper_error:6.2f} | "
             f"{r['tracking_floor_m']:5.2f} {r['true_path_floor_m']:5.2f} | "
+            f"{r['causal_reference_m']:6.2f} {r['true_path_causal_reference_m']:5.2f} "
+            f"{r['true_path_time_over_vmax_pct']:4.0f}% | "
             f"{r['image_centre_offset_median_pct']:9.1f}% "
             f"{r['apparent_size_error_median_pct']:7.1f}%"
         )
@@ -311,6 +347,11 @@ def main():
     print(
         "(floor: the smallest mean error any flight within vmax/amax could reach, knowing the whole path in"
         " advance, on the desired path the system computed; true: on the true desired path)"
+    )
+    print(
+        "(causal: the best saturated PD follower within vmax/amax knowing the desired viewpoint up to now,"
+        " with no delay: what knowing only the present allows; >vmax: share of the time the true desired"
+        " viewpoint moves faster than vmax)"
     )
     (out / "table2.json").write_text(
         json.dumps(

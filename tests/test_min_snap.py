@@ -36,6 +36,7 @@ from ttl_drake.planning.planner import (
     commanded_state,
     hover_trajectory,
     nearest_yaw,
+    plan_viewpoint,
     replan,
 )
 
@@ -556,6 +557,54 @@ def test_a_request_with_a_velocity_is_passed_moving_capped_and_a_nan_one_refused
     bad = ViewpointRequest(np.array([4.0, 1.5, 2.0]), np.pi, subject, 1, 0.0, np.array([np.nan, 0, 0]))
     kept, status = replan(hover, 0.0, bad, FAST, active_request_id=0)
     assert kept is hover and not status.feasible and "velocity" in status.reason
+
+
+def test_an_intercept_reaches_the_goal_at_the_given_time_then_brakes():
+    # Given segment times with a goal velocity: the goal at exactly t0 + 1.5 s with that velocity
+    # (constraints), then the braking segment timed as without them, t = |v| / (0.5 a_max).
+    limits = KinematicLimits()
+    start = np.zeros((3, 4))
+    start[0] = [0.5, 0.0, 0.0, 0.0]
+    waypoints = np.array([[0, 0, 2, 0], [1.0, 0.6, 2, 0]], float)
+    velocity = np.array([0.0, 0.8, 0.0, 0.0])
+    result = plan_min_snap(waypoints, start, 3.0, limits, segment_times=[1.5], goal_velocity=velocity)
+    assert result.feasible, result.reason
+    braking = 0.8 / (limits.timing_acceleration_fraction * limits.max_acceleration)
+    np.testing.assert_allclose(result.segment_times, [1.5, braking])
+    np.testing.assert_allclose(result.trajectory.value(4.5).ravel(), waypoints[-1], atol=1e-7)
+    np.testing.assert_allclose(result.trajectory.EvalDerivative(4.5, 1).ravel(), velocity, atol=1e-7)
+    np.testing.assert_allclose(
+        result.trajectory.value(4.5 + braking).ravel(), waypoints[-1] + 0.5 * braking * velocity, atol=1e-7
+    )
+
+
+def _cruising(speed):
+    """The commanded trajectory of a drone cruising east at ``speed`` at 2 m (a line)."""
+    return PiecewisePolynomial.FirstOrderHold(
+        [0.0, 10.0], np.array([[0.0, 10.0 * speed], [0.0, 0.0], [2.0, 2.0], [0.0, 0.0]])
+    )
+
+
+def test_a_tracking_request_is_intercepted_in_the_shortest_feasible_horizon():
+    # Cruising east at 1 m/s, asked to pass 0.5 m ahead at 1 m/s east: the cruise itself does it
+    # in 0.5 s with no acceleration (zero snap: the min-snap answer), so the shortest horizon
+    # (0.5 s) is feasible and flown (the braking after the goal, coupled through its free
+    # acceleration and jerk, bends the line by under 1 mm), although 2 s is listed first.
+    subject = np.array([0.5, -4.0, 1.0])
+    request = ViewpointRequest(np.array([0.5, 0.0, 2.0]), 0.0, subject, 0, 0.0, np.array([1.0, 0.0, 0.0]))
+    commanded = commanded_state(_cruising(1.0), 0.0)
+    config = PlannerConfig(intercept_horizons=(2.0, 0.5, 1.0))
+    result = plan_viewpoint(commanded, 0.0, request, config)
+    assert result.feasible and result.iterations == 1
+    assert result.segment_times[0] == pytest.approx(0.5)
+    for t in (0.1, 0.25, 0.5):
+        np.testing.assert_allclose(result.trajectory.value(t).ravel()[:3], [t, 0.0, 2.0], atol=1e-3)
+    # 6 m ahead cannot be reached in 0.5 s, nor its five stretches (1.04 s): the limits' timing.
+    far = ViewpointRequest(
+        np.array([6.0, 0.0, 2.0]), 0.0, subject + [5.5, 0, 0], 1, 0.0, np.array([1.0, 0, 0])
+    )
+    fallback = plan_viewpoint(commanded, 0.0, far, PlannerConfig(intercept_horizons=(0.5,)))
+    assert fallback.feasible and fallback.segment_times[:-1].sum() > 6.0 / 1.5  # the last: braking
 
 
 # ---------------------------------------------------------------- planner: LeafSystem in isolation

@@ -55,6 +55,10 @@ def test_tagged_union_selects_path_type():
         ("flight: !ScriptedOrbit {altitude: 0.5}", "flight.altitude"),  # below the 1 m safety floor
         ("flight: !ScriptedOrbit {radius: 10, angular_rate_deg: 30}", "flight.max_speed"),  # 5.2 m/s > 1.5
         ("flight: !ThroughTheLens {min_altitude: 0.2}", "flight.min_altitude"),
+        (
+            "flight: !ThroughTheLens {tracking_intercept_horizons: [0.5, 0]}",
+            "flight.tracking_intercept_horizons",
+        ),
         ("flight: !ThroughTheLens {commands: [!View {at: 30}]}", r"flight.commands\[0\].at"),
         ("flight: !ThroughTheLens {commands: [!View {at: 3, zoom: 50}]}", r"flight.commands\[0\].zoom"),
         ("perception: {detector: !BlazePoseDetector {mode: tiny}}", "perception.detector.mode"),

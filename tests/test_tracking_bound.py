@@ -8,7 +8,11 @@ centripetal acceleration r w^2 <= amax), so the error is R - r once the start is
 import numpy as np
 import pytest
 
-from ttl_drake.planning.tracking_bound import best_possible_tracking
+from ttl_drake.planning.tracking_bound import (
+    best_causal_reference,
+    best_possible_tracking,
+    causal_reference_tracking,
+)
 
 
 def _circle(radius, rate, duration=60.0):
@@ -42,3 +46,48 @@ def test_bad_input_is_named():
         best_possible_tracking(t, d, 0.0, 1.0)
     with pytest.raises(ValueError, match="fewer than 3"):
         best_possible_tracking(t[:3], d[:3], 1.5, 1.0)
+
+
+# ------------------------------------------------- the causal reference (a saturated PD follower)
+
+
+def test_the_causal_reference_follows_a_reachable_line_exactly():
+    t = np.arange(0.0, 10.0, 0.1)
+    line = np.column_stack([1.2 * t, 0.3 * t, np.ones_like(t)])
+    assert causal_reference_tracking(t, line, 1.5, 1.0, 1.0, 1.4).max() < 1e-9
+
+
+def test_the_causal_reference_falls_behind_a_line_faster_than_vmax():
+    # 2 m/s against vmax 1.5 m/s, starting on it: the gap opens at 0.5 m/s from the start (the
+    # first 10 ms step already clips the speed), so the error at time t is 0.5 t.
+    t = np.arange(0.0, 10.0, 0.1)
+    line = np.column_stack([2.0 * t, np.zeros_like(t), np.ones_like(t)])
+    errors = causal_reference_tracking(t, line, 1.5, 1.0, 1.0, 1.4)
+    np.testing.assert_allclose(errors, 0.5 * t, atol=1e-9)
+
+
+def test_the_causal_reference_lags_a_circle_as_a_linear_second_order_system():
+    # Within the limits the error e = d - p obeys e'' + kd e' + kp e = d'': on a circle of radius
+    # R at rate w its steady amplitude is R w^2 / |kp - w^2 + i kd w| (hand: 0.3143 m here).
+    R, w, kp, kd = 3.5, 0.3, 1.0, 1.4
+    t = np.arange(0.0, 60.0, 0.01)
+    circle = np.column_stack([R * np.cos(w * t), R * np.sin(w * t), np.full_like(t, 2.0)])
+    velocity = np.column_stack([-R * w * np.sin(w * t), R * w * np.cos(w * t), np.zeros_like(t)])
+    errors = causal_reference_tracking(t, circle, 1.5, 1.0, kp, kd, desired_velocity=velocity)
+    expected = R * w**2 / abs(kp - w**2 + 1j * kd * w)
+    assert expected == pytest.approx(0.3143, abs=1e-4)
+    assert np.median(errors[t > 30.0]) == pytest.approx(expected, rel=0.01)
+
+
+def test_the_best_causal_reference_is_no_better_than_the_floor_and_names_bad_input():
+    # Knowing only the present cannot beat knowing the future (the floor), on the speed-limited
+    # circle of the floor's test; and the gains it reports give the errors it reports.
+    t, d = _circle(3.5, 0.6, 30.0)
+    errors, (kp, kd) = best_causal_reference(t, d, 1.5, 1.0)
+    floor = best_possible_tracking(t, d, 1.5, 1.0)
+    assert errors[t > 15.0].mean() >= np.median(floor) - 0.01
+    np.testing.assert_array_equal(errors, causal_reference_tracking(t, d, 1.5, 1.0, kp, kd))
+    with pytest.raises(ValueError, match="finite"):
+        causal_reference_tracking(t, np.where(t[:, None] > 0.5, np.nan, d), 1.5, 1.0, 1.0, 1.0)
+    with pytest.raises(ValueError, match="positive"):
+        causal_reference_tracking(t, d, 1.5, 1.0, 0.0, 1.0)

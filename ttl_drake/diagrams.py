@@ -401,7 +401,7 @@ def _AddPipeline(
                 offset=times["viewpoint"][0],
                 mount_offset=scenario.gimbal.mount_offset,
                 lookahead=f.tracking_lookahead,
-                moving_goal=f.tracking_moving_goal,
+                moving_goal=f.tracking_moving_goal or bool(f.tracking_intercept_horizons),
                 max_request_step=f.tracking_max_request_step,
                 # Half a poll after the UI's latch, so the click is seen at once.
                 command_period=poll,
@@ -436,6 +436,7 @@ def _AddPipeline(
                 max_speed=f.max_speed, max_acceleration=f.max_acceleration, min_altitude=f.min_altitude
             ),
             min_distance=f.min_distance,
+            intercept_horizons=tuple(f.tracking_intercept_horizons),
         )
         planner = builder.AddNamedSystem(
             "trajectory_planner",

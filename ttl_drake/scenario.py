@@ -211,6 +211,11 @@ class ThroughTheLens:
     # its braking distance past the view.
     tracking_lookahead: float = _bounded(0.6, 0.0, 3.0)
     tracking_moving_goal: bool = False
+    # Tracking plans reach their (moving) request in the shortest of these times [s] the limits
+    # allow, instead of the limits' own trapezoid timing (see PlannerConfig.intercept_horizons);
+    # implies tracking_moving_goal. Empty: off (Table II: walk and slow dance better, the dance
+    # worse; numbers in PlannerConfig).
+    tracking_intercept_horizons: list[float] = field(default_factory=list, metadata={"range": (0.2, 10.0)})
     # A tracking request moves at most this far from the last one [m]: the estimate's noise
     # does not make the flight jump about. At the paper's 4.6 Hz, 0.3 m lets the requests follow
     # a viewpoint at up to 1.4 m/s (0.2 m: 0.9 m/s, too slow for a subject turning 15 deg/s

@@ -953,7 +953,9 @@ def plan_min_snap(
             braking distance at ``t = |v| / a`` (``a`` the timing acceleration; the segment is
             timed with the others, so it lasts about t, longer after stretches). It still ends at rest,
             a plan nobody replaces stops by itself, and every limit is checked over the braking
-            too. None or zero: arrive at rest. Not with ``segment_times``.
+            too. None or zero: arrive at rest. With ``segment_times`` (which then time the segments
+            up to the goal: an intercept, the goal reached at a chosen time) the braking segment's
+            time is appended to them.
     """
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
@@ -966,14 +968,16 @@ def plan_min_snap(
     moving_goal = goal_velocity is not None and bool(np.any(goal_velocity))
     if moving_goal:
         goal_velocity = np.asarray(goal_velocity, dtype=float).reshape(NUM_DIMS)
-        if segment_times is not None or not np.all(np.isfinite(goal_velocity)):
-            raise ValueError("a goal velocity must be finite, and its braking segment is timed here")
+        if not np.all(np.isfinite(goal_velocity)):
+            raise ValueError(f"a goal velocity must be finite, got {goal_velocity}")
         braking = max(
             float(np.linalg.norm(goal_velocity[:3]))
             / (limits.timing_acceleration_fraction * limits.max_acceleration),
             limits.min_segment_time,
         )
         waypoints = np.vstack([waypoints, waypoints[-1] + 0.5 * braking * goal_velocity])
+        if segment_times is not None:  # the given times reach the goal; the braking is timed here
+            segment_times = np.append(np.asarray(segment_times, dtype=float), braking)
     # A millimetre above the floor: the solver's ~1e-6 m errors must not dip a waypoint below it.
     waypoints[1:, 2] = np.maximum(waypoints[1:, 2], limits.min_altitude + _ALTITUDE_MARGIN)
     if segment_times is None:

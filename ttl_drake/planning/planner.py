@@ -49,6 +49,15 @@ class PlannerConfig:
             EqConstrainedQP, a Cholesky solve), "clarabel" (the same program given to
             ClarabelSolver: as fast) or "kkt" (the numpy KKT of the full form; the tests check all
             three agree).
+        intercept_horizons: for a moving goal, the times [s] to reach it in, tried shortest
+            first (each with its ``max_iterations`` stretches); the first feasible one is flown,
+            and if none is, the limits' own timing. Empty: always the limits' timing. Why: a
+            tracking plan is replaced a frame later, so only its first fraction of a second is
+            ever flown; timed by the trapezoids to a goal metres away, that fraction is the slow
+            start of a long bell-shaped profile, and the drone never speeds up. Off by default:
+            on Table II, (0.5, 1, 2) s tracked the walk and the slow dance better (0.09 -> 0.08,
+            0.34 -> 0.31 m) but the dance worse (1.26 -> 1.44 m: its viewpoint reverses, and a
+            plan passing the request at speed carries the drone past).
     """
 
     limits: KinematicLimits = field(default_factory=KinematicLimits)
@@ -61,6 +70,7 @@ class PlannerConfig:
     max_iterations: int = 5
     time_scale: float = 1.2
     solver: str = "program"
+    intercept_horizons: tuple[float, ...] = ()
 
 
 def hover_trajectory(position, yaw: float, start_time: float) -> PiecewisePolynomial:
@@ -100,7 +110,8 @@ def plan_viewpoint(
     Yaw goes linearly in the waypoints' arc fraction from the commanded yaw to the request's yaw
     unwrapped to be nearest it. A request with a velocity (a moving goal) is passed at that
     velocity, capped at the timing speed (``timing_speed_fraction`` of ``max_speed``: a viewpoint
-    faster than the drone may fly can only be followed that fast), then braked to rest.
+    faster than the drone may fly can only be followed that fast), then braked to rest; with
+    ``config.intercept_horizons`` it is reached in the shortest of them that is feasible.
     """
     p_now, yaw_now = commanded[0, :3], float(commanded[0, 3])
     p_des = np.asarray(request.camera_position_W, dtype=float)
@@ -124,11 +135,7 @@ def plan_viewpoint(
     speed = float(np.linalg.norm(velocity))
     if speed > cap:
         velocity = velocity * (cap / speed)
-    return plan_min_snap(
-        waypoints,
-        commanded[1:],
-        t,
-        config.limits,
+    options = dict(
         goal_velocity=np.append(velocity, 0.0) if speed > 0.0 else None,
         degree=config.degree,
         continuity=config.continuity,
@@ -138,6 +145,15 @@ def plan_viewpoint(
         time_scale=config.time_scale,
         solver=config.solver,
     )
+    if speed > 0.0 and config.intercept_horizons:
+        lengths = np.linalg.norm(np.diff(waypoints[:, :3], axis=0), axis=1)
+        share = lengths / lengths.sum() if lengths.sum() > 1e-9 else np.full(len(lengths), 1.0 / len(lengths))
+        for horizon in sorted(config.intercept_horizons):
+            times = np.maximum(horizon * share, config.limits.min_segment_time)
+            result = plan_min_snap(waypoints, commanded[1:], t, config.limits, segment_times=times, **options)
+            if result.feasible:
+                return result
+    return plan_min_snap(waypoints, commanded[1:], t, config.limits, **options)
 
 
 def _prefix(trajectory: PiecewisePolynomial, t: float, t_switch: float) -> PiecewisePolynomial:

@@ -7,6 +7,13 @@ followed by anything. ``best_possible_tracking`` measures the second part: the t
 perfect knowledge of the whole future path that minimizes the mean distance, subject only to
 |v| <= vmax and |a| <= amax. It is a second-order cone program (sum of norms, norm bounds on the
 finite differences), solved with Drake's MathematicalProgram.
+
+The floor knows the future; no camera does. ``causal_reference_tracking`` is the other reference:
+a follower that knows only the present, the desired viewpoint's position and velocity at each
+instant with no delay at all, and flies a saturated PD law within the same limits
+(``best_causal_reference`` takes the best of a small grid of gains). A system between the two is
+limited by what it cannot know, not by how it plans; one above the causal reference loses to its
+own latency and noise.
 """
 
 from __future__ import annotations
@@ -69,3 +76,73 @@ def best_possible_tracking(
     if not result.is_success():
         raise RuntimeError(f"the tracking bound's program failed: {result.get_solution_result()}")
     return np.linalg.norm(result.GetSolution(x) - d, axis=1)
+
+
+def causal_reference_tracking(
+    times: np.ndarray,
+    desired: np.ndarray,
+    v_max: float,
+    a_max: float,
+    kp: float,
+    kd: float,
+    desired_velocity: np.ndarray | None = None,
+    dt: float = 0.01,
+) -> np.ndarray:
+    """Distances [m] between ``desired`` and a causal follower, at the sample times.
+
+    The follower is a double integrator: acceleration ``kp (d - p) + kd (v_d - v)`` clipped to
+    ``a_max`` in norm, speed clipped to ``v_max``, integrated every ``dt`` (semi-implicit Euler).
+    Between samples it sees the last sample extrapolated at its velocity. It starts on the path
+    with the path's velocity.
+
+    Args:
+        times, desired: (N,), (N, 3) as ``best_possible_tracking``.
+        kp [1/s^2], kd [1/s]: the PD gains.
+        desired_velocity: (N, 3) the path's velocity; None: backward differences (causal: the
+            velocity at a sample uses no later sample).
+    Raises:
+        ValueError: on non-finite input, fewer than 2 samples or non-positive limits or gains.
+    """
+    times, desired = np.asarray(times, float), np.asarray(desired, float)
+    if desired.shape != (len(times), 3) or len(times) < 2:
+        raise ValueError(f"need times (N,) and desired (N, 3), N >= 2, got {times.shape} and {desired.shape}")
+    if not (np.all(np.isfinite(times)) and np.all(np.isfinite(desired))):
+        raise ValueError("times and desired must be finite")
+    if not (v_max > 0 and a_max > 0 and kp > 0 and kd > 0 and dt > 0):
+        raise ValueError(f"limits, gains and dt must be positive, got {v_max}, {a_max}, {kp}, {kd}, {dt}")
+    if desired_velocity is None:
+        step = np.diff(desired, axis=0) / np.diff(times)[:, None]
+        velocity = np.vstack([step[:1], step])
+    else:
+        velocity = np.asarray(desired_velocity, float).reshape(desired.shape)
+    p, v = desired[0].copy(), velocity[0].copy()
+    errors = np.zeros(len(times))
+    t = times[0]
+    for i in range(len(times)):
+        errors[i] = np.linalg.norm(p - desired[i])
+        end = times[i + 1] if i + 1 < len(times) else t
+        while t < end - 1e-12:
+            h = min(dt, end - t)
+            goal = desired[i] + velocity[i] * (t - times[i])
+            a = kp * (goal - p) + kd * (velocity[i] - v)
+            a *= min(1.0, a_max / max(float(np.linalg.norm(a)), 1e-12))
+            v = v + h * a
+            v *= min(1.0, v_max / max(float(np.linalg.norm(v)), 1e-12))
+            p = p + h * v
+            t += h
+    return errors
+
+
+def best_causal_reference(
+    times: np.ndarray, desired: np.ndarray, v_max: float, a_max: float
+) -> tuple[np.ndarray, tuple[float, float]]:
+    """``causal_reference_tracking`` with the gains, of a grid (natural frequency 0.5 to 3 rad/s,
+    damping 0.7 or 1), that give the smallest mean error; returns (errors, (kp, kd))."""
+    best = None
+    for omega in (0.5, 0.75, 1.0, 1.5, 2.0, 3.0):
+        for zeta in (0.7, 1.0):
+            kp, kd = omega**2, 2.0 * zeta * omega
+            errors = causal_reference_tracking(times, desired, v_max, a_max, kp, kd)
+            if best is None or errors.mean() < best[0].mean():
+                best = (errors, (kp, kd))
+    return best
