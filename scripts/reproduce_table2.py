@@ -21,8 +21,12 @@ size when tracking started.
 
     python scripts/reproduce_table2.py [--duration 40] [--detector projected|blazepose]
         [--raw-fixes] [--moving-goal] [--lookahead 0.6] [--intercept 0.5 1 2] [--out runs/table2]
-        [--address auto]
+        [--dance-clips CORPUS/acrnn_*.npz] [--address auto]
         [--workers N]
+
+The paper's dance clip is not named; ``--dance-clips`` adds any converted clips (e.g. the fetched
+corpus's ACRNN salsas and Indian dances) as more dance rows, each at the paper's dance ASDV, and
+prints their median.
 
 The three simulations run on Ray (ttl_drake.sweeps; OUT/trials.csv holds one row per motion and
 settings, and a rerun only runs what it does not hold).
@@ -52,6 +56,18 @@ def _walk_clip_speed() -> float:
     return root_speed(load_clip(WALK_CLIP))
 
 
+DANCE_CLIP = "acrnn_salsa_01"
+
+
+def base_motion(motion: str) -> str:
+    """The Table II row a motion belongs to: "dance @ <clip.npz>" (``--dance-clips``) is a dance."""
+    return "dance" if motion.startswith("dance @ ") else motion
+
+
+def motion_label(motion: str) -> str:
+    return f"dance {Path(motion.split(' @ ', 1)[1]).stem}" if " @ " in motion else motion
+
+
 def motion_text(motion: str, k: float) -> str:
     if motion == "walk":
         return (
@@ -62,8 +78,9 @@ def motion_text(motion: str, k: float) -> str:
         return (
             f"clip: acrnn_salsa_01\n  speed: {0.5 * k:.4f}\n  path: !Turning {{yaw_rate_deg: {4.0 * k:.4f}}}"
         )
+    clip = motion.split(" @ ", 1)[1] if " @ " in motion else DANCE_CLIP
     playback, turning = min(1.0 * k, 5.0), 9.0 * k
-    return f"clip: acrnn_salsa_01\n  speed: {playback:.4f}\n  path: !Turning {{yaw_rate_deg: {turning:.4f}}}"
+    return f"clip: {clip}\n  speed: {playback:.4f}\n  path: !Turning {{yaw_rate_deg: {turning:.4f}}}"
 
 
 TRACK_AT = 8.0
@@ -123,7 +140,7 @@ def causal_reference(times: np.ndarray, desired: np.ndarray) -> float:
 
 def speed_factor(motion: str, duration: float, tolerance: float = 0.03) -> tuple[float, float]:
     """The factor k whose true ASDV is within ``tolerance`` of the paper's (bisection in log k)."""
-    goal = PAPER[motion][0]
+    goal = PAPER[base_motion(motion)][0]
     lo, hi = 0.05, 5.0
     for _ in range(30):
         k = math.sqrt(lo * hi)
@@ -271,6 +288,14 @@ def main():
         help="tracking plans reach their request in the shortest feasible of these horizons [s], e.g. 0.5 1 2"
         " (implies --moving-goal; default: the limits' own timing)",
     )
+    parser.add_argument(
+        "--dance-clips",
+        nargs="*",
+        default=[],
+        metavar="CLIP.npz",
+        help="more dances, each a row at the paper's dance ASDV (clips converted by import_mocap.py, e.g."
+        " the ACRNN salsas and Indian dances of the fetched corpus): the paper's dance clip is not known",
+    )
     parser.add_argument("--address", default=None, help="a Ray cluster (e.g. auto)")
     parser.add_argument("--workers", type=int, default=None)
     args = parser.parse_args()
@@ -279,10 +304,18 @@ def main():
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print("choosing each motion's speed so its true ASDV is the paper's ...", flush=True)
+    for clip in args.dance_clips:
+        if not Path(clip).is_file():
+            raise SystemExit(f"--dance-clips: no clip file {clip}")
+    motions = [*PAPER, *(f"dance @ {Path(clip).resolve()}" for clip in args.dance_clips)]
     factors = {}
-    for motion in PAPER:
+    for motion in motions:
         factors[motion] = speed_factor(motion, args.duration)
-        print(f"  {motion}: speed factor {factors[motion][0]:.3f}, true ASDV {factors[motion][1]:.3f} m/s")
+        print(
+            f"  {motion_label(motion)}: speed factor {factors[motion][0]:.3f},"
+            f" true ASDV {factors[motion][1]:.3f} m/s",
+            flush=True,
+        )
     configs = [
         {
             "motion": m,
@@ -294,7 +327,7 @@ def main():
             "lookahead": args.lookahead,
             "intercept": " ".join(f"{h:g}" for h in args.intercept),
         }
-        for m in PAPER
+        for m in motions
     ]
     print(f"{len(configs)} simulations of {args.duration:g} s ...", flush=True)
     rows = run_sweep(
@@ -331,17 +364,28 @@ def main():
         f" {'floor':>5s} {'true':>5s} | {'causal':>6s} {'true':>5s} {'>vmax':>5s} | {'centre off':>10s}"
         f" {'size err':>8s}"
     )
-    for motion in PAPER:
+    for motion in motions:
         r = results[motion]
-        paper_asdv, paper_error = PAPER[motion]
+        paper_asdv, paper_error = PAPER[base_motion(motion)]
         print(
-            f"{motion:30s} {r['true_asdv_mps']:9.2f} {r['asdv_mps']:6.2f} {r['tracking_error_m']:6.2f} "
-            f"{TARGET[motion]:6.2f} {paper_error:6.2f} | "
+            f"{motion_label(motion)[:30]:30s} {r['true_asdv_mps']:9.2f} {r['asdv_mps']:6.2f} "
+            f"{r['tracking_error_m']:6.2f} {TARGET[base_motion(motion)]:6.2f} {paper_error:6.2f} | "
             f"{r['tracking_floor_m']:5.2f} {r['true_path_floor_m']:5.2f} | "
             f"{r['causal_reference_m']:6.2f} {r['true_path_causal_reference_m']:5.2f} "
             f"{r['true_path_time_over_vmax_pct']:4.0f}% | "
             f"{r['image_centre_offset_median_pct']:9.1f}% "
             f"{r['apparent_size_error_median_pct']:7.1f}%"
+        )
+    dances = [results[m] for m in motions if base_motion(m) == "dance"]
+    if len(dances) > 1:
+        med = {
+            key: float(np.median([r[key] for r in dances]))
+            for key in ("tracking_error_m", "causal_reference_m")
+        }
+        print(
+            f"{len(dances)} dances: median error {med['tracking_error_m']:.2f} m, median causal reference"
+            f" {med['causal_reference_m']:.2f} m (own path); under the 0.35 m target:"
+            f" {sum(r['tracking_error_m'] <= 0.35 for r in dances)}"
         )
     print("(paper ASDV: " + ", ".join(f"{m} {a:.2f}" for m, (a, _) in PAPER.items()) + " m/s)")
     print(

@@ -287,3 +287,19 @@ def test_clips_command_names_source_and_licence(capsys):
     assert "cyun9601/CMU-MOCAP-Data" in entry[1] and "not resold" in entry[2] and "subject 02" in entry[2]
     assert main(["clips", "--bodies"]) == 0
     assert "cmubvh013" in capsys.readouterr().out
+
+
+def test_a_scenario_clip_may_be_a_converted_file_anywhere(tmp_path):
+    # The corpus's clips are not shipped: a scenario names their file (here a copy of a shipped
+    # clip, which must give exactly that clip), and a missing file is named.
+    from ttl_drake.motion.clips import MOTIONS_DIR
+
+    copy = tmp_path / "corpus" / "my_walk.npz"
+    copy.parent.mkdir()
+    copy.write_bytes((MOTIONS_DIR / "walk.npz").read_bytes())
+    by_name = make_subject_clip(SubjectSpec(clip="walk", height=1.7))
+    by_file = make_subject_clip(SubjectSpec(clip=str(copy), height=1.7))
+    np.testing.assert_array_equal(by_file.positions, by_name.positions)
+    missing = tmp_path / "corpus" / "nothing.npz"
+    with pytest.raises(FileNotFoundError, match="nothing.npz"):
+        make_subject_clip(SubjectSpec(clip=str(missing)))

@@ -120,7 +120,8 @@ class WalkPath:
 
 @dataclass(kw_only=True)
 class SubjectSpec:
-    # Motion clip in models/motions/ (see `ttl-drake clips`).
+    # Motion clip in models/motions/ (see `ttl-drake clips`), or the path of a clip .npz converted
+    # by scripts/import_mocap.py (the fetched corpus).
     clip: str = "dance_b"
     # Whose proportions: a body of models/bodies/bodies.json (`ttl-drake clips --bodies`), e.g.
     # "cmu02"; the clip is re-posed onto it. Empty: the clip's own body.

@@ -2,13 +2,23 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ttl_drake import skeleton as sk
 from ttl_drake.geometry import rotation_z
 from ttl_drake.motion.bodies import load_body, repose
-from ttl_drake.motion.clips import MotionClip, in_place, load_clip, retarget_height, root_speed, sample
+from ttl_drake.motion.clips import (
+    MotionClip,
+    in_place,
+    load_clip,
+    load_clip_file,
+    retarget_height,
+    root_speed,
+    sample,
+)
 from ttl_drake.scenario import Native, Standing, SubjectSpec, Turning, WalkPath
 
 
@@ -46,7 +56,8 @@ class RootPath:
 def make_subject_clip(subject: SubjectSpec) -> MotionClip:
     """The scenario's clip on the subject's body at its height, in place unless the path keeps its
     root motion."""
-    clip = load_clip(subject.clip)
+    # A name is a shipped clip; a path ending in .npz is any converted clip (the mocap corpus).
+    clip = load_clip_file(Path(subject.clip)) if subject.clip.endswith(".npz") else load_clip(subject.clip)
     if subject.body:
         clip = repose(clip, load_body(subject.body))
     clip = retarget_height(clip, subject.height)
