@@ -262,6 +262,32 @@ def run(args):
     }
 
 
+def plot_dances(dances: dict[str, dict], path: Path) -> None:
+    """Each dance's tracking error against its causal reference (own path) and its floor: how far
+    the system is from what knowing the present (or the future) allows."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted(dances.items(), key=lambda item: item[1]["causal_reference_m"])
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.28 * len(rows) + 2.0), 4.0))
+    ax.bar(x, [r["tracking_error_m"] for _, r in rows], color="tab:red", label="system")
+    ax.plot(x, [r["causal_reference_m"] for _, r in rows], "ko", label="causal reference (no delay)")
+    floors = [r["tracking_floor_m"] for _, r in rows]
+    ax.plot(x, floors, "k_", markersize=12, label="floor (knows the future)")
+    ax.axhline(TARGET["dance"], color="tab:green", linestyle="--", label=f"target {TARGET['dance']:.2f} m")
+    ax.axhline(PAPER["dance"][1], color="tab:blue", linestyle=":", label=f"paper {PAPER['dance'][1]:.2f} m")
+    ax.set_xticks(x, [motion_label(m).removeprefix("dance ") for m, _ in rows], rotation=90, fontsize=7)
+    ax.set_ylabel("mean tracking error [m]")
+    ax.set_title("Table II dances at the paper's ASDV (1.04 m/s), sorted by the causal reference")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main():
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -376,8 +402,11 @@ def main():
             f"{r['image_centre_offset_median_pct']:9.1f}% "
             f"{r['apparent_size_error_median_pct']:7.1f}%"
         )
-    dances = [results[m] for m in motions if base_motion(m) == "dance"]
+    # The shipped salsa is also one of the corpus's: count it once.
+    dance_rows = {m: results[m] for m in motions if m.startswith("dance @ ")} or {"dance": results["dance"]}
+    dances = list(dance_rows.values())
     if len(dances) > 1:
+        plot_dances(dance_rows, out / "dances.png")
         med = {
             key: float(np.median([r[key] for r in dances]))
             for key in ("tracking_error_m", "causal_reference_m")
@@ -402,7 +431,7 @@ def main():
             {"detector": args.detector, "subject_filter": not args.raw_fixes, "results": results}, indent=2
         )
     )
-    print(f"\n(details: {out}/table2.json)")
+    print(f"\n(details: {out}/table2.json" + (f", {out}/dances.png)" if len(dances) > 1 else ")"))
 
 
 if __name__ == "__main__":
