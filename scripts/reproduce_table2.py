@@ -20,8 +20,8 @@ subject's offset from the image centre (% of the image height) and its apparent 
 size when tracking started.
 
     python scripts/reproduce_table2.py [--duration 40] [--detector projected|blazepose]
-        [--raw-fixes] [--moving-goal] [--lookahead 0.6] [--intercept 0.5 1 2] [--out runs/table2]
-        [--dance-clips CORPUS/acrnn_*.npz] [--address auto]
+        [--raw-fixes] [--moving-goal] [--lookahead 0.6] [--intercept 0.5 1 2] [--no-follower]
+        [--out runs/table2] [--dance-clips CORPUS/acrnn_*.npz] [--address auto]
         [--workers N]
 
 The paper's dance clip is not named; ``--dance-clips`` adds any converted clips (e.g. the fetched
@@ -160,6 +160,7 @@ def scenario_text(
     moving_goal: bool = False,
     lookahead: float = 0.6,
     intercept: str = "",
+    follower: bool = True,
 ) -> str:
     """The scenario of one motion; ``intercept``: the planner's intercept horizons [s], space
     separated ("" for the limits' own timing)."""
@@ -184,6 +185,7 @@ flight: !ThroughTheLens
   min_distance: 2.0
   tracking_moving_goal: {str(moving_goal).lower()}
   tracking_intercept_horizons: {horizons}
+  tracking_follower: {str(follower).lower()}
   tracking_lookahead: {lookahead}
   commands: [!Track {{at: {TRACK_AT}}}]
 output: {{video: false}}
@@ -193,18 +195,20 @@ output: {{video: false}}
 def table2_trial(config: dict, context=None) -> dict:
     """One motion's simulation (a sweep trial: ``ttl_drake.sweeps``); the metrics of ``run``."""
     keys = ("motion", "speed_factor", "duration", "detector", "subject_filter", "moving_goal", "lookahead")
-    keys += ("intercept",)
+    keys += ("intercept", "follower")
     return run(tuple(config[key] for key in keys))[1]
 
 
 def run(args):
-    motion, k, duration, detector, subject_filter, moving_goal, lookahead, intercept = args
+    motion, k, duration, detector, subject_filter, moving_goal, lookahead, intercept, follower = args
     from ttl_drake.geometry import rotation_z
     from ttl_drake.scenario import LoadScenario
     from ttl_drake.simulate import run_simulation
 
     scenario = LoadScenario(
-        data=scenario_text(motion, k, duration, detector, subject_filter, moving_goal, lookahead, intercept)
+        data=scenario_text(
+            motion, k, duration, detector, subject_filter, moving_goal, lookahead, intercept, follower
+        )
     )
     with tempfile.TemporaryDirectory() as out:
         summary = run_simulation(scenario, out, progress=False)
@@ -322,6 +326,12 @@ def main():
         help="more dances, each a row at the paper's dance ASDV (clips converted by import_mocap.py, e.g."
         " the ACRNN salsas and Indian dances of the fetched corpus): the paper's dance clip is not known",
     )
+    parser.add_argument(
+        "--no-follower",
+        dest="follower",
+        action="store_false",
+        help="tracking plans without the follower timing (FollowerTiming, the default): the limits' timing",
+    )
     parser.add_argument("--address", default=None, help="a Ray cluster (e.g. auto)")
     parser.add_argument("--workers", type=int, default=None)
     args = parser.parse_args()
@@ -352,6 +362,7 @@ def main():
             "moving_goal": args.moving_goal,
             "lookahead": args.lookahead,
             "intercept": " ".join(f"{h:g}" for h in args.intercept),
+            "follower": args.follower,
         }
         for m in motions
     ]
@@ -377,8 +388,11 @@ def main():
         speeds = np.linalg.norm(np.gradient(true_path[1], true_path[0], axis=0), axis=1)
         results[motion]["true_path_time_over_vmax_pct"] = 100 * float(np.mean(speeds > V_MAX))
     filtered = "raw fixes (paper)" if args.raw_fixes else "subject filter"
-    filtered += ", moving goal" if args.moving_goal or args.intercept else ", plans end at rest"
+    moving = args.moving_goal or args.intercept or args.follower
+    filtered += ", moving goal" if moving else ", plans end at rest"
     filtered += f", lookahead {args.lookahead:g} s"
+    if args.follower:
+        filtered += ", follower timing"
     if args.intercept:
         filtered += ", intercept in " + " / ".join(f"{h:g}" for h in args.intercept) + " s"
     print(

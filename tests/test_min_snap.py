@@ -31,9 +31,11 @@ from ttl_drake.planning.min_snap import (
     trajectory_from_coefficients,
 )
 from ttl_drake.planning.planner import (
+    FollowerTiming,
     PlannerConfig,
     TrajectoryPlanner,
     commanded_state,
+    follower_waypoints,
     hover_trajectory,
     nearest_yaw,
     plan_viewpoint,
@@ -605,6 +607,56 @@ def test_a_tracking_request_is_intercepted_in_the_shortest_feasible_horizon():
     )
     fallback = plan_viewpoint(commanded, 0.0, far, PlannerConfig(intercept_horizons=(0.5,)))
     assert fallback.feasible and fallback.segment_times[:-1].sum() > 6.0 / 1.5  # the last: braking
+
+
+PAPER_LIMITS = KinematicLimits(max_speed=1.5, max_acceleration=1.0)
+
+
+def test_a_follower_shaped_plan_accelerates_at_once_towards_a_viewpoint_running_away():
+    # Hovering, the viewpoint 6 m ahead running away at 0.8 m/s: the follower's acceleration is
+    # saturated at a = 0.4 x 1.0 m/s^2 for the whole 2 s (its PD term stays above 14 m/s^2; 1.2
+    # m/s, its speed cap, is reached only at 3 s), so by hand its knots are x = a h^2 n (n + 1) / 2
+    # after n semi-implicit Euler steps of h = 20 ms (0.052 m at 0.5 s) and it ends at a t =
+    # 0.8 m/s. The plan passes them at those times, and leaves faster than the limits' timing to
+    # the same request. (From rest the min-snap ramps up the acceleration the follower takes at
+    # once and overshoots it about 2x: with the default 0.5 this plan peaks at 1.05 m/s^2 and the
+    # planner falls back to the limits' timing.)
+    commanded = np.zeros((4, 4))
+    commanded[0, :3] = [0.0, 0.0, 2.0]
+    request = ViewpointRequest(
+        np.array([6.0, 0.0, 2.0]), 0.0, np.array([6.0, -4.0, 1.0]), 0, 0.0, np.array([0.8, 0.0, 0.0]), 0.0
+    )
+    timing = FollowerTiming(acceleration_fraction=0.4)
+    knots, end_velocity = follower_waypoints(commanded, 0.0, request, PAPER_LIMITS, timing)
+    t = np.array([0.0, 0.5, 1.0, 1.5, 2.0])
+    n = np.round(t / timing.step)
+    np.testing.assert_allclose(knots[:, 0], 0.4 * timing.step**2 * n * (n + 1) / 2, atol=1e-9)
+    np.testing.assert_allclose(knots[:, 1:], np.tile([0.0, 2.0], (5, 1)), atol=1e-12)
+    np.testing.assert_allclose(end_velocity, [0.8, 0.0, 0.0], atol=1e-9)
+    config = PlannerConfig(limits=PAPER_LIMITS, follower=timing)
+    result = plan_viewpoint(commanded, 0.0, request, config)
+    assert result.feasible, result.reason
+    np.testing.assert_allclose(result.segment_times[:4], 0.5)
+    for k in range(5):
+        np.testing.assert_allclose(result.trajectory.value(t[k]).ravel()[:3], knots[k], atol=1e-7)
+    timed = plan_viewpoint(commanded, 0.0, request, PlannerConfig(limits=PAPER_LIMITS))
+    assert timed.feasible
+    assert result.trajectory.value(1.0)[0, 0] > 2 * timed.trajectory.value(1.0)[0, 0]
+
+
+def test_a_follower_riding_with_its_viewpoint_flies_the_viewpoints_line():
+    # Cruising east at 1 m/s on the viewpoint, which moves east at 1 m/s: the follower's error is
+    # zero throughout, so its knots are the cruise line and so is the plan (within 1 mm, as the
+    # intercept's: the braking after the goal bends it slightly).
+    commanded = commanded_state(_cruising(1.0), 2.0)
+    request = ViewpointRequest(
+        np.array([2.6, 0.0, 2.0]), 0.0, np.array([2.0, -4.0, 1.0]), 0, 2.0, np.array([1.0, 0, 0]), 2.6
+    )
+    config = PlannerConfig(limits=PAPER_LIMITS, follower=FollowerTiming())
+    result = plan_viewpoint(commanded, 2.0, request, config)
+    assert result.feasible, result.reason
+    for t in (2.25, 2.5, 3.0, 4.0):
+        np.testing.assert_allclose(result.trajectory.value(t).ravel()[:3], [t, 0.0, 2.0], atol=1e-3)
 
 
 # ---------------------------------------------------------------- planner: LeafSystem in isolation

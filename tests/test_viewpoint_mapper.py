@@ -175,7 +175,8 @@ def test_tracking_moves_the_view_with_the_subject():
 def test_tracking_requests_carry_the_viewpoints_velocity_and_lead_it(moving_goal):
     """A subject walking north at 0.5 m/s without turning: its view moves at the same velocity.
     After 3.5 s (the velocity filter's 0.8 s time constant: 1.3 % left) a request is the view
-    0.6 s ahead (the lookahead) and carries (0, 0.5, 0) m/s, or nothing with moving_goal off."""
+    0.6 s ahead (the lookahead) and carries (0, 0.5, 0) m/s and the time it is there, or nothing
+    with moving_goal off."""
     dut, context = _setup(command=UserCommand("track", command_id=0), moving_goal=moving_goal)
     simulator = Simulator(dut, context)
     simulator.AdvanceTo(0.35)
@@ -196,6 +197,11 @@ def test_tracking_requests_carry_the_viewpoints_velocity_and_lead_it(moving_goal
     )
     expected = velocity if moving_goal else np.zeros(3)
     np.testing.assert_allclose(last.camera_velocity_W, expected, atol=0.02)
+    # And when the viewpoint is at the request: the lookahead after issuing it.
+    if moving_goal:
+        assert last.position_time == pytest.approx(last.time + 0.6)
+    else:
+        assert np.isnan(last.position_time)
 
 
 def test_tracking_requests_step_at_most_the_limit_and_then_arrive():

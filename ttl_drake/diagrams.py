@@ -54,7 +54,7 @@ from ttl_drake.planning.commands import ScriptedUserCommands
 from ttl_drake.planning.messages import PlanStatus, ViewpointRequest
 from ttl_drake.planning.min_snap import KinematicLimits
 from ttl_drake.planning.orbit import orbit_trajectory
-from ttl_drake.planning.planner import PlannerConfig, TrajectoryPlanner
+from ttl_drake.planning.planner import FollowerTiming, PlannerConfig, TrajectoryPlanner
 from ttl_drake.planning.viewpoint import ViewpointLimits
 from ttl_drake.planning.viewpoint_mapper import MapperState, ViewpointMapper
 from ttl_drake.recording import AbstractLogger, CameraVideoWriter
@@ -397,11 +397,14 @@ def _AddPipeline(
                 limits,
                 f.init_displacement,
                 f.init_start,
-                f.tracking_replan_distance,
+                # A follower-shaped plan is good for its first knots only: a request every frame.
+                0.0 if f.tracking_follower else f.tracking_replan_distance,
                 offset=times["viewpoint"][0],
                 mount_offset=scenario.gimbal.mount_offset,
                 lookahead=f.tracking_lookahead,
-                moving_goal=f.tracking_moving_goal or bool(f.tracking_intercept_horizons),
+                moving_goal=f.tracking_moving_goal
+                or bool(f.tracking_intercept_horizons)
+                or f.tracking_follower,
                 max_request_step=f.tracking_max_request_step,
                 # Half a poll after the UI's latch, so the click is seen at once.
                 command_period=poll,
@@ -437,6 +440,7 @@ def _AddPipeline(
             ),
             min_distance=f.min_distance,
             intercept_horizons=tuple(f.tracking_intercept_horizons),
+            follower=FollowerTiming() if f.tracking_follower else None,
         )
         planner = builder.AddNamedSystem(
             "trajectory_planner",

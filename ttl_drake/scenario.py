@@ -209,13 +209,21 @@ class ThroughTheLens:
     # carry its velocity: each plan passes the request moving with it (then brakes, if no newer
     # plan replaces it) instead of stopping there. Off by default: on Table II's motions it
     # tracked no better (dance 0.70 against 0.68 m) and a subject that stops leaves the drone
-    # its braking distance past the view.
+    # its braking distance past the view. (tracking_follower, on by default, implies it.)
     tracking_lookahead: float = _bounded(0.6, 0.0, 3.0)
     tracking_moving_goal: bool = False
     # Tracking plans reach their (moving) request in the shortest of these times [s] the limits
     # allow, instead of the limits' own trapezoid timing (see PlannerConfig.intercept_horizons);
     # implies tracking_moving_goal. Empty: off (Table II: walk and slow dance better, the dance
     # worse; numbers in PlannerConfig).
+    # Tracking plans shaped by a saturated PD follower of the moving viewpoint (PlannerConfig.
+    # follower, FollowerTiming's defaults); implies tracking_moving_goal. Tried before the
+    # intercept horizons and the limits' timing; requests then go out every frame (the
+    # replan distance is not used). On by default: over Table II's walk and 35 CMU dances it
+    # tracked better on 24 of 38 (walk 0.09 -> 0.05 m, dances' mean 2.06 -> 1.77 m, worst 4.08
+    # -> 3.32 m, a steadily turning dancer 3.16 -> 0.70 m) though not on all (the shipped salsa
+    # 1.26 -> 1.42 m, the slow dance 0.34 -> 0.35 m).
+    tracking_follower: bool = True
     tracking_intercept_horizons: list[float] = field(default_factory=list, metadata={"range": (0.2, 10.0)})
     # A tracking request moves at most this far from the last one [m]: the estimate's noise
     # does not make the flight jump about. At the paper's 4.6 Hz, 0.3 m lets the requests follow

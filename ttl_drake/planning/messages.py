@@ -55,6 +55,8 @@ class ViewpointRequest:
         time: when the request was issued, s.
         camera_velocity_W: (3,) velocity to pass the viewpoint with, m/s: the viewpoint's own when
             it moves with a tracked subject (a moving goal); zero: arrive at rest.
+        position_time: for a moving goal, when the viewpoint is at ``camera_position_W`` (it
+            moves at ``camera_velocity_W`` around then), s; NaN: not given.
     """
 
     camera_position_W: np.ndarray = field(default_factory=_nan3)
@@ -63,6 +65,7 @@ class ViewpointRequest:
     request_id: int = NO_REQUEST
     time: float = float("nan")
     camera_velocity_W: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    position_time: float = float("nan")
 
 
 @shared_when_copied

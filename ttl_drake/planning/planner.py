@@ -21,10 +21,36 @@ from ttl_drake.control.tracking_controller import STATE_SIZE, TRAJECTORY_ROWS
 from ttl_drake.planning.commands import engagement_of
 from ttl_drake.planning.messages import NO_REQUEST, PlanStatus, ViewpointRequest
 from ttl_drake.planning.min_snap import BOUNDARY_ORDER, KinematicLimits, MinSnapResult, plan_min_snap
+from ttl_drake.planning.tracking_bound import follow_moving_point
 from ttl_drake.planning.waypoints import slerp_waypoints, waypoint_count
 
 # Initial hover trajectory length; after its end the setpoint holds the end point anyway.
 _HOVER_DURATION = 1.0
+
+
+@dataclass(frozen=True)
+class FollowerTiming:
+    """Tracking plans shaped by a saturated PD follower (``PlannerConfig.follower``).
+
+    A moving-goal request that says when its viewpoint is where (``position_time``) is planned
+    through the path a follower would fly over the next ``horizon`` seconds from the commanded
+    state: acceleration ``w^2 (point - p) + 2 zeta w (velocity - v)`` towards the viewpoint
+    extrapolated at its velocity, within ``acceleration_fraction`` of a_max and
+    ``speed_fraction`` of vmax (margins for the min-snap polynomial through its samples). The
+    follower's position every ``knot_spacing`` seconds is a waypoint at that time, its final
+    velocity the goal velocity. Why: it accelerates at once towards a viewpoint that runs away,
+    where the limits' trapezoid timing to a far goal starts slowly on every replan and a steady
+    orbit is never caught up (offline, Table II's Indian dance 13, a 1 m/s orbit: 3.16 m ->
+    0.66 m). Attributes are in the units their names say.
+    """
+
+    horizon: float = 2.0
+    knot_spacing: float = 0.5
+    natural_frequency: float = 1.5  # rad/s
+    damping: float = 1.0
+    speed_fraction: float = 0.8
+    acceleration_fraction: float = 0.5
+    step: float = 0.02  # s: the follower's integration step
 
 
 @dataclass(frozen=True)
@@ -58,6 +84,9 @@ class PlannerConfig:
             on Table II, (0.5, 1, 2) s tracked the walk and the slow dance better (0.09 -> 0.08,
             0.34 -> 0.31 m) but the dance worse (1.26 -> 1.44 m: its viewpoint reverses, and a
             plan passing the request at speed carries the drone past).
+        follower: for a moving goal with a ``position_time``, the plan first tried is shaped by
+            this follower (``FollowerTiming``); if infeasible, the intercept horizons, then the
+            limits' timing. None: off.
     """
 
     limits: KinematicLimits = field(default_factory=KinematicLimits)
@@ -71,6 +100,38 @@ class PlannerConfig:
     time_scale: float = 1.2
     solver: str = "program"
     intercept_horizons: tuple[float, ...] = ()
+    follower: FollowerTiming | None = None
+
+
+def follower_waypoints(
+    commanded: np.ndarray,
+    t: float,
+    request: ViewpointRequest,
+    limits: KinematicLimits,
+    timing: FollowerTiming,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (K + 1, 3) every ``knot_spacing`` s from the commanded one, and the final
+    velocity (3,), of the ``FollowerTiming`` follower chasing the request's moving viewpoint."""
+    p, v = commanded[0, :3], commanded[1, :3]
+    velocity = np.asarray(request.camera_velocity_W, dtype=float)
+    point = np.asarray(request.camera_position_W, dtype=float) + velocity * (t - request.position_time)
+    w, zeta, spacing = timing.natural_frequency, timing.damping, timing.knot_spacing
+    knots = [p]
+    for k in range(max(int(round(timing.horizon / spacing)), 1)):
+        p, v = follow_moving_point(
+            p,
+            v,
+            point + velocity * (k * spacing),
+            velocity,
+            spacing,
+            w**2,
+            2.0 * zeta * w,
+            timing.acceleration_fraction * limits.max_acceleration,
+            timing.speed_fraction * limits.max_speed,
+            timing.step,
+        )
+        knots.append(p)
+    return np.array(knots), v
 
 
 def hover_trajectory(position, yaw: float, start_time: float) -> PiecewisePolynomial:
@@ -145,6 +206,22 @@ def plan_viewpoint(
         time_scale=config.time_scale,
         solver=config.solver,
     )
+    if speed > 0.0 and config.follower is not None and np.isfinite(request.position_time):
+        knots, end_velocity = follower_waypoints(commanded, t, request, config.limits, config.follower)
+        follower_rows = np.column_stack(
+            [knots, yaw_now + (yaw_des - yaw_now) * np.linspace(0.0, 1.0, len(knots))]
+        )
+        moving = bool(np.linalg.norm(end_velocity) > 0.0)
+        result = plan_min_snap(
+            follower_rows,
+            commanded[1:],
+            t,
+            config.limits,
+            segment_times=np.full(len(knots) - 1, config.follower.knot_spacing),
+            **{**options, "goal_velocity": np.append(end_velocity, 0.0) if moving else None},
+        )
+        if result.feasible:
+            return result
     if speed > 0.0 and config.intercept_horizons:
         lengths = np.linalg.norm(np.diff(waypoints[:, :3], axis=0), axis=1)
         share = lengths / lengths.sum() if lengths.sum() > 1e-9 else np.full(len(lengths), 1.0 / len(lengths))

@@ -78,6 +78,36 @@ def best_possible_tracking(
     return np.linalg.norm(result.GetSolution(x) - d, axis=1)
 
 
+def follow_moving_point(
+    p: np.ndarray,
+    v: np.ndarray,
+    point: np.ndarray,
+    velocity: np.ndarray,
+    duration: float,
+    kp: float,
+    kd: float,
+    a_max: float,
+    v_max: float,
+    dt: float = 0.01,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Position and velocity after ``duration`` of a double integrator at (p, v) chasing the point
+    ``point + velocity * tau`` (tau from 0): acceleration ``kp (point - p) + kd (velocity - v)``
+    clipped to ``a_max`` in norm, speed clipped to ``v_max``, semi-implicit Euler steps of at most
+    ``dt``. The follower of ``causal_reference_tracking`` and of the planner's follower timing."""
+    p, v = np.array(p, float), np.array(v, float)
+    point, velocity = np.asarray(point, float), np.asarray(velocity, float)
+    tau = 0.0
+    while tau < duration - 1e-12:
+        h = min(dt, duration - tau)
+        a = kp * (point + velocity * tau - p) + kd * (velocity - v)
+        a *= min(1.0, a_max / max(float(np.linalg.norm(a)), 1e-12))
+        v = v + h * a
+        v *= min(1.0, v_max / max(float(np.linalg.norm(v)), 1e-12))
+        p = p + h * v
+        tau += h
+    return p, v
+
+
 def causal_reference_tracking(
     times: np.ndarray,
     desired: np.ndarray,
@@ -117,19 +147,12 @@ def causal_reference_tracking(
         velocity = np.asarray(desired_velocity, float).reshape(desired.shape)
     p, v = desired[0].copy(), velocity[0].copy()
     errors = np.zeros(len(times))
-    t = times[0]
     for i in range(len(times)):
         errors[i] = np.linalg.norm(p - desired[i])
-        end = times[i + 1] if i + 1 < len(times) else t
-        while t < end - 1e-12:
-            h = min(dt, end - t)
-            goal = desired[i] + velocity[i] * (t - times[i])
-            a = kp * (goal - p) + kd * (velocity[i] - v)
-            a *= min(1.0, a_max / max(float(np.linalg.norm(a)), 1e-12))
-            v = v + h * a
-            v *= min(1.0, v_max / max(float(np.linalg.norm(v)), 1e-12))
-            p = p + h * v
-            t += h
+        if i + 1 < len(times):
+            p, v = follow_moving_point(
+                p, v, desired[i], velocity[i], times[i + 1] - times[i], kp, kd, a_max, v_max, dt
+            )
     return errors
 
 

@@ -197,7 +197,9 @@ class ViewpointMapper(LeafSystem):
             state.get_mutable_abstract_state(self._previous).set_value(self._visible(context, old))
         state.get_mutable_abstract_state(self._state).set_value(new)
 
-    def _issue(self, s: MapperState, t, p_WC, yaw, p_WS, note, adjusted=(), velocity=None) -> MapperState:
+    def _issue(
+        self, s: MapperState, t, p_WC, yaw, p_WS, note, adjusted=(), velocity=None, position_time=np.nan
+    ) -> MapperState:
         p_WB = np.asarray(p_WC, float) - rotation_z(yaw) @ self._mount
         request = ViewpointRequest(
             camera_position_W=p_WB,
@@ -206,6 +208,7 @@ class ViewpointMapper(LeafSystem):
             request_id=s.request.request_id + 1,
             time=t,
             camera_velocity_W=np.zeros(3) if velocity is None else np.asarray(velocity, float),
+            position_time=float(position_time) if velocity is not None else float("nan"),
         )
         return replace(
             s, request=request, desired_camera_W=np.asarray(p_WC, float), note=note, adjusted=tuple(adjusted)
@@ -322,7 +325,11 @@ class ViewpointMapper(LeafSystem):
                 # requests, and with them the flight, jump about: at most this far per request.
                 lead = previous + (lead - previous) * (self._max_request_step / moved)
             goal_velocity = velocity if self._moving_goal else None
-            s = self._issue(s, t, lead, target.yaw, p_WS, "tracking", target.adjusted, goal_velocity)
+            # The lead is where the viewpoint will be in `lookahead` s (the planner may aim
+            # elsewhere on its path, see FollowerTiming).
+            s = self._issue(
+                s, t, lead, target.yaw, p_WS, "tracking", target.adjusted, goal_velocity, t + self._lookahead
+            )
         return s
 
     def _initialization_request(self, s, t, p_cam, axis) -> MapperState:
