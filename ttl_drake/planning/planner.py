@@ -40,8 +40,8 @@ class FollowerTiming:
     follower's position every ``knot_spacing`` seconds is a waypoint at that time, its final
     velocity the goal velocity. Why: it accelerates at once towards a viewpoint that runs away,
     where the limits' trapezoid timing to a far goal starts slowly on every replan and a steady
-    orbit is never caught up (offline, Table II's Indian dance 13, a 1 m/s orbit: 3.16 m ->
-    0.66 m). Attributes are in the units their names say.
+    orbit is never caught up (Table II's Indian dance 13, a 1 m/s orbit: 3.16 m -> 0.70 m in
+    the full loop). Attributes are in the units their names say.
     """
 
     horizon: float = 2.0
