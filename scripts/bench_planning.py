@@ -12,6 +12,8 @@ trapezoidal profile, rest at both ends; x, y, z and yaw. Measured:
   Q / A, building the program and solving it (``Solve``'s pick, or Clarabel);
 * the full ``plan_min_snap`` (the feasibility loop) on the three paths, a new request each call
   (as the planner gets them), from rest and from a moving start;
+* a tracking replan through ``plan_viewpoint`` with the default follower timing
+  (``FollowerTiming``: the follower's path, then min-snap through its knots);
 * the PyPI ``minsnap-trajectories`` package on the same problem (degree 7, derivatives 0..3
   continuous, the same end conditions; its closed-form Bry-Roy solver), with the snap cost of its
   result compared to ours.
@@ -36,6 +38,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 from pydrake.solvers import ClarabelSolver, MathematicalProgram, Solve  # noqa: E402
 
+from ttl_drake.planning.messages import ViewpointRequest  # noqa: E402
 from ttl_drake.planning.min_snap import (  # noqa: E402
     _SOLVER_OPTIONS,
     KinematicLimits,
@@ -47,6 +50,7 @@ from ttl_drake.planning.min_snap import (  # noqa: E402
     trajectory_from_coefficients,
     trapezoidal_segment_times,
 )
+from ttl_drake.planning.planner import FollowerTiming, PlannerConfig, plan_viewpoint  # noqa: E402
 from ttl_drake.planning.waypoints import slerp_waypoints  # noqa: E402
 
 TARGET_MS = 1.5  # issue 12: a full plan (the feasibility loop included)
@@ -178,6 +182,31 @@ def main() -> None:
     moving = np.array([[-0.1, 0.6, 0.3, 0.2], [0.3, 0.2, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
     moving_ms, plan_moving = _median_ms(lambda w: plan_min_snap(w, moving, 0.0), repeats, requests)
 
+    # A tracking replan with the default follower timing (FollowerTiming): the drone cruising at
+    # 1 m/s, its moving viewpoint 1 m ahead and 0.3 m aside at 1.1 m/s, a slightly new one each
+    # call: the follower's 2 s path, then min-snap through its 4 knots and the braking segment.
+    tracking = PlannerConfig(
+        limits=KinematicLimits(max_speed=1.5, max_acceleration=1.0), follower=FollowerTiming()
+    )
+    cruising = np.zeros((4, 4))
+    cruising[0, :3], cruising[1, :3] = [0.0, 0.0, 2.0], [1.0, 0.0, 0.0]
+    viewpoints = [
+        (
+            ViewpointRequest(
+                np.array([1.0, 0.3 + 0.01 * k, 2.0]),
+                0.0,
+                np.array([1.0, -3.5, 1.0]),
+                k,
+                0.0,
+                np.array([1.1, 0.0, 0.0]),
+                0.0,
+            ),
+        )
+        for k in range(-5, 6)
+    ]
+    tracking_ms, plan_tracking = _median_ms(
+        lambda r: plan_viewpoint(cruising, 0.0, r, tracking), repeats, viewpoints
+    )
     new_request = "a new request each call"
     rows = [
         (f"solve_min_snap: the knot-derivative MathematicalProgram + Solve -> {solver_name}", program_ms),
@@ -200,6 +229,11 @@ def main() -> None:
             f" a solve each; {new_request})",
             moving_ms,
         ),
+        (
+            f"plan_viewpoint, a tracking replan with the follower timing ({len(plan_tracking.segment_times)}"
+            f" segments; {new_request})",
+            tracking_ms,
+        ),
     ]
     peer = _minsnap_trajectories(waypoints, durations, start)
     if peer is not None:
@@ -215,7 +249,11 @@ def main() -> None:
         else:
             print(f"{label:<100} {value:9.3f} {TARGET_MS:7.1f} {PAPER_MS:7.2f}")
     if peer is not None:
-        for label, value in (("from rest", plan_ms), ("from a moving start", moving_ms)):
+        for label, value in (
+            ("from rest", plan_ms),
+            ("from a moving start", moving_ms),
+            ("tracking (follower timing)", tracking_ms),
+        ):
             target = "meets" if value <= TARGET_MS else "misses"
             peer_verdict = "faster" if value < peer_ms else "slower"
             print(
