@@ -659,6 +659,26 @@ def test_a_follower_riding_with_its_viewpoint_flies_the_viewpoints_line():
         np.testing.assert_allclose(result.trajectory.value(t).ravel()[:3], [t, 0.0, 2.0], atol=1e-3)
 
 
+def test_a_follower_plan_that_would_spin_the_yaw_too_fast_falls_back_to_the_limits_timing():
+    # The follower's times ignore yaw. Asked to turn 2 rad during its 2 s (1 rad/s on average,
+    # the limit itself, so the polynomial's peak is above it), its plan is refused and the limits'
+    # timing, which times the yaw by the yaw profile, is tried instead (here it brakes harder
+    # than a_max and is refused too: the planner then keeps its old plan); a 0.2 rad turn keeps
+    # the follower's plan (its 0.5 s knots).
+    commanded = commanded_state(_cruising(1.0), 2.0)
+    config = PlannerConfig(limits=PAPER_LIMITS, follower=FollowerTiming())
+    for turn, follower_used in ((0.2, True), (2.0, False)):
+        request = ViewpointRequest(
+            np.array([2.6, 0.0, 2.0]), turn, np.array([2.0, -4.0, 1.0]), 0, 2.0, np.array([1.0, 0, 0]), 2.6
+        )
+        result = plan_viewpoint(commanded, 2.0, request, config)
+        assert result.feasible == follower_used, result.reason
+        assert bool(np.allclose(result.segment_times[:4], 0.5)) == follower_used, result.segment_times
+        if follower_used:
+            yaw_rate = sample_kinematics(result.trajectory, 0.01).velocity[:, 3]
+            assert np.abs(yaw_rate).max() <= PAPER_LIMITS.max_yaw_rate
+
+
 # ---------------------------------------------------------------- planner: LeafSystem in isolation
 
 SUBJECT = np.array([0.0, 0.0, 1.0])

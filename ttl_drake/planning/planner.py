@@ -20,7 +20,13 @@ from pydrake.trajectories import PiecewisePolynomial
 from ttl_drake.control.tracking_controller import STATE_SIZE, TRAJECTORY_ROWS
 from ttl_drake.planning.commands import engagement_of
 from ttl_drake.planning.messages import NO_REQUEST, PlanStatus, ViewpointRequest
-from ttl_drake.planning.min_snap import BOUNDARY_ORDER, KinematicLimits, MinSnapResult, plan_min_snap
+from ttl_drake.planning.min_snap import (
+    BOUNDARY_ORDER,
+    KinematicLimits,
+    MinSnapResult,
+    plan_min_snap,
+    sample_kinematics,
+)
 from ttl_drake.planning.tracking_bound import follow_moving_point
 from ttl_drake.planning.waypoints import slerp_waypoints, waypoint_count
 
@@ -101,6 +107,17 @@ class PlannerConfig:
     solver: str = "program"
     intercept_horizons: tuple[float, ...] = ()
     follower: FollowerTiming | None = None
+
+
+def _yaw_within_limits(result: MinSnapResult, limits: KinematicLimits) -> bool:
+    """Whether a plan's yaw rate stays within ``limits.max_yaw_rate`` (sampled every 20 ms).
+
+    The limit check of ``plan_min_snap`` does not look at yaw: its trapezoid timing keeps yaw
+    within the yaw limits by construction. Plans with given segment times (the follower's, the
+    intercept's) do not, and replanned every frame their yaw overshoots grew into a flip (a
+    follower with 0.3 s knots: 31 rad/s of yaw rate, the vehicle lost at 27 s of a walk)."""
+    yaw_rate = sample_kinematics(result.trajectory, 0.02).velocity[:, 3]
+    return bool(np.max(np.abs(yaw_rate)) <= limits.max_yaw_rate)
 
 
 def follower_waypoints(
@@ -220,7 +237,7 @@ def plan_viewpoint(
             segment_times=np.full(len(knots) - 1, config.follower.knot_spacing),
             **{**options, "goal_velocity": np.append(end_velocity, 0.0) if moving else None},
         )
-        if result.feasible:
+        if result.feasible and _yaw_within_limits(result, config.limits):
             return result
     if speed > 0.0 and config.intercept_horizons:
         lengths = np.linalg.norm(np.diff(waypoints[:, :3], axis=0), axis=1)
@@ -228,7 +245,7 @@ def plan_viewpoint(
         for horizon in sorted(config.intercept_horizons):
             times = np.maximum(horizon * share, config.limits.min_segment_time)
             result = plan_min_snap(waypoints, commanded[1:], t, config.limits, segment_times=times, **options)
-            if result.feasible:
+            if result.feasible and _yaw_within_limits(result, config.limits):
                 return result
     return plan_min_snap(waypoints, commanded[1:], t, config.limits, **options)
 
