@@ -81,12 +81,23 @@ def test_the_causal_reference_lags_a_circle_as_a_linear_second_order_system():
 
 def test_the_best_causal_reference_is_no_better_than_the_floor_and_names_bad_input():
     # Knowing only the present cannot beat knowing the future (the floor), on the speed-limited
-    # circle of the floor's test; and the gains it reports give the errors it reports.
+    # circle of the floor's test.
     t, d = _circle(3.5, 0.6, 30.0)
-    errors, (kp, kd) = best_causal_reference(t, d, 1.5, 1.0)
+    errors, _ = best_causal_reference(t, d, 1.5, 1.0)
     floor = best_possible_tracking(t, d, 1.5, 1.0)
     assert errors[t > 15.0].mean() >= np.median(floor) - 0.01
-    np.testing.assert_array_equal(errors, causal_reference_tracking(t, d, 1.5, 1.0, kp, kd))
+    # Within the limits (R 3.5, w 0.3) the linear amplitude R w^2 / |kp - w^2 + i kd w| falls as
+    # kp rises, so the grid's stiffest natural frequency wins: w_n 3 (kp 9), by hand 0.0347 m at
+    # damping 1 (kd 6) and 0.0350 m at 0.7 (kd 4.2), 1 % apart, too close to call against the lag
+    # its backward-difference velocity adds (samples every 5 ms keep that lag small); the
+    # reported error is that amplitude.
+    t = np.arange(0.0, 60.0, 0.005)
+    d = np.column_stack([3.5 * np.cos(0.3 * t), 3.5 * np.sin(0.3 * t), np.full_like(t, 2.0)])
+    errors, (kp, kd) = best_causal_reference(t, d, 1.5, 1.0)
+    assert kp == pytest.approx(9.0) and kd in (pytest.approx(4.2), pytest.approx(6.0))
+    expected = 3.5 * 0.3**2 / abs(kp - 0.3**2 + 1j * kd * 0.3)
+    assert 0.0346 < expected < 0.0351
+    assert np.median(errors[t > 30.0]) == pytest.approx(expected, rel=0.05)
     with pytest.raises(ValueError, match="finite"):
         causal_reference_tracking(t, np.where(t[:, None] > 0.5, np.nan, d), 1.5, 1.0, 1.0, 1.0)
     with pytest.raises(ValueError, match="positive"):

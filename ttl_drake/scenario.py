@@ -212,10 +212,6 @@ class ThroughTheLens:
     # its braking distance past the view. (tracking_follower, on by default, implies it.)
     tracking_lookahead: float = _bounded(0.6, 0.0, 3.0)
     tracking_moving_goal: bool = False
-    # Tracking plans reach their (moving) request in the shortest of these times [s] the limits
-    # allow, instead of the limits' own trapezoid timing (see PlannerConfig.intercept_horizons);
-    # implies tracking_moving_goal. Empty: off (Table II: walk and slow dance better, the dance
-    # worse; numbers in PlannerConfig).
     # Tracking plans shaped by a saturated PD follower of the moving viewpoint (PlannerConfig.
     # follower, FollowerTiming's defaults); implies tracking_moving_goal. Tried before the
     # intercept horizons and the limits' timing; requests then go out every frame (the
@@ -224,6 +220,10 @@ class ThroughTheLens:
     # -> 3.32 m, a steadily turning dancer 3.16 -> 0.70 m) though not on all (the shipped salsa
     # 1.26 -> 1.42 m, the slow dance 0.34 -> 0.35 m).
     tracking_follower: bool = True
+    # Tracking plans reach their (moving) request in the shortest of these times [s] the limits
+    # allow, instead of the limits' own trapezoid timing (see PlannerConfig.intercept_horizons);
+    # implies tracking_moving_goal. Empty: off (Table II: walk and slow dance better, the dance
+    # worse; numbers in PlannerConfig).
     tracking_intercept_horizons: list[float] = field(default_factory=list, metadata={"range": (0.2, 10.0)})
     # A tracking request moves at most this far from the last one [m]: the estimate's noise
     # does not make the flight jump about. At the paper's 4.6 Hz, 0.3 m lets the requests follow

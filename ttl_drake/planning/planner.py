@@ -19,15 +19,9 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from ttl_drake.control.tracking_controller import STATE_SIZE, TRAJECTORY_ROWS
 from ttl_drake.planning.commands import engagement_of
+from ttl_drake.planning.follower import follow_moving_point
 from ttl_drake.planning.messages import NO_REQUEST, PlanStatus, ViewpointRequest
-from ttl_drake.planning.min_snap import (
-    BOUNDARY_ORDER,
-    KinematicLimits,
-    MinSnapResult,
-    plan_min_snap,
-    sample_kinematics,
-)
-from ttl_drake.planning.tracking_bound import follow_moving_point
+from ttl_drake.planning.min_snap import BOUNDARY_ORDER, KinematicLimits, MinSnapResult, plan_min_snap
 from ttl_drake.planning.waypoints import slerp_waypoints, waypoint_count
 
 # Initial hover trajectory length; after its end the setpoint holds the end point anyway.
@@ -116,7 +110,9 @@ def _yaw_within_limits(result: MinSnapResult, limits: KinematicLimits) -> bool:
     within the yaw limits by construction. Plans with given segment times (the follower's, the
     intercept's) do not, and replanned every frame their yaw overshoots grew into a flip (a
     follower with 0.3 s knots: 31 rad/s of yaw rate, the vehicle lost at 27 s of a walk)."""
-    yaw_rate = sample_kinematics(result.trajectory, 0.02).velocity[:, 3]
+    trajectory = result.trajectory
+    times = np.arange(trajectory.start_time(), trajectory.end_time() + 0.02, 0.02)
+    yaw_rate = trajectory.derivative(1).vector_values(np.minimum(times, trajectory.end_time()))[3]
     return bool(np.max(np.abs(yaw_rate)) <= limits.max_yaw_rate)
 
 

@@ -18,10 +18,10 @@ own latency and noise.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from pydrake.solvers import MathematicalProgram, Solve
+
+from ttl_drake.planning.follower import follow_moving_point
 
 
 def best_possible_tracking(
@@ -78,43 +78,6 @@ def best_possible_tracking(
     if not result.is_success():
         raise RuntimeError(f"the tracking bound's program failed: {result.get_solution_result()}")
     return np.linalg.norm(result.GetSolution(x) - d, axis=1)
-
-
-def follow_moving_point(
-    p: np.ndarray,
-    v: np.ndarray,
-    point: np.ndarray,
-    velocity: np.ndarray,
-    duration: float,
-    kp: float,
-    kd: float,
-    a_max: float,
-    v_max: float,
-    dt: float = 0.01,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Position and velocity after ``duration`` of a double integrator at (p, v) chasing the point
-    ``point + velocity * tau`` (tau from 0): acceleration ``kp (point - p) + kd (velocity - v)``
-    clipped to ``a_max`` in norm, speed clipped to ``v_max``, semi-implicit Euler steps of at most
-    ``dt``. The follower of ``causal_reference_tracking`` and of the planner's follower timing."""
-    # Plain floats, not numpy: a 3-vector op in numpy costs about a microsecond of overhead, and
-    # the planner runs this 100 steps per tracking plan (2.3 ms in numpy against its 1.5 ms).
-    px, py, pz = (float(c) for c in p)
-    vx, vy, vz = (float(c) for c in v)
-    gx, gy, gz = (float(c) for c in point)
-    ux, uy, uz = (float(c) for c in velocity)
-    tau = 0.0
-    while tau < duration - 1e-12:
-        h = min(dt, duration - tau)
-        ax = kp * (gx + ux * tau - px) + kd * (ux - vx)
-        ay = kp * (gy + uy * tau - py) + kd * (uy - vy)
-        az = kp * (gz + uz * tau - pz) + kd * (uz - vz)
-        clip = min(1.0, a_max / max(math.sqrt(ax * ax + ay * ay + az * az), 1e-12))
-        vx, vy, vz = vx + h * ax * clip, vy + h * ay * clip, vz + h * az * clip
-        clip = min(1.0, v_max / max(math.sqrt(vx * vx + vy * vy + vz * vz), 1e-12))
-        vx, vy, vz = vx * clip, vy * clip, vz * clip
-        px, py, pz = px + h * vx, py + h * vy, pz + h * vz
-        tau += h
-    return np.array([px, py, pz]), np.array([vx, vy, vz])
 
 
 def causal_reference_tracking(
