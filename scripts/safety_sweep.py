@@ -1,6 +1,6 @@
 """Monte Carlo safety sweep: thousands of random viewpoint requests through the mapper's limits
 and the planner (ttl_drake/planning/monte_carlo.py), on Ray; 0 violations of the floor, the
-minimum distance, vmax and amax is the target (the paper states the limits, not a figure).
+minimum distance, vmax, amax and the yaw rate is the target (the paper states the limits, not a figure).
 
     python scripts/safety_sweep.py [--requests 5000] [--out runs/safety] [--address auto] [--workers N]
 
@@ -60,10 +60,14 @@ def main():
             max(r["max_acceleration_m_s2"] for r in feasible),
             f"<= {lim.max_acceleration}",
         ),
+        "max yaw rate [rad/s]": (max(r["max_yaw_rate_rad_s"] for r in feasible), f"<= {lim.max_yaw_rate}"),
     }
     for name, (value, target) in worst.items():
         print(f"  worst {name:30s} {value:8.4f}   target {target}")
-    print(f"  violations: {violations}   target 0   (paper: the same limits, 1 m floor, 1.5 m/s, 2.5 m/s^2)")
+    print(
+        f"  violations: {violations}   target 0   "
+        "(paper: the same limits, 1 m floor, 1.5 m/s, 2.5 m/s^2; the yaw rate limit is ours)"
+    )
     _plot(feasible, args.out / "safety.png")
     print(f"wrote {args.out}/trials.csv and {args.out}/safety.png")
     return 1 if violations else 0
@@ -81,8 +85,9 @@ def _plot(rows, filename):
         ("min_distance_m", "closest to the subject [m]", LIMITS.min_distance),
         ("max_speed_m_s", "fastest [m/s]", lim.max_speed),
         ("max_acceleration_m_s2", "largest acceleration [m/s^2]", lim.max_acceleration),
+        ("max_yaw_rate_rad_s", "fastest yaw [rad/s]", lim.max_yaw_rate),
     )
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.2))
+    fig, axes = plt.subplots(1, len(panels), figsize=(20, 3.2))
     for ax, (key, label, limit) in zip(axes, panels, strict=True):
         values = np.array([r[key] for r in rows if math.isfinite(r[key])])
         ax.hist(values, bins=60, color="#2f7de1")

@@ -790,6 +790,42 @@ def test_cached_programs_answer_each_layout_like_a_fresh_solve():
         assert cost == pytest.approx(reference_cost, rel=1e-6)
 
 
+@pytest.mark.parametrize("solver", ["program", "kkt"])
+def test_a_turn_on_the_spot_is_stretched_until_its_yaw_rate_is_within_the_limit(solver):
+    # A 1 rad turn on the spot, from rest to rest. The yaw trapezoid (1 rad/s, 2 rad/s^2) times
+    # it 0.5 + 0.5 + 0.5 = 1.5 s. One segment at rest at both ends is the septic, whose peak rate
+    # is 35/16 of the average: 2.1875 / 1.5 = 1.458 rad/s, over the limit. Stretched by 1.2:
+    # 1.215, then 1.013 (still over), then 0.844 at 1.5 * 1.2^3 = 2.592 s: the fourth solve.
+    waypoints = np.array([[1.0, 2.0, 3.0, 0.2], [1.0, 2.0, 3.0, 1.2]])
+    limits = KinematicLimits(max_yaw_rate=1.0, max_yaw_acceleration=2.0)
+    result = plan_min_snap(waypoints, np.zeros((3, 4)), limits=limits, solver=solver)
+    assert result.feasible, result.reason
+    assert result.iterations == 4
+    np.testing.assert_allclose(result.segment_times, [1.5 * 1.2**3])
+    assert result.max_yaw_rate == pytest.approx(35.0 / 16.0 / 2.592, rel=1e-4)
+    sampled = sample_kinematics(result.trajectory, 0.001).velocity[:, 3]
+    assert sampled.max() == pytest.approx(result.max_yaw_rate, rel=1e-4)
+    # Three solves only: still over the limit, and the reason names it.
+    short = plan_min_snap(waypoints, np.zeros((3, 4)), limits=limits, solver=solver, max_iterations=3)
+    assert not short.feasible
+    assert short.reason == "yaw rate 1.013 > 1.000 rad/s"
+
+
+def test_a_start_turning_faster_than_the_yaw_limit_may_slow_down_but_not_speed_up():
+    # At 1.5 rad/s (over the 1 rad/s limit, e.g. after the limit was lowered) the plan is judged
+    # against the start's own rate, as the altitude against a start below the floor: a plan that
+    # brakes the turn is flown, one that would turn faster still is refused.
+    start = np.zeros((3, 4))
+    start[0, 3] = 1.5
+    ahead = np.array([[0.0, 0.0, 2.0, 0.0], [0.0, 0.0, 2.0, 1.0]])
+    result = plan_min_snap(ahead, start, limits=KinematicLimits(), segment_times=[2.0], max_iterations=1)
+    assert result.feasible, result.reason
+    assert result.max_yaw_rate == pytest.approx(1.5, rel=1e-6)
+    rushed = plan_min_snap(ahead, start, limits=KinematicLimits(), segment_times=[0.5], max_iterations=1)
+    assert not rushed.feasible and rushed.reason.startswith("yaw rate")
+    assert "> 1.500 rad/s" in rushed.reason
+
+
 def test_a_stretch_from_rest_reuses_the_first_solution_exactly():
     # From rest the stretched problem's solution in normalized time is the first one (Q, A and
     # the right-hand side are unchanged): the plan must equal a solve at its final times.

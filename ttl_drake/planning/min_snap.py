@@ -93,7 +93,9 @@ class KinematicLimits:
     Attributes:
         max_speed: translational speed limit, m/s (checked on the trajectory).
         max_acceleration: translational acceleration limit, m/s^2 (checked on the trajectory).
-        max_yaw_rate: yaw rate used only to time the segments, rad/s (not checked).
+        max_yaw_rate: yaw rate limit, rad/s (times the segments and is checked on the trajectory:
+            a min-snap polynomial overshoots its trapezoid, and plans with given segment times
+            are not timed by it at all).
         max_yaw_acceleration: yaw acceleration used only to time the segments, rad/s^2.
         min_altitude: lowest allowed z, m (waypoints raised to it; trajectory checked).
         min_segment_time: shortest segment duration, s.
@@ -124,7 +126,7 @@ class MinSnapResult:
 
     Attributes:
         trajectory: rows x, y, z, yaw over absolute time (the last solve's, even if infeasible).
-        feasible: within the speed, acceleration, altitude and keep-out limits.
+        feasible: within the speed, acceleration, yaw-rate, altitude and keep-out limits.
         iterations: timings tried (1 = the first was feasible); each stretch re-solves the QP
             unless the start is at rest, whose stretched solution is the first one (plan_min_snap).
         reason: "ok", or why the last iteration is infeasible.
@@ -135,6 +137,7 @@ class MinSnapResult:
         segment_times: (M,) durations of the segments of ``trajectory``, s.
         min_altitude: sampled minimum z, m.
         min_keep_out_distance: sampled minimum distance to the keep-out centre (inf without one).
+        max_yaw_rate: sampled maximum |yaw rate|, rad/s.
     """
 
     trajectory: PiecewisePolynomial
@@ -148,6 +151,7 @@ class MinSnapResult:
     segment_times: np.ndarray | None = None
     min_altitude: float = float("nan")
     min_keep_out_distance: float = float("inf")
+    max_yaw_rate: float = float("nan")
 
 
 @dataclass(frozen=True, eq=False)
@@ -803,6 +807,8 @@ class _Check:
     min_distance: float
     altitude_floor: float
     distance_floor: float
+    max_yaw_rate: float
+    yaw_rate_ceiling: float
 
 
 def _limit_reasons(
@@ -812,6 +818,8 @@ def _limit_reasons(
     altitude_floor: float,
     min_distance,
     distance_floor,
+    max_yaw_rate: float,
+    yaw_rate_ceiling: float,
     limits,
 ) -> str:
     reasons = []
@@ -819,6 +827,8 @@ def _limit_reasons(
         reasons.append(f"speed {max_speed:.3f} > {limits.max_speed} m/s")
     if max_accel > limits.max_acceleration * (1 + _LIMIT_TOL):
         reasons.append(f"acceleration {max_accel:.3f} > {limits.max_acceleration} m/s^2")
+    if max_yaw_rate > yaw_rate_ceiling * (1 + _LIMIT_TOL):
+        reasons.append(f"yaw rate {max_yaw_rate:.3f} > {yaw_rate_ceiling:.3f} rad/s")
     if min_z < altitude_floor - _LIMIT_TOL:
         reasons.append(f"altitude {min_z:.3f} < {altitude_floor:.3f} m")
     if min_distance < distance_floor - _LIMIT_TOL:
@@ -830,6 +840,7 @@ def _rescaled_check(check: _Check, limits: KinematicLimits, time_scale: float) -
     """``check`` of a trajectory after every segment was stretched by ``time_scale``, the path
     itself unchanged (the stretch from rest): the same samples, slower."""
     max_speed, max_accel = check.max_speed / time_scale, check.max_accel / time_scale**2
+    max_yaw_rate = check.max_yaw_rate / time_scale
     reason = _limit_reasons(
         max_speed,
         max_accel,
@@ -837,9 +848,11 @@ def _rescaled_check(check: _Check, limits: KinematicLimits, time_scale: float) -
         check.altitude_floor,
         check.min_distance,
         check.distance_floor,
+        max_yaw_rate,
+        check.yaw_rate_ceiling,
         limits,
     )
-    return replace(check, reason=reason, max_speed=max_speed, max_accel=max_accel)
+    return replace(check, reason=reason, max_speed=max_speed, max_accel=max_accel, max_yaw_rate=max_yaw_rate)
 
 
 def _check_limits(
@@ -850,34 +863,60 @@ def _check_limits(
     keep_out_radius: float,
     samples_per_segment: int,
 ) -> _Check:
-    """Samples x, y, z of every segment on a tau grid (both ends included) and checks the limits."""
+    """Samples every segment on a tau grid (both ends included) and checks the limits."""
     k = samples_per_segment
-    xyz = coefficients[:, :3, :]
-    # (M, 3, n + 1) @ (n + 1, 3K) -> (M, 3, 3K): positions, tau-velocities, tau-accelerations.
-    samples = xyz @ _basis(coefficients.shape[2] - 1, k)
-    position = samples[:, :, :k]
+    # (M, 4, n + 1) @ (n + 1, 3K) -> (M, 4, 3K): positions, tau-velocities, tau-accelerations.
+    samples = coefficients @ _basis(coefficients.shape[2] - 1, k)
+    position = samples[:, :3, :k]
+    xyz_derivatives = samples[:, :3, k:]
     # Norms in tau units, then per second: d/dt = d/dtau / T.
-    norms = np.sqrt(np.einsum("mdk,mdk->mk", samples[:, :, k:], samples[:, :, k:]))
+    norms = np.sqrt(np.einsum("mdk,mdk->mk", xyz_derivatives, xyz_derivatives))
     per_second = 1.0 / durations[:, None]
     keep_out = keep_out_center is not None and keep_out_radius > 0.0
-    # Peaks of speed, acceleration norm, -z and -distance to the keep-out centre: one call.
-    kinds = np.empty((4 if keep_out else 3, *position[:, 0].shape))
+    # Peaks of speed, acceleration norm, -z, +-yaw rate and -distance to the keep-out centre.
+    kinds = np.empty((6 if keep_out else 5, *position[:, 0].shape))
     np.multiply(norms[:, :k], per_second, out=kinds[0])
     np.multiply(norms[:, k:], per_second**2, out=kinds[1])
     np.negative(position[:, 2], out=kinds[2])
-    start = xyz[0, :, 0]
+    np.multiply(samples[:, 3, k : 2 * k], per_second, out=kinds[3])
+    np.negative(kinds[3], out=kinds[4])
+    start = coefficients[0, :3, 0]
     if keep_out:
         offset = position - np.asarray(keep_out_center, dtype=float)[None, :, None]
-        np.negative(np.sqrt(np.einsum("mdk,mdk->mk", offset, offset)), out=kinds[3])
+        np.negative(np.sqrt(np.einsum("mdk,mdk->mk", offset, offset)), out=kinds[5])
     peaks = _peaks(kinds)
     max_speed, max_accel, min_z = float(peaks[0]), float(peaks[1]), -float(peaks[2])
+    max_yaw_rate = max(float(peaks[3]), float(peaks[4]))
+    # A start already beyond a limit (low, close, turning fast) cannot be refused for it: the
+    # plan may not make it worse.
     altitude_floor = min(limits.min_altitude, float(start[2]))
+    yaw_rate_ceiling = max(limits.max_yaw_rate, abs(float(samples[0, 3, k] * per_second[0, 0])))
     min_distance, distance_floor = float("inf"), 0.0
     if keep_out:
-        min_distance = -float(peaks[3])
+        min_distance = -float(peaks[5])
         distance_floor = min(keep_out_radius, float(np.linalg.norm(start - keep_out_center)))
-    reason = _limit_reasons(max_speed, max_accel, min_z, altitude_floor, min_distance, distance_floor, limits)
-    return _Check(reason, max_speed, max_accel, min_z, min_distance, altitude_floor, distance_floor)
+    reason = _limit_reasons(
+        max_speed,
+        max_accel,
+        min_z,
+        altitude_floor,
+        min_distance,
+        distance_floor,
+        max_yaw_rate,
+        yaw_rate_ceiling,
+        limits,
+    )
+    return _Check(
+        reason,
+        max_speed,
+        max_accel,
+        min_z,
+        min_distance,
+        altitude_floor,
+        distance_floor,
+        max_yaw_rate,
+        yaw_rate_ceiling,
+    )
 
 
 def _initial_timing(waypoints: np.ndarray, start_derivatives, limits: KinematicLimits):
@@ -1046,4 +1085,5 @@ def plan_min_snap(
         segment_times=durations,
         min_altitude=check.min_altitude,
         min_keep_out_distance=check.min_distance,
+        max_yaw_rate=check.max_yaw_rate,
     )

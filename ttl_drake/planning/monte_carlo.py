@@ -67,7 +67,7 @@ def safety_trial(config: dict, context=None) -> dict:
     out = {"feasible": bool(status.feasible), "adjusted": len(viewpoint.adjusted), "reason": status.reason}
     if not status.feasible:
         out.update(min_altitude_m=math.nan, min_distance_m=math.nan, max_speed_m_s=math.nan,
-                   max_acceleration_m_s2=math.nan)  # fmt: skip
+                   max_acceleration_m_s2=math.nan, max_yaw_rate_rad_s=math.nan)  # fmt: skip
         out["held"] = new is old and status.active_request_id == 6
         out["violations"] = int(not out["held"])
         return out
@@ -77,11 +77,13 @@ def safety_trial(config: dict, context=None) -> dict:
     out["min_distance_m"] = float(np.linalg.norm(samples.position[:, :3] - subject, axis=1).min())
     out["max_speed_m_s"] = float(samples.speed.max())
     out["max_acceleration_m_s2"] = float(samples.acceleration_norm.max())
+    out["max_yaw_rate_rad_s"] = float(np.abs(samples.velocity[:, 3]).max())
     out["held"] = False
     out["violations"] = int(
         (out["min_altitude_m"] < limits.min_altitude - _EPS)
         + (out["min_distance_m"] < LIMITS.min_distance - _EPS)
         + (out["max_speed_m_s"] > limits.max_speed * (1 + 2 * _EPS))
         + (out["max_acceleration_m_s2"] > limits.max_acceleration * (1 + 2 * _EPS))
+        + (out["max_yaw_rate_rad_s"] > limits.max_yaw_rate * (1 + 2 * _EPS))
     )
     return out

@@ -103,19 +103,6 @@ class PlannerConfig:
     follower: FollowerTiming | None = None
 
 
-def _yaw_within_limits(result: MinSnapResult, limits: KinematicLimits) -> bool:
-    """Whether a plan's yaw rate stays within ``limits.max_yaw_rate`` (sampled every 20 ms).
-
-    The limit check of ``plan_min_snap`` does not look at yaw: its trapezoid timing keeps yaw
-    within the yaw limits by construction. Plans with given segment times (the follower's, the
-    intercept's) do not, and replanned every frame their yaw overshoots grew into a flip (a
-    follower with 0.3 s knots: 31 rad/s of yaw rate, the vehicle lost at 27 s of a walk)."""
-    trajectory = result.trajectory
-    times = np.arange(trajectory.start_time(), trajectory.end_time() + 0.02, 0.02)
-    yaw_rate = trajectory.derivative(1).vector_values(np.minimum(times, trajectory.end_time()))[3]
-    return bool(np.max(np.abs(yaw_rate)) <= limits.max_yaw_rate)
-
-
 def follower_waypoints(
     commanded: np.ndarray,
     t: float,
@@ -233,7 +220,7 @@ def plan_viewpoint(
             segment_times=np.full(len(knots) - 1, config.follower.knot_spacing),
             **{**options, "goal_velocity": np.append(end_velocity, 0.0) if moving else None},
         )
-        if result.feasible and _yaw_within_limits(result, config.limits):
+        if result.feasible:
             return result
     if speed > 0.0 and config.intercept_horizons:
         lengths = np.linalg.norm(np.diff(waypoints[:, :3], axis=0), axis=1)
@@ -241,7 +228,7 @@ def plan_viewpoint(
         for horizon in sorted(config.intercept_horizons):
             times = np.maximum(horizon * share, config.limits.min_segment_time)
             result = plan_min_snap(waypoints, commanded[1:], t, config.limits, segment_times=times, **options)
-            if result.feasible and _yaw_within_limits(result, config.limits):
+            if result.feasible:
                 return result
     return plan_min_snap(waypoints, commanded[1:], t, config.limits, **options)
 
