@@ -619,15 +619,15 @@ def test_a_follower_shaped_plan_accelerates_at_once_towards_a_viewpoint_running_
     # after n semi-implicit Euler steps of h = 20 ms (0.052 m at 0.5 s) and it ends at a t =
     # 0.8 m/s. The plan passes them at those times, and leaves faster than the limits' timing to
     # the same request. (From rest the min-snap ramps up the acceleration the follower takes at
-    # once and overshoots it about 2x: with the default 0.5 this plan peaks at 1.05 m/s^2 and the
+    # once and overshoots it about 2x: at 0.5 a_max this plan peaks at 1.05 m/s^2 and the
     # planner falls back to the limits' timing.)
     commanded = np.zeros((4, 4))
     commanded[0, :3] = [0.0, 0.0, 2.0]
     request = ViewpointRequest(
         np.array([6.0, 0.0, 2.0]), 0.0, np.array([6.0, -4.0, 1.0]), 0, 0.0, np.array([0.8, 0.0, 0.0]), 0.0
     )
-    timing = FollowerTiming(acceleration_fraction=0.4)
-    knots, end_velocity = follower_waypoints(commanded, 0.0, request, PAPER_LIMITS, timing)
+    timing = FollowerTiming(acceleration_fractions=(0.4,))
+    knots, end_velocity = follower_waypoints(commanded, 0.0, request, PAPER_LIMITS, timing, 0.4)
     t = np.array([0.0, 0.5, 1.0, 1.5, 2.0])
     n = np.round(t / timing.step)
     np.testing.assert_allclose(knots[:, 0], 0.4 * timing.step**2 * n * (n + 1) / 2, atol=1e-9)
@@ -642,6 +642,51 @@ def test_a_follower_shaped_plan_accelerates_at_once_towards_a_viewpoint_running_
     timed = plan_viewpoint(commanded, 0.0, request, PlannerConfig(limits=PAPER_LIMITS))
     assert timed.feasible
     assert result.trajectory.value(1.0)[0, 0] > 2 * timed.trajectory.value(1.0)[0, 0]
+
+
+def test_the_follower_tries_its_acceleration_fractions_in_order_and_flies_the_first_feasible():
+    # The chase of the test above. At 0.8 a_max the min-snap through the follower's knots peaks
+    # at 1.53 m/s^2 (from a hover the polynomial must ramp up what the follower takes at once) and
+    # is refused; at 0.4 a_max (0.985 m/s^2) it is flown, with the knots a h^2 n (n + 1) / 2 of
+    # the test above. A ladder is tried in order: (0.8, 0.4) flies 0.4; (0.4, 0.35) flies 0.4
+    # too, not 0.35; (0.8,) alone falls back to the limits' timing.
+    commanded = np.zeros((4, 4))
+    commanded[0, :3] = [0.0, 0.0, 2.0]
+    request = ViewpointRequest(
+        np.array([6.0, 0.0, 2.0]), 0.0, np.array([6.0, -4.0, 1.0]), 0, 0.0, np.array([0.8, 0.0, 0.0]), 0.0
+    )
+    t = np.array([0.5, 1.0, 1.5, 2.0])
+    n = np.round(t / FollowerTiming().step)
+    flown = 0.4 * FollowerTiming().step ** 2 * n * (n + 1) / 2
+    for fractions, follower_flown in (((0.8, 0.4), True), ((0.4, 0.35), True), ((0.8,), False)):
+        config = PlannerConfig(limits=PAPER_LIMITS, follower=FollowerTiming(acceleration_fractions=fractions))
+        result = plan_viewpoint(commanded, 0.0, request, config)
+        assert result.feasible, (fractions, result.reason)
+        assert bool(np.allclose(result.segment_times[:4], 0.5)) == follower_flown, (
+            fractions,
+            result.segment_times,
+        )
+        if follower_flown:
+            x = [result.trajectory.value(tk)[0, 0] for tk in t]
+            np.testing.assert_allclose(x, flown, atol=1e-7)
+            assert result.max_accel <= PAPER_LIMITS.max_acceleration
+
+
+def test_the_follower_chases_a_viewpoint_no_faster_than_the_goal_velocity_cap():
+    # A heading estimate that jumps gives the viewpoint a finite-difference velocity of metres per
+    # second. Cruising east at 1.35 m/s (0.9 vmax, the goal velocity's cap) on a viewpoint said to
+    # run east at 7 m/s: chased at the capped 1.35 m/s the follower's error is zero, so it rides
+    # the cruise line exactly (its own speed limit here vmax, above the cap); chased at 7 m/s it
+    # would speed up to 1.5 m/s.
+    commanded = commanded_state(_cruising(1.35), 2.0)
+    request = ViewpointRequest(
+        np.array([2.7, 0.0, 2.0]), 0.0, np.array([2.7, -4.0, 1.0]), 0, 2.0, np.array([7.0, 0, 0]), 2.0
+    )
+    timing = FollowerTiming(speed_fraction=1.0)
+    knots, end_velocity = follower_waypoints(commanded, 2.0, request, PAPER_LIMITS, timing, 0.8)
+    expected = np.column_stack([2.7 + 1.35 * np.arange(5) * 0.5, np.zeros(5), np.full(5, 2.0)])
+    np.testing.assert_allclose(knots, expected, atol=1e-9)
+    np.testing.assert_allclose(end_velocity, [1.35, 0.0, 0.0], atol=1e-12)
 
 
 def test_a_follower_riding_with_its_viewpoint_flies_the_viewpoints_line():

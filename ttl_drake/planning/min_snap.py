@@ -41,13 +41,15 @@ Formulation (the choices the paper leaves open):
   ``KinematicLimits``). A start velocity off the path (sideways or backward) first gets a braking
   segment ending at a knot without a waypoint (``_initial_timing``).
 * Feasibility (paper): sample speed and acceleration norms densely (64 per segment, peaks refined
-  by a parabola); if above ``max_speed`` / ``max_acceleration``, scale all segment times by 1.2 and
-  re-solve, at most 5 solves in all; still infeasible is reported (``feasible`` False) and the
+  by a parabola), and the yaw rate (ours: the paper checks only the translation, but the
+  polynomial overshoots the yaw trapezoid up to 2x and plans with given times are not timed by
+  it); if above ``max_speed`` / ``max_acceleration`` / ``max_yaw_rate``, scale all segment times
+  by 1.2 and re-solve, at most 5 solves in all; still infeasible is reported (``feasible`` False) and the
   planner does not move. Waypoints below ``min_altitude`` are raised to it; a sampled dip below it
   (or closer than ``keep_out_radius`` to ``keep_out_center``, the subject) makes the trajectory
   infeasible like a speed violation; they are not added as inequality constraints, which keeps
-  the QP equality-constrained. A trajectory that *starts* lower (or closer) than the floor is only
-  required not to go lower than its start.
+  the QP equality-constrained. A trajectory that *starts* lower (or closer) than the floor, or
+  turning faster than the yaw limit, is only required not to make it worse than its start.
 """
 
 from __future__ import annotations

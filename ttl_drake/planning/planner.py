@@ -35,21 +35,26 @@ class FollowerTiming:
     A moving-goal request that says when its viewpoint is where (``position_time``) is planned
     through the path a follower would fly over the next ``horizon`` seconds from the commanded
     state: acceleration ``w^2 (point - p) + 2 zeta w (velocity - v)`` towards the viewpoint
-    extrapolated at its velocity, within ``acceleration_fraction`` of a_max and
-    ``speed_fraction`` of vmax (margins for the min-snap polynomial through its samples). The
-    follower's position every ``knot_spacing`` seconds is a waypoint at that time, its final
-    velocity the goal velocity. Why: it accelerates at once towards a viewpoint that runs away,
-    where the limits' trapezoid timing to a far goal starts slowly on every replan and a steady
-    orbit is never caught up (Table II's Indian dance 13, a 1 m/s orbit: 3.16 m -> 0.70 m in
-    the full loop). Attributes are in the units their names say.
+    extrapolated at its velocity, within a fraction of a_max and ``speed_fraction`` of vmax
+    (margins for the min-snap polynomial through its samples). The follower's position every
+    ``knot_spacing`` seconds is a waypoint at that time, its final velocity the goal velocity.
+    Why: it accelerates at once towards a viewpoint that runs away, where the limits' trapezoid
+    timing to a far goal starts slowly on every replan and a steady orbit is never caught up
+    (Table II's Indian dance 13, a 1 m/s orbit: 3.16 m -> 0.70 m in the full loop).
+
+    ``acceleration_fractions`` are tried in order, one min-snap solve each, the first feasible
+    plan flown: the polynomial overshoots the follower's acceleration by up to about 2x (most
+    when the follower's acceleration jumps, as from a hover), so one fixed margin is either too
+    timid for a viewpoint that swings (0.5 alone: the slow dance 0.35 m, 0.26 with the ladder)
+    or infeasible where it jumps. Attributes are in the units their names say.
     """
 
     horizon: float = 2.0
     knot_spacing: float = 0.5
-    natural_frequency: float = 1.5  # rad/s
+    natural_frequency: float = 2.0  # rad/s
     damping: float = 1.0
     speed_fraction: float = 0.8
-    acceleration_fraction: float = 0.5
+    acceleration_fractions: tuple[float, ...] = (0.8, 0.65, 0.5)
     step: float = 0.02  # s: the follower's integration step
 
 
@@ -109,11 +114,22 @@ def follower_waypoints(
     request: ViewpointRequest,
     limits: KinematicLimits,
     timing: FollowerTiming,
+    acceleration_fraction: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Positions (K + 1, 3) every ``knot_spacing`` s from the commanded one, and the final
-    velocity (3,), of the ``FollowerTiming`` follower chasing the request's moving viewpoint."""
+    velocity (3,), of the ``FollowerTiming`` follower chasing the request's moving viewpoint.
+
+    The viewpoint's velocity is capped as the goal velocity is (``timing_speed_fraction`` of
+    vmax): a heading estimate that jumps (a left/right flip accepted after three frames) gives
+    the viewpoint a finite-difference velocity of several m/s for a second or two, and chasing a
+    point extrapolated at 7 m/s made every follower plan infeasible (CMU salsa 17: 15 requests
+    without a plan in 40 s)."""
     p, v = commanded[0, :3], commanded[1, :3]
     velocity = np.asarray(request.camera_velocity_W, dtype=float)
+    cap = limits.timing_speed_fraction * limits.max_speed
+    speed = float(np.linalg.norm(velocity))
+    if speed > cap:
+        velocity = velocity * (cap / speed)
     point = np.asarray(request.camera_position_W, dtype=float) + velocity * (t - request.position_time)
     w, zeta, spacing = timing.natural_frequency, timing.damping, timing.knot_spacing
     knots = [p]
@@ -126,7 +142,7 @@ def follower_waypoints(
             spacing,
             w**2,
             2.0 * zeta * w,
-            timing.acceleration_fraction * limits.max_acceleration,
+            acceleration_fraction * limits.max_acceleration,
             timing.speed_fraction * limits.max_speed,
             timing.step,
         )
@@ -207,21 +223,29 @@ def plan_viewpoint(
         solver=config.solver,
     )
     if speed > 0.0 and config.follower is not None and np.isfinite(request.position_time):
-        knots, end_velocity = follower_waypoints(commanded, t, request, config.limits, config.follower)
-        follower_rows = np.column_stack(
-            [knots, yaw_now + (yaw_des - yaw_now) * np.linspace(0.0, 1.0, len(knots))]
-        )
-        moving = bool(np.linalg.norm(end_velocity) > 0.0)
-        result = plan_min_snap(
-            follower_rows,
-            commanded[1:],
-            t,
-            config.limits,
-            segment_times=np.full(len(knots) - 1, config.follower.knot_spacing),
-            **{**options, "goal_velocity": np.append(end_velocity, 0.0) if moving else None},
-        )
-        if result.feasible:
-            return result
+        for fraction in config.follower.acceleration_fractions:
+            knots, end_velocity = follower_waypoints(
+                commanded, t, request, config.limits, config.follower, fraction
+            )
+            follower_rows = np.column_stack(
+                [knots, yaw_now + (yaw_des - yaw_now) * np.linspace(0.0, 1.0, len(knots))]
+            )
+            moving = bool(np.linalg.norm(end_velocity) > 0.0)
+            result = plan_min_snap(
+                follower_rows,
+                commanded[1:],
+                t,
+                config.limits,
+                segment_times=np.full(len(knots) - 1, config.follower.knot_spacing),
+                # One solve: stretched, the knots would no longer be the follower's path in time.
+                **{
+                    **options,
+                    "goal_velocity": np.append(end_velocity, 0.0) if moving else None,
+                    "max_iterations": 1,
+                },
+            )
+            if result.feasible:
+                return result
     if speed > 0.0 and config.intercept_horizons:
         lengths = np.linalg.norm(np.diff(waypoints[:, :3], axis=0), axis=1)
         share = lengths / lengths.sum() if lengths.sum() > 1e-9 else np.full(len(lengths), 1.0 / len(lengths))
