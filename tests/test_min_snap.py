@@ -36,6 +36,7 @@ from ttl_drake.planning.planner import (
     TrajectoryPlanner,
     commanded_state,
     follower_waypoints,
+    follower_yaws,
     hover_trajectory,
     nearest_yaw,
     plan_viewpoint,
@@ -687,6 +688,24 @@ def test_the_follower_chases_a_viewpoint_no_faster_than_the_goal_velocity_cap():
     expected = np.column_stack([2.7 + 1.35 * np.arange(5) * 0.5, np.zeros(5), np.full(5, 2.0)])
     np.testing.assert_allclose(knots, expected, atol=1e-9)
     np.testing.assert_allclose(end_velocity, [1.35, 0.0, 0.0], atol=1e-12)
+
+
+def test_the_followers_knots_keep_the_requests_yaw_relative_to_the_subject():
+    # The subject at the origin; the request 3.5 m east with the nose 0.1 rad left of the subject
+    # (yaw pi + 0.1). Knots a quarter circle around the subject (east, north-east, north): the nose
+    # keeps pointing 0.1 rad left of the subject at each, pi + 0.1, -3/4 pi + 0.1, -pi/2 + 0.1
+    # (unwrapped: 5/4 pi + 0.1, 3/2 pi + 0.1), not a line from the commanded yaw to the
+    # request's. A commanded yaw 0.3 rad off at the start is taken out linearly: +0.3, +0.15, 0.
+    r = 3.5
+    knots = np.array([[r, 0, 2], [r / math.sqrt(2), r / math.sqrt(2), 2], [0, r, 2]])
+    request_position, subject, yaw_des = np.array([r, 0, 2]), np.zeros(3), math.pi + 0.1
+    expected = np.array([math.pi, 1.25 * math.pi, 1.5 * math.pi]) + 0.1
+    np.testing.assert_allclose(
+        follower_yaws(knots, math.pi + 0.1, yaw_des, request_position, subject), expected
+    )
+    np.testing.assert_allclose(
+        follower_yaws(knots, math.pi + 0.4, yaw_des, request_position, subject), expected + [0.3, 0.15, 0.0]
+    )
 
 
 def test_a_follower_riding_with_its_viewpoint_flies_the_viewpoints_line():

@@ -179,16 +179,37 @@ def nearest_yaw(yaw: float, reference: float) -> float:
     return reference + math.remainder(yaw - reference, 2.0 * math.pi)
 
 
+def _bearing(frm: np.ndarray, to: np.ndarray) -> float:
+    return math.atan2(float(to[1] - frm[1]), float(to[0] - frm[0]))
+
+
+def follower_yaws(knots: np.ndarray, yaw_now: float, yaw_des: float, p_des, p_subject) -> np.ndarray:
+    """Yaw at the follower's knots: the request's yaw relative to the bearing to the subject
+    (``yaw_des`` at ``p_des``), kept at every knot's own bearing, plus the commanded yaw's
+    difference from it at the start, taken out linearly over the knots. The knots trail or lead
+    the request, often by a large angle around the subject; the yaw the request has at its own
+    position, interpolated to them, turned the drone faster than ``max_yaw_rate`` (most follower
+    plans refused in a salsa's spins) and pointed the nose off the subject on the way."""
+    offset = yaw_des - _bearing(p_des, p_subject)
+    yaws = [yaw_now]
+    correction = yaw_now - nearest_yaw(_bearing(knots[0], p_subject) + offset, yaw_now)
+    for k in range(1, len(knots)):
+        aim = _bearing(knots[k], p_subject) + offset + correction * (1.0 - k / (len(knots) - 1))
+        yaws.append(nearest_yaw(aim, yaws[-1]))
+    return np.array(yaws)
+
+
 def plan_viewpoint(
     commanded: np.ndarray, t: float, request: ViewpointRequest, config: PlannerConfig
 ) -> MinSnapResult:
     """Slerp waypoints (Eq. 10) and a min-snap trajectory (Eq. 11-15) from ``commanded`` at ``t``.
 
     Yaw goes linearly in the waypoints' arc fraction from the commanded yaw to the request's yaw
-    unwrapped to be nearest it. A request with a velocity (a moving goal) is passed at that
-    velocity, capped at the timing speed (``timing_speed_fraction`` of ``max_speed``: a viewpoint
-    faster than the drone may fly can only be followed that fast), then braked to rest; with
-    ``config.intercept_horizons`` it is reached in the shortest of them that is feasible.
+    unwrapped to be nearest it (a follower-shaped plan: ``follower_yaws``). A request with a
+    velocity (a moving goal) is passed at that velocity, capped at the timing speed
+    (``timing_speed_fraction`` of ``max_speed``: a viewpoint faster than the drone may fly can
+    only be followed that fast), then braked to rest; with ``config.intercept_horizons`` it is
+    reached in the shortest of them that is feasible.
     """
     p_now, yaw_now = commanded[0, :3], float(commanded[0, 3])
     p_des = np.asarray(request.camera_position_W, dtype=float)
@@ -227,9 +248,7 @@ def plan_viewpoint(
             knots, end_velocity = follower_waypoints(
                 commanded, t, request, config.limits, config.follower, fraction
             )
-            follower_rows = np.column_stack(
-                [knots, yaw_now + (yaw_des - yaw_now) * np.linspace(0.0, 1.0, len(knots))]
-            )
+            follower_rows = np.column_stack([knots, follower_yaws(knots, yaw_now, yaw_des, p_des, p_subject)])
             moving = bool(np.linalg.norm(end_velocity) > 0.0)
             result = plan_min_snap(
                 follower_rows,
