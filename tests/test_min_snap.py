@@ -708,6 +708,25 @@ def test_the_followers_knots_keep_the_requests_yaw_relative_to_the_subject():
     )
 
 
+def test_a_follower_plan_passes_its_goal_still_turning_at_the_knots_yaw_rate():
+    # Riding east with the viewpoint (the test below), the subject 4 m to the side: the bearing
+    # to it turns as the drone passes, so the knots' yaws (tested above) turn. The goal is passed
+    # turning at their last slope, (yaw_4 - yaw_3) / 0.5 s, as it is passed moving: brought to
+    # rest there, a steady turn overshot max_yaw_rate between the knots.
+    commanded = commanded_state(_cruising(1.0), 2.0)
+    subject = np.array([2.0, -4.0, 1.0])
+    request = ViewpointRequest(np.array([2.6, 0.0, 2.0]), 0.0, subject, 0, 2.0, np.array([1.0, 0, 0]), 2.6)
+    result = plan_viewpoint(
+        commanded, 2.0, request, PlannerConfig(limits=PAPER_LIMITS, follower=FollowerTiming())
+    )
+    assert result.feasible, result.reason
+    knots = np.column_stack([np.arange(2.0, 4.01, 0.5), np.zeros(5), np.full(5, 2.0)])
+    yaws = follower_yaws(knots, 0.0, 0.0, request.camera_position_W, subject)
+    assert abs(yaws[4] - yaws[3]) > 0.05  # a turn worth checking
+    yaw_rate_at_goal = result.trajectory.EvalDerivative(4.0, 1)[3, 0]
+    assert yaw_rate_at_goal == pytest.approx((yaws[4] - yaws[3]) / 0.5, abs=1e-6)
+
+
 def test_a_follower_riding_with_its_viewpoint_flies_the_viewpoints_line():
     # Cruising east at 1 m/s on the viewpoint, which moves east at 1 m/s: the follower's error is
     # zero throughout, so its knots are the cruise line and so is the plan (within 1 mm, as the

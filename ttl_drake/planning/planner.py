@@ -248,8 +248,12 @@ def plan_viewpoint(
             knots, end_velocity = follower_waypoints(
                 commanded, t, request, config.limits, config.follower, fraction
             )
-            follower_rows = np.column_stack([knots, follower_yaws(knots, yaw_now, yaw_des, p_des, p_subject)])
+            yaws = follower_yaws(knots, yaw_now, yaw_des, p_des, p_subject)
+            follower_rows = np.column_stack([knots, yaws])
             moving = bool(np.linalg.norm(end_velocity) > 0.0)
+            # The goal keeps turning at the knots' last yaw rate, as it keeps moving: brought to
+            # rest at the goal, a steady turn overshot max_yaw_rate between the knots.
+            yaw_rate = (yaws[-1] - yaws[-2]) / config.follower.knot_spacing
             result = plan_min_snap(
                 follower_rows,
                 commanded[1:],
@@ -259,7 +263,7 @@ def plan_viewpoint(
                 # One solve: stretched, the knots would no longer be the follower's path in time.
                 **{
                     **options,
-                    "goal_velocity": np.append(end_velocity, 0.0) if moving else None,
+                    "goal_velocity": np.append(end_velocity, yaw_rate) if moving else None,
                     "max_iterations": 1,
                 },
             )
