@@ -35,15 +35,20 @@ def follow_moving_point(
     gx, gy, gz = (float(c) for c in point)
     ux, uy, uz = (float(c) for c in velocity)
     tau = 0.0
+    # (Branches instead of min/max calls: the builtins were a third of the loop's time.)
     while tau < duration - 1e-12:
-        h = min(dt, duration - tau)
+        rest = duration - tau
+        h = dt if dt < rest else rest
         ax = kp * (gx + ux * tau - px) + kd * (ux - vx)
         ay = kp * (gy + uy * tau - py) + kd * (uy - vy)
         az = kp * (gz + uz * tau - pz) + kd * (uz - vz)
-        clip = min(1.0, a_max / max(math.sqrt(ax * ax + ay * ay + az * az), 1e-12))
-        vx, vy, vz = vx + h * ax * clip, vy + h * ay * clip, vz + h * az * clip
-        clip = min(1.0, v_max / max(math.sqrt(vx * vx + vy * vy + vz * vz), 1e-12))
-        vx, vy, vz = vx * clip, vy * clip, vz * clip
+        norm = math.sqrt(ax * ax + ay * ay + az * az)
+        if norm > a_max:
+            ax, ay, az = ax * (a_max / norm), ay * (a_max / norm), az * (a_max / norm)
+        vx, vy, vz = vx + h * ax, vy + h * ay, vz + h * az
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if speed > v_max:
+            vx, vy, vz = vx * (v_max / speed), vy * (v_max / speed), vz * (v_max / speed)
         px, py, pz = px + h * vx, py + h * vy, pz + h * vz
         tau += h
     return np.array([px, py, pz]), np.array([vx, vy, vz])
