@@ -720,11 +720,16 @@ def test_a_follower_plan_passes_its_goal_still_turning_at_the_knots_yaw_rate():
         commanded, 2.0, request, PlannerConfig(limits=PAPER_LIMITS, follower=FollowerTiming())
     )
     assert result.feasible, result.reason
-    knots = np.column_stack([np.arange(2.0, 4.01, 0.5), np.zeros(5), np.full(5, 2.0)])
-    yaws = follower_yaws(knots, 0.0, 0.0, request.camera_position_W, subject)
-    assert abs(yaws[4] - yaws[3]) > 0.05  # a turn worth checking
+    # By hand: the knots are the cruise line x = 2, 2.5, ..., 4 (y = 0). The request's yaw 0 at
+    # x = 2.6 is d = -atan2(-4, -0.6) from its bearing to the subject; each knot's yaw is its
+    # bearing atan2(-4, 2 - x) plus d, plus the commanded yaw's offset from that at x = 2,
+    # c = 0 - (-pi/2 + d), times 1 - k/4. Between the last two knots: the bearing's step from
+    # x = 3.5 to 4 less c / 4, over 0.5 s.
+    c = math.pi / 2 + math.atan2(-4.0, -0.6)
+    step = math.atan2(-4.0, -2.0) - math.atan2(-4.0, -1.5) - c / 4
+    assert abs(step) > 0.05  # a turn worth checking
     yaw_rate_at_goal = result.trajectory.EvalDerivative(4.0, 1)[3, 0]
-    assert yaw_rate_at_goal == pytest.approx((yaws[4] - yaws[3]) / 0.5, abs=1e-6)
+    assert yaw_rate_at_goal == pytest.approx(step / 0.5, abs=1e-6)
 
 
 def test_a_follower_riding_with_its_viewpoint_flies_the_viewpoints_line():

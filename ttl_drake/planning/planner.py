@@ -108,6 +108,15 @@ class PlannerConfig:
     follower: FollowerTiming | None = None
 
 
+def capped_viewpoint_velocity(request: ViewpointRequest, limits: KinematicLimits) -> np.ndarray:
+    """The request's viewpoint velocity, at most ``timing_speed_fraction`` of vmax: a viewpoint
+    faster than the drone may fly can only be followed that fast."""
+    velocity = np.asarray(request.camera_velocity_W, dtype=float)
+    cap = limits.timing_speed_fraction * limits.max_speed
+    speed = float(np.linalg.norm(velocity))
+    return velocity * (cap / speed) if speed > cap else velocity
+
+
 def follower_waypoints(
     commanded: np.ndarray,
     t: float,
@@ -125,11 +134,7 @@ def follower_waypoints(
     point extrapolated at 7 m/s made every follower plan infeasible (CMU salsa 17: 15 requests
     without a plan in 40 s)."""
     p, v = commanded[0, :3], commanded[1, :3]
-    velocity = np.asarray(request.camera_velocity_W, dtype=float)
-    cap = limits.timing_speed_fraction * limits.max_speed
-    speed = float(np.linalg.norm(velocity))
-    if speed > cap:
-        velocity = velocity * (cap / speed)
+    velocity = capped_viewpoint_velocity(request, limits)
     point = np.asarray(request.camera_position_W, dtype=float) + velocity * (t - request.position_time)
     w, zeta, spacing = timing.natural_frequency, timing.damping, timing.knot_spacing
     knots = [p]
@@ -228,11 +233,8 @@ def plan_viewpoint(
     waypoints = np.vstack(
         [np.append(p_now, yaw_now), np.column_stack([positions, yaw_now + (yaw_des - yaw_now) * fraction])]
     )
-    velocity = np.asarray(request.camera_velocity_W, dtype=float)
-    cap = config.limits.timing_speed_fraction * config.limits.max_speed
+    velocity = capped_viewpoint_velocity(request, config.limits)
     speed = float(np.linalg.norm(velocity))
-    if speed > cap:
-        velocity = velocity * (cap / speed)
     options = dict(
         goal_velocity=np.append(velocity, 0.0) if speed > 0.0 else None,
         degree=config.degree,
