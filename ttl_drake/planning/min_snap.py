@@ -127,7 +127,9 @@ class MinSnapResult:
     """The outcome of ``plan_min_snap``.
 
     Attributes:
-        trajectory: rows x, y, z, yaw over absolute time (the last solve's, even if infeasible).
+        coefficients: (M, 4, n + 1) the last solve's polynomial coefficients in normalized time
+            (``trajectory_from_coefficients``), even if infeasible.
+        start_time: absolute time of the first waypoint, s.
         feasible: within the speed, acceleration, yaw-rate, altitude and keep-out limits.
         iterations: timings tried (1 = the first was feasible); each stretch re-solves the QP
             unless the start is at rest, whose stretched solution is the first one (plan_min_snap).
@@ -140,9 +142,14 @@ class MinSnapResult:
         min_altitude: sampled minimum z, m.
         min_keep_out_distance: sampled minimum distance to the keep-out centre (inf without one).
         max_yaw_rate: sampled maximum |yaw rate|, rad/s.
+
+    ``trajectory`` (rows x, y, z, yaw over absolute time) is built on first use: a refused plan
+    is usually dropped unread, and building the PiecewisePolynomial was a fifth of a tracking
+    rung's time.
     """
 
-    trajectory: PiecewisePolynomial
+    coefficients: np.ndarray
+    start_time: float
     feasible: bool
     iterations: int
     reason: str
@@ -154,6 +161,10 @@ class MinSnapResult:
     min_altitude: float = float("nan")
     min_keep_out_distance: float = float("inf")
     max_yaw_rate: float = float("nan")
+
+    @functools.cached_property
+    def trajectory(self) -> PiecewisePolynomial:
+        return trajectory_from_coefficients(self.coefficients, self.segment_times, self.start_time)
 
 
 @dataclass(frozen=True, eq=False)
@@ -1076,7 +1087,8 @@ def plan_min_snap(
             break
         durations = durations * time_scale
     return MinSnapResult(
-        trajectory=trajectory_from_coefficients(coefficients, durations, start_time),
+        coefficients=coefficients,
+        start_time=start_time,
         feasible=check.reason == "ok",
         iterations=iteration,
         reason=check.reason,

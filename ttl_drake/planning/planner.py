@@ -220,19 +220,6 @@ def plan_viewpoint(
     p_des = np.asarray(request.camera_position_W, dtype=float)
     p_subject = np.asarray(request.subject_position_W, dtype=float)
     yaw_des = nearest_yaw(float(request.camera_yaw), yaw_now)
-    n = waypoint_count(p_now, p_des, p_subject, math.radians(config.max_step_deg), config.max_segment_length)
-    positions = slerp_waypoints(
-        p_now,
-        p_des,
-        p_subject,
-        n,
-        min_distance=config.min_distance * (1.0 + config.distance_margin),
-        min_altitude=config.limits.min_altitude,
-    )
-    fraction = np.arange(1, len(positions) + 1) / len(positions)
-    waypoints = np.vstack(
-        [np.append(p_now, yaw_now), np.column_stack([positions, yaw_now + (yaw_des - yaw_now) * fraction])]
-    )
     velocity = capped_viewpoint_velocity(request, config.limits)
     speed = float(np.linalg.norm(velocity))
     options = dict(
@@ -271,6 +258,20 @@ def plan_viewpoint(
             )
             if result.feasible:
                 return result
+    # The slerp waypoints (Eq. 10), after the follower: a flown follower plan does not use them.
+    n = waypoint_count(p_now, p_des, p_subject, math.radians(config.max_step_deg), config.max_segment_length)
+    positions = slerp_waypoints(
+        p_now,
+        p_des,
+        p_subject,
+        n,
+        min_distance=config.min_distance * (1.0 + config.distance_margin),
+        min_altitude=config.limits.min_altitude,
+    )
+    fraction = np.arange(1, len(positions) + 1) / len(positions)
+    waypoints = np.vstack(
+        [np.append(p_now, yaw_now), np.column_stack([positions, yaw_now + (yaw_des - yaw_now) * fraction])]
+    )
     if speed > 0.0 and config.intercept_horizons:
         lengths = np.linalg.norm(np.diff(waypoints[:, :3], axis=0), axis=1)
         share = lengths / lengths.sum() if lengths.sum() > 1e-9 else np.full(len(lengths), 1.0 / len(lengths))
