@@ -13,6 +13,7 @@ from ttl_drake.localization.scale_math import (
     scale_errors_in_variables,
     scale_least_squares,
     scale_ratios,
+    scale_spread_limit,
     scale_with_smoothness,
     subject_position,
     weak_perspective_translation,
@@ -259,3 +260,30 @@ def test_camera_travel_is_the_windows_spread_not_its_first_to_last_distance():
     # An L: 3 m then 4 m: the largest distance is the hypotenuse, 5 m.
     assert camera_travel([[0, 0, 0], [3, 0, 0], [3, 4, 0]]) == pytest.approx(5.0)
     assert camera_travel([[1, 2, 3]]) == 0.0
+
+
+def test_scale_spread_under_navigation_noise_is_the_manoeuvres_information_limit():
+    # Exact poses and pixels, only the navigation positions noisy (sigma per axis, white per
+    # frame, as Fig. 3's): the scale is seen only through the camera's sideways travel, so the
+    # best unbiased fit of T_t = P - alpha q_t has the spread, worked by hand,
+    # sigma / sqrt(sum_t |q_t - q_bar|^2) = sigma / (D sqrt(sum_i (s_i - 1/2)^2)) of alpha, with
+    # s_i = i / 14 over 15 frames: 0.12 / (1.2 * 1.1952) = 8.37 % (a median height error of
+    # 0.674 * 8.37 % * 1.8 m = 10.2 cm for the paper's model, at any distance).
+    sigma, displacement, frames = 0.12, 1.2, 15
+    bound = scale_spread_limit(sigma, displacement, frames)
+    assert bound == pytest.approx(0.0837, abs=1e-4)
+    anchored, eiv = [], []
+    for seed in range(800):
+        R_w, T_hat, T_w, _, alpha_true, _ = _sideways_frames(
+            5.0, displacement, frames, nav_noise=sigma, weak=True, seed=seed
+        )
+        anchored.append(scale_anchored(R_w, T_hat, T_w) / alpha_true)
+        eiv.append(scale_errors_in_variables(R_w, T_hat, T_w, sigma) / alpha_true)
+    # The least-squares fit is that estimator: its spread is the bound (800 windows: +-2.5 % at
+    # one standard error) and it is unbiased.
+    assert 0.9 < np.std(anchored) / bound < 1.1, np.std(anchored)
+    assert abs(np.mean(anchored) - 1.0) < 4 * bound / np.sqrt(800)
+    # The pipeline's fit (it also weighs each fix's depth noise, so it is a little biased and may
+    # spread a few percent less): near the bound, not above it by more than a fifth.
+    assert 0.85 < np.std(eiv) / bound < 1.2, np.std(eiv)
+    assert abs(np.mean(eiv) - 1.0) < 0.04

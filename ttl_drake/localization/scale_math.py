@@ -291,6 +291,18 @@ def normalized_stature(P_hat: np.ndarray) -> float:
 MIN_TRAVEL = 0.2  # [m] of camera travel in a window (below it the baseline carries no scale)
 
 
+def scale_spread_limit(nav_sigma: float, displacement: float, frames: int) -> float:
+    """The smallest relative spread (standard deviation of alpha / alpha) any unbiased scale fit can
+    have when the camera slides ``displacement`` [m] in a straight line at an even pace over
+    ``frames`` frames with white navigation noise ``nav_sigma`` [m] per axis, even with exact poses:
+    alpha is seen only through the travel, so the best fit of T_t = P - alpha q_t has the spread
+    sigma / sqrt(sum_t |q_t - q_bar|^2) = sigma / (D sqrt(sum_i (s_i - 1/2)^2)), s_i = i / (frames - 1)
+    (the Cramer-Rao bound of this linear Gaussian model). The stature's error is this times the
+    stature; its median, 0.674 times that."""
+    s = np.arange(frames) / (frames - 1)
+    return float(nav_sigma / (displacement * np.sqrt(np.sum((s - 0.5) ** 2))))
+
+
 def camera_travel(T_w, chunk: int = 512) -> float:
     """How far the camera moved in a window: the largest distance between two of its positions (a
     window that goes out and comes back has its whole baseline, not its first-to-last distance).
