@@ -69,6 +69,13 @@ def _problem(swing_deg: float = 150.0):
     return waypoints, durations, np.zeros((3, 4))
 
 
+def _flown(result):
+    """A plan as the planner uses it: with its PiecewisePolynomial, which ``MinSnapResult`` builds
+    on first use (so the timings include it)."""
+    result.trajectory  # noqa: B018  (built on first read)
+    return result
+
+
 def _median_ms(fn, repeats: int, inputs=None) -> tuple[float, object]:
     """Median time of ``fn()``, or of ``fn(*inputs[i % len(inputs)])``: a different request each
     call, as the planner gets them (a cached program then updates its coefficients every time)."""
@@ -172,15 +179,17 @@ def main() -> None:
     # The planner's case: every request is new (here the swing varies by up to a degree), so the
     # cached program's costs are updated on every call.
     requests = [(_problem(150.0 + 0.1 * k)[0],) for k in range(-5, 6)]
-    plan_ms, plan = _median_ms(lambda w: plan_min_snap(w, start, 0.0), repeats, requests)
+    plan_ms, plan = _median_ms(lambda w: _flown(plan_min_snap(w, start, 0.0)), repeats, requests)
     plan_clarabel_ms, _ = _median_ms(
-        lambda w: plan_min_snap(w, start, 0.0, solver="clarabel"), repeats, requests
+        lambda w: _flown(plan_min_snap(w, start, 0.0, solver="clarabel")), repeats, requests
     )
-    plan_fast_ms, _ = _median_ms(lambda w: plan_min_snap(w, start, 0.0, solver="kkt"), repeats, requests)
+    plan_fast_ms, _ = _median_ms(
+        lambda w: _flown(plan_min_snap(w, start, 0.0, solver="kkt")), repeats, requests
+    )
     # A replan in flight: the drone already moving (0.6 m/s along, 0.3 m/s sideways, accelerating),
     # so each stretch of the feasibility loop needs a new solve.
     moving = np.array([[-0.1, 0.6, 0.3, 0.2], [0.3, 0.2, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
-    moving_ms, plan_moving = _median_ms(lambda w: plan_min_snap(w, moving, 0.0), repeats, requests)
+    moving_ms, plan_moving = _median_ms(lambda w: _flown(plan_min_snap(w, moving, 0.0)), repeats, requests)
 
     # A tracking replan with the default follower timing (FollowerTiming): the drone cruising at
     # 1 m/s, its moving viewpoint 1 m ahead and 0.3 m aside at 1.1 m/s, a slightly new one each
@@ -205,7 +214,7 @@ def main() -> None:
         for k in range(-5, 6)
     ]
     tracking_ms, plan_tracking = _median_ms(
-        lambda r: plan_viewpoint(cruising, 0.0, r, tracking), repeats, viewpoints
+        lambda r: _flown(plan_viewpoint(cruising, 0.0, r, tracking)), repeats, viewpoints
     )
     new_request = "a new request each call"
     rows = [
