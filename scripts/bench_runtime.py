@@ -90,7 +90,9 @@ def stage_runtimes(frames: int) -> dict[str, float]:
     request = ViewpointRequest(np.array([-1.0, 4.0, 2.5]), -2.0, np.array([0.0, 0.0, 1.0]), 0, 0.0)
     config = PlannerConfig()
     out["planning"] = _median_ms(
-        lambda: plan_viewpoint(commanded_state(trajectory, 0.0), 0.0, request, config), 20
+        # .trajectory: the plan's PiecewisePolynomial is built on first read (MinSnapResult).
+        lambda: plan_viewpoint(commanded_state(trajectory, 0.0), 0.0, request, config).trajectory,
+        20,
     )
     return out
 

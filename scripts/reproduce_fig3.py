@@ -171,14 +171,14 @@ def _print(table, fig):
         paper = "(paper: < 1.0 m within 7 m, real scenes)"
         print(f"  median error at 3-7 m: {near:.3f} m   target <= 0.3 m   {paper}")
         print(f"  median error at 11 m:  {far:.3f} m   target <= 0.6 m")
-        from ttl_drake.localization.experiments import FRAMES
+        from ttl_drake.localization.experiments import FRAMES, Trial
         from ttl_drake.localization.scale_math import scale_spread_limit
 
-        # What no estimator beats with these navigation errors, even knowing the poses exactly.
-        limit = 0.674 * scale_spread_limit(0.12, 1.2, FRAMES) * 1.8
+        # What no unbiased fit beats with these navigation errors, even knowing the poses exactly.
+        limit = 0.674 * scale_spread_limit(0.12, 1.2, FRAMES) * Trial.height
         print(
             f"  median height error at 5 m: {100 * h5:.1f} cm   target <= 5 cm"
-            f"   (information limit {100 * limit:.1f} cm at any distance: scale_spread_limit)"
+            f"   (limit of unbiased fits {100 * limit:.1f} cm at any distance: scale_spread_limit)"
         )
 
 

@@ -265,8 +265,8 @@ def test_camera_travel_is_the_windows_spread_not_its_first_to_last_distance():
 def test_scale_spread_under_navigation_noise_is_the_manoeuvres_information_limit():
     # Exact poses and pixels, only the navigation positions noisy (sigma per axis, white per
     # frame, as Fig. 3's): the scale is seen only through the camera's sideways travel, so the
-    # best unbiased fit of T_t = P - alpha q_t has the spread, worked by hand,
-    # sigma / sqrt(sum_t |q_t - q_bar|^2) = sigma / (D sqrt(sum_i (s_i - 1/2)^2)) of alpha, with
+    # best unbiased fit of T_t = P - alpha q_t has the relative spread, worked by hand,
+    # sigma / (alpha sqrt(sum_t |q_t - q_bar|^2)) = sigma / (D sqrt(sum_i (s_i - 1/2)^2)), with
     # s_i = i / 14 over 15 frames: 0.12 / (1.2 * 1.1952) = 8.37 % (a median height error of
     # 0.674 * 8.37 % * 1.8 m = 10.2 cm for the paper's model, at any distance).
     sigma, displacement, frames = 0.12, 1.2, 15
@@ -286,4 +286,4 @@ def test_scale_spread_under_navigation_noise_is_the_manoeuvres_information_limit
     # The pipeline's fit (it also weighs each fix's depth noise, so it is a little biased and may
     # spread a few percent less): near the bound, not above it by more than a fifth.
     assert 0.85 < np.std(eiv) / bound < 1.2, np.std(eiv)
-    assert abs(np.mean(eiv) - 1.0) < 0.04
+    assert abs(np.mean(eiv) - 1.0) < 0.03

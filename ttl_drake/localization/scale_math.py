@@ -295,10 +295,16 @@ def scale_spread_limit(nav_sigma: float, displacement: float, frames: int) -> fl
     """The smallest relative spread (standard deviation of alpha / alpha) any unbiased scale fit can
     have when the camera slides ``displacement`` [m] in a straight line at an even pace over
     ``frames`` frames with white navigation noise ``nav_sigma`` [m] per axis, even with exact poses:
-    alpha is seen only through the travel, so the best fit of T_t = P - alpha q_t has the spread
-    sigma / sqrt(sum_t |q_t - q_bar|^2) = sigma / (D sqrt(sum_i (s_i - 1/2)^2)), s_i = i / (frames - 1)
+    alpha is seen only through the travel, so the best unbiased fit of T_t = P - alpha q_t has
+    std(alpha) / alpha = sigma / (alpha sqrt(sum_t |q_t - q_bar|^2)) = sigma / (D sqrt(sum_i (s_i -
+    1/2)^2)), s_i = i / (frames - 1), as alpha |q_t - q_bar| is the camera's offset D |s_i - 1/2|
     (the Cramer-Rao bound of this linear Gaussian model). The stature's error is this times the
-    stature; its median, 0.674 times that."""
+    stature; its median, 0.674 times that.
+
+    Raises:
+        ValueError: fewer than 2 frames or no displacement."""
+    if frames < 2 or not displacement > 0:
+        raise ValueError(f"need at least 2 frames and a positive displacement, got {frames}, {displacement}")
     s = np.arange(frames) / (frames - 1)
     return float(nav_sigma / (displacement * np.sqrt(np.sum((s - 0.5) ** 2))))
 

@@ -137,8 +137,8 @@ class MinSnapResult:
         solver_name: the solver ``Solve`` picked.
         max_speed: sampled maximum speed of ``trajectory``, m/s.
         max_accel: sampled maximum acceleration norm, m/s^2.
-        cost: the snap cost J (Eq. 12, physical units) of ``trajectory``.
         segment_times: (M,) durations of the segments of ``trajectory``, s.
+        cost: the snap cost J (Eq. 12, physical units) of ``trajectory``.
         min_altitude: sampled minimum z, m.
         min_keep_out_distance: sampled minimum distance to the keep-out centre (inf without one).
         max_yaw_rate: sampled maximum |yaw rate|, rad/s.
@@ -156,8 +156,8 @@ class MinSnapResult:
     solver_name: str
     max_speed: float
     max_accel: float
+    segment_times: np.ndarray
     cost: float = float("nan")
-    segment_times: np.ndarray | None = None
     min_altitude: float = float("nan")
     min_keep_out_distance: float = float("inf")
     max_yaw_rate: float = float("nan")
@@ -1087,7 +1087,8 @@ def plan_min_snap(
             break
         durations = durations * time_scale
     return MinSnapResult(
-        coefficients=coefficients,
+        # Read-only: the trajectory, built from them on first read, cannot drift from them.
+        coefficients=_read_only(coefficients),
         start_time=start_time,
         feasible=check.reason == "ok",
         iterations=iteration,
@@ -1096,7 +1097,7 @@ def plan_min_snap(
         max_speed=check.max_speed,
         max_accel=check.max_accel,
         cost=cost,
-        segment_times=durations,
+        segment_times=_read_only(durations),
         min_altitude=check.min_altitude,
         min_keep_out_distance=check.min_distance,
         max_yaw_rate=check.max_yaw_rate,
