@@ -34,6 +34,8 @@ DISTANCES = (3.0, 5.0, 7.0, 9.0, 11.0)
 FULL_DISTANCES = tuple(float(d) for d in range(3, 12))
 METHODS = ("errors_in_variables", "anchored", "least_squares", "eq5")  # scale_math.SCALE_METHODS
 DEFAULT_METHOD = "errors_in_variables"  # the ScaleEstimator's
+# The paper's reference case: Fig. 4's only one, and the one Fig. 3's targets are read at.
+KEY_DISPLACEMENT, KEY_NOISE = 1.2, 0.12  # m
 
 
 def trial_configs(fig: int, trials: int, distances, subjects) -> list[dict]:
@@ -41,7 +43,8 @@ def trial_configs(fig: int, trials: int, distances, subjects) -> list[dict]:
     if fig == 3:
         cells = list(itertools.product((0.4, 1.2, 2.0), (0.0, 0.04, 0.08, 0.12), distances, (0.0,)))
     else:
-        cells = list(itertools.product((1.2,), (0.12,), distances, (0.0, 0.3, 0.5, 1.0, 2.0)))
+        radii = (0.0, 0.3, 0.5, 1.0, 2.0)
+        cells = list(itertools.product((KEY_DISPLACEMENT,), (KEY_NOISE,), distances, radii))
     return [
         {
             "clip": subjects[k % len(subjects)][0],
@@ -163,11 +166,14 @@ def _print(table, fig):
             f"d {row['distance']:4.1f} m: {errors}   height {heights}"
         )
     if fig == 3:
-        key = [r for r in table if r["displacement"] == 1.2 and r["nav_noise"] == 0.12]
+        key = [r for r in table if r["displacement"] == KEY_DISPLACEMENT and r["nav_noise"] == KEY_NOISE]
         near = max(r[DEFAULT_METHOD]["median_error_m"] for r in key if r["distance"] <= 7)
         far = [r[DEFAULT_METHOD]["median_error_m"] for r in key if r["distance"] == 11][0]
         h5 = [r[DEFAULT_METHOD]["median_height_error_m"] for r in key if r["distance"] == 5][0]
-        print(f"\nTargets (1.2 m displacement, 0.12 m noise, static subject, {DEFAULT_METHOD}):")
+        print(
+            f"\nTargets ({KEY_DISPLACEMENT:g} m displacement, {KEY_NOISE:g} m noise, static subject,"
+            f" {DEFAULT_METHOD}):"
+        )
         paper = "(paper: < 1.0 m within 7 m, real scenes)"
         print(f"  median error at 3-7 m: {near:.3f} m   target <= 0.3 m   {paper}")
         print(f"  median error at 11 m:  {far:.3f} m   target <= 0.6 m")
@@ -175,7 +181,7 @@ def _print(table, fig):
         from ttl_drake.localization.scale_math import scale_spread_limit
 
         # What no unbiased fit beats with these navigation errors, even knowing the poses exactly.
-        limit = 0.674 * scale_spread_limit(0.12, 1.2, FRAMES) * Trial.height
+        limit = 0.674 * scale_spread_limit(KEY_NOISE, KEY_DISPLACEMENT, FRAMES) * Trial.height
         print(
             f"  median height error at 5 m: {100 * h5:.1f} cm   target <= 5 cm"
             f"   (limit of unbiased fits {100 * limit:.1f} cm at any distance: scale_spread_limit)"
