@@ -39,7 +39,10 @@ SCENARIO = REPO / "diagrams" / "sitl.yaml"
 NETNS_ADDRESS = "10.77.0.1"
 ORBIT_DEG = 40.0  # the dragged view: counter-clockwise from the drone's own view
 AWAY_DEG = -30.0  # the orbit away before the shot is recalled
-VIEW_SETTLE_S = 9.0  # wall seconds for the flight to the dragged view
+# Seconds of the flight's own clock (its diagram's sim time) for the flight to the dragged view. Not
+# wall seconds: on a loaded machine the diagram runs behind real time and the flight takes longer in
+# wall time (a fixed 9 s wait judged the vehicle 7.4 deg short, still at 0.69 m/s).
+VIEW_SETTLE_S = 9.0
 STOP_CYCLES = 5  # Stop, Engage, ... : the Stop latency's spread
 
 
@@ -269,8 +272,8 @@ def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
         view = click_until_flown(page, fly, "#fly", report, "view_attempts")
         report["view_command"] = view
         report["dragged_view"] = [az1, el1, d1]
-        time.sleep(VIEW_SETTLE_S)
-        report["view_settled_sim_time"] = fly.status()["sim_time"]
+        s = fly.wait_status(lambda s: s["sim_time"] >= view["sim_time"] + VIEW_SETTLE_S, 60, "the flight")
+        report["view_settled_sim_time"] = s["sim_time"]
 
         # Save the view as a shot, orbit away, recall it: a new command with the shot's view.
         page.click("#save-shot")
@@ -295,10 +298,10 @@ def drive(vehicle: Vehicle, fly: Fly, report: dict) -> None:
             "vehicle_o": expected.tolist(),
         }
 
-        # Record a segment of about two seconds.
+        # Record a segment of about two seconds (of the flight's clock, as VIEW_SETTLE_S).
         page.click("#record")
-        fly.wait_status(lambda s: s["recording"], 5, "recording")
-        time.sleep(2.0)
+        started = fly.wait_status(lambda s: s["recording"], 5, "recording")["sim_time"]
+        fly.wait_status(lambda s: s["sim_time"] >= started + 2.0, 20, "two seconds of recording")
         page.click("#record")
         s = fly.wait_status(lambda s: len(s["segments"]) == 1, 5, "the segment")
         report["segment"] = s["segments"][0]
