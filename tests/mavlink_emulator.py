@@ -33,8 +33,11 @@ offboard rules), not a flight stack:
   battery draining 1 % a minute from 90 %) and GPS_RAW_INT (3D fix, 14 satellites) when asked for.
 * LAND / AUTO.LAND: straight down at 0.5 m/s, disarmed on touchdown.
 * The pilot: ``pilot_mode(name)`` (an RC mode switch) and ``pilot_disarm()`` take effect at once
-  and show in an immediate HEARTBEAT. ``gimbal_needs_configure``: PITCHYAW is DENIED until
-  MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE gave control to the sender (PX4's gimbal manager).
+  and show in an immediate HEARTBEAT. With ``px4_mode_reports`` (PX4 SIH as measured on
+  2026-12-22) they show only in the next HEARTBEAT, which stays at 1 Hz (a faster one is DENIED),
+  and in CURRENT_MODE, streamed when asked for (ArduPilot has no CURRENT_MODE: UNSUPPORTED).
+* ``gimbal_needs_configure``: PITCHYAW is DENIED until MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE gave
+  control to the sender (PX4's gimbal manager).
 
 Dynamics: first-order position tracking with velocity feedforward (time constant ``tau``), a
 first-order velocity lag and a speed limit; attitude from the acceleration; a first-order gimbal.
@@ -52,8 +55,8 @@ import numpy as np
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
-mavutil.set_dialect("ardupilotmega")
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+mavutil.set_dialect("all")  # the link's (ttl_drake.hardware.mavlink_protocol.DIALECT)
+from pymavlink.dialects.v20 import all as mavlink  # noqa: E402
 
 from ttl_drake.hardware import frames  # noqa: E402
 
@@ -123,8 +126,11 @@ class VehicleEmulator:
         tcp: bool = False,
         gimbal_needs_configure: bool = False,
         text_after_ack: bool = False,
+        px4_mode_reports: bool = False,
     ):
         self.autopilot = autopilot
+        self.px4_mode_reports = px4_mode_reports
+        self.last_heartbeat = -np.inf  # time.monotonic() of the last HEARTBEAT sent
         self._modes = ARDUPILOT_MODES if autopilot == "ardupilot" else PX4_MODES
         self.p = np.array(position_ned, float)
         self.v = np.zeros(3)
@@ -189,7 +195,8 @@ class VehicleEmulator:
         """The pilot flips the mode switch: the mode changes now and the next HEARTBEAT shows it."""
         with self._lock:
             self._set_mode(name)
-            self._send_stream(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+            if not self.px4_mode_reports:
+                self._send_stream(mavlink.MAVLINK_MSG_ID_HEARTBEAT)
 
     def pilot_disarm(self) -> None:
         with self._lock:
@@ -319,8 +326,12 @@ class VehicleEmulator:
                 R.MAVLINK_MSG_ID_SYS_STATUS,
                 R.MAVLINK_MSG_ID_GPS_RAW_INT,
             }
+            if self.autopilot == "px4":
+                known.add(R.MAVLINK_MSG_ID_CURRENT_MODE)
             if msg_id not in known:
                 return R.MAV_RESULT_UNSUPPORTED
+            if self.px4_mode_reports and msg_id == R.MAVLINK_MSG_ID_HEARTBEAT:
+                return R.MAV_RESULT_DENIED  # PX4: HEARTBEAT at 1 Hz, whatever is asked
             self._next_send.pop(msg_id, None)  # the new rate applies from now
             if us < 0:
                 self.intervals.pop(msg_id, None)
@@ -488,10 +499,13 @@ class VehicleEmulator:
         R, mav = mavlink, self._conn.mav
         t = self.time_boot_ms()
         if msg_id == R.MAVLINK_MSG_ID_HEARTBEAT and "HEARTBEAT" not in self.paused:
+            self.last_heartbeat = time.monotonic()
             base = R.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (R.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
             ap = R.MAV_AUTOPILOT_ARDUPILOTMEGA if self.autopilot == "ardupilot" else R.MAV_AUTOPILOT_PX4
             status = R.MAV_STATE_ACTIVE if self.armed else R.MAV_STATE_STANDBY
             mav.heartbeat_send(R.MAV_TYPE_QUADROTOR, ap, base, self.custom_mode, status)
+        elif msg_id == R.MAVLINK_MSG_ID_CURRENT_MODE:
+            mav.current_mode_send(0, self.custom_mode, self.custom_mode)
         elif msg_id == R.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             landed = R.MAV_LANDED_STATE_IN_AIR if self.airborne else R.MAV_LANDED_STATE_ON_GROUND
             mav.extended_sys_state_send(R.MAV_VTOL_STATE_UNDEFINED, landed)

@@ -55,7 +55,13 @@ ARDUPILOT_HOME = "-35.363262,149.165237,584,90"
 
 class Observer(threading.Thread):
     """A second ground station on another port: records the autopilot's own LOCAL_POSITION_NED,
-    HEARTBEAT modes and STATUSTEXT (time.monotonic), and acts as the pilot."""
+    modes (HEARTBEAT, and CURRENT_MODE asked for at 50 Hz) and STATUSTEXT (time.monotonic), and
+    acts as the pilot.
+
+    Why CURRENT_MODE: PX4 refuses a faster HEARTBEAT and sends it at 1 Hz, so the observer saw a
+    mode change up to a second late (Stops measured 0.29-0.97 s; with CURRENT_MODE 0.03-0.04 s).
+    PX4 sends CURRENT_MODE when its vehicle status changes, at the rate asked. ArduPilot does not
+    send it (its GCS_MAVLink has none) and honours the HEARTBEAT rate."""
 
     def __init__(self, url: str, timeout: float = 60.0):
         super().__init__(daemon=True)
@@ -70,6 +76,7 @@ class Observer(threading.Thread):
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.3)
+        self._armed = False
         self.positions: list[tuple] = []  # (t, x, y, z, vx, vy, vz) NED
         self.modes: list[tuple[float, str, bool]] = []  # (t, mode, armed)
         self.texts: list[tuple[float, str]] = []
@@ -91,7 +98,7 @@ class Observer(threading.Thread):
             if now - asked > 2.0 and self.autopilot:
                 asked = now
                 self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-                for msg_id, hz in ((32, 20.0), (245, 2.0)):
+                for msg_id, hz in ((32, 20.0), (245, 2.0), (mavlink.MAVLINK_MSG_ID_CURRENT_MODE, 50.0)):
                     self.conn.mav.command_long_send(*self.target, 511, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
             if msg is None:
                 continue
@@ -100,16 +107,21 @@ class Observer(threading.Thread):
                 if kind == "HEARTBEAT" and msg.type != mavlink.MAV_TYPE_GCS and msg.autopilot != 8:
                     self.autopilot = "ardupilot" if msg.autopilot == 3 else "px4"
                     self.target = (msg.get_srcSystem(), msg.get_srcComponent())
-                    armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-                    mode = mode_name(self.autopilot, msg.custom_mode)
-                    if not self.modes or self.modes[-1][1:] != (mode, armed):
-                        self.modes.append((now, mode, armed))
+                    self._armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                    self._record_mode(now, msg.custom_mode)
+                elif kind == "CURRENT_MODE" and self.autopilot:
+                    self._record_mode(now, msg.custom_mode)
                 elif kind == "LOCAL_POSITION_NED":
                     self.positions.append((now, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
                 elif kind == "STATUSTEXT":
                     self.texts.append((now, msg.text))
                 elif kind == "EXTENDED_SYS_STATE":
                     self.landed.append((now, msg.landed_state))
+
+    def _record_mode(self, now: float, custom_mode: int) -> None:
+        mode = mode_name(self.autopilot, custom_mode)
+        if not self.modes or self.modes[-1][1:] != (mode, self._armed):
+            self.modes.append((now, mode, self._armed))
 
     def stop(self) -> None:
         self._halt.set()

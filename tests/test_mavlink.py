@@ -805,6 +805,35 @@ def test_a_pilot_mode_change_ends_control_at_once_and_is_never_reverted(cleanup)
     assert _targets_after(emu, time.monotonic() - 0.3)
 
 
+def test_on_px4_a_pilot_mode_change_ends_control_before_the_next_heartbeat(cleanup):
+    # PX4 as measured in SIH: HEARTBEAT at 1 Hz whatever is asked, a mode change shown at once only
+    # in CURRENT_MODE (when asked for). The pilot switches to POSCTL 0.5 s after a HEARTBEAT, so
+    # the next one is 0.5 s away: the link must see it in CURRENT_MODE, asked at 20 Hz (<= 50 ms,
+    # plus a poll).
+    rig = Rig(cleanup, _spec(), hover_setpoint([1.0, 1.0, 3.0]))
+    emu = _emulator(
+        cleanup, rig.port, autopilot="px4", position_ned=(0, 0, -3), armed=True, px4_mode_reports=True
+    )
+    rig.run(3.0)
+    assert rig.out("link_status").phase == "engaged" and emu.mode == "OFFBOARD"
+    assert emu.intervals[mavlink.MAVLINK_MSG_ID_HEARTBEAT] == 1.0
+    assert emu.intervals[mavlink.MAVLINK_MSG_ID_CURRENT_MODE] == pytest.approx(0.05)
+    # Half a second after a HEARTBEAT.
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline and not 0.45 < time.monotonic() - emu.last_heartbeat < 0.55:
+        rig.run(0.01)
+    heartbeat_before = emu.last_heartbeat
+    emu.pilot_mode("POSCTL")
+    switched = time.monotonic()
+    rig.run(0.3)
+    assert emu.last_heartbeat == heartbeat_before  # no HEARTBEAT since: only CURRENT_MODE told it
+    status = rig.out("link_status")
+    assert status.phase == "hold" and "POSCTL" in status.takeover, status
+    late = _targets_after(emu, switched)
+    assert not late or late[-1] - switched < 0.1, late
+    assert emu.mode == "POSCTL" and emu.mode_changes_after(switched + 1e-3) == []
+
+
 def test_a_pilot_mode_change_or_disarm_during_takeoff_is_not_overridden(cleanup):
     rig = Rig(cleanup, _spec(allow_arming=True, takeoff_altitude=3.0), hover_setpoint([0, 0, 3]))
     emu = _emulator(cleanup, rig.port)  # on the ground, disarmed, STABILIZE

@@ -93,8 +93,10 @@ _MODE_TIMEOUT = 10.0
 _STOP_ACK_TIMEOUT = 0.1
 _STOP_RETRIES = 5
 # After an accepted Stop, how long the HEARTBEAT may take to show the hold before it is asked for
-# again (we ask for HEARTBEAT at 5 Hz).
+# again (we ask for HEARTBEAT at 5 Hz; PX4's CURRENT_MODE at CURRENT_MODE_RATE_HZ).
 _STOP_HEARTBEAT_WAIT = 0.3
+# PX4 only: CURRENT_MODE's rate [Hz], asked on every connection (it is sent only when it changes).
+CURRENT_MODE_RATE_HZ = 20.0
 
 
 @dataclass(frozen=True)
@@ -884,6 +886,14 @@ class MavlinkLink:
                 if src_comp != self._target[1]:
                     return
                 self._handle_heartbeat(msg, now)
+            elif kind == "CURRENT_MODE":
+                # The same custom_mode as HEARTBEAT's (PX4: both from nav_state_display), sent when
+                # it changes: a pilot's mode change seen within 1 / CURRENT_MODE_RATE_HZ, not at the
+                # next 1 Hz HEARTBEAT. Only after a HEARTBEAT said which autopilot this is.
+                if src_comp != self._target[1] or self._heard_mode is None:
+                    return
+                self._custom_mode = int(msg.custom_mode)
+                self._mode_heard(now, mode_name(self._autopilot, self._custom_mode))
             elif kind == "COMMAND_ACK":
                 self._handle_ack(msg, now)
             elif kind == "STATUSTEXT":
@@ -941,11 +951,29 @@ class MavlinkLink:
         self._system_status = int(msg.system_status)
         mode = mode_name(self._autopilot, self._custom_mode)
         armed = bool(self._base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-        previous_mode, previous_armed = self._heard_mode, self._heard_armed
-        self._heard_mode, self._heard_armed = mode, armed
-        if previous_mode is None:
+        previous_armed = self._heard_armed
+        self._heard_armed = armed
+        if self._heard_mode is None:
+            self._heard_mode = mode
             self._event(now, f"vehicle in {mode}, {'armed' if armed else 'disarmed'}")
             return
+        self._mode_heard(now, mode)
+        if armed != previous_armed:
+            self._event(now, "armed" if armed else "disarmed")
+            if armed and self._in_control:
+                self._armed_seen, self._armed_at, self._want_armed = True, now, False
+            if not armed:
+                self._takeoff_done = False
+        # Disarmed after it was armed in this engagement (by its HEARTBEAT or our accepted ack; a
+        # HEARTBEAT sent just before the ack may still say disarmed: 20 ms of grace).
+        if not armed and self._in_control and self._armed_seen and now - self._armed_at > 0.02:
+            self._end_control(now, "the vehicle was disarmed")
+
+    def _mode_heard(self, now: float, mode: str) -> None:
+        """The vehicle's mode as a HEARTBEAT or CURRENT_MODE reports it: a change that is not ours
+        is the pilot's, and ends our control."""
+        previous_mode = self._heard_mode
+        self._heard_mode = mode
         if mode != previous_mode:
             self._event(now, f"mode {previous_mode} -> {mode}")
             if mode == self._mode_request:
@@ -963,16 +991,6 @@ class MavlinkLink:
                     " (seen after a link loss)" if self._lost_at is not None and not self._connected else ""
                 )
                 self._end_control(now, f"mode changed from {previous_mode} to {mode}{during}")
-        if armed != previous_armed:
-            self._event(now, "armed" if armed else "disarmed")
-            if armed and self._in_control:
-                self._armed_seen, self._armed_at, self._want_armed = True, now, False
-            if not armed:
-                self._takeoff_done = False
-        # Disarmed after it was armed in this engagement (by its HEARTBEAT or our accepted ack; a
-        # HEARTBEAT sent just before the ack may still say disarmed: 20 ms of grace).
-        if not armed and self._in_control and self._armed_seen and now - self._armed_at > 0.02:
-            self._end_control(now, "the vehicle was disarmed")
 
     def _end_control(self, now: float, why: str) -> None:
         """Pilot authority: what the vehicle did ends our control until the next engagement."""
@@ -1053,7 +1071,12 @@ class MavlinkLink:
                 self._event(now, "link back")
             self._ever_connected = True
             self._gimbal_configured = False
-            for msg_id, hz in self._rates.items():
+            rates = dict(self._rates)
+            if self._autopilot == "px4":
+                # PX4 refuses a faster HEARTBEAT (1 Hz); its CURRENT_MODE, sent on change at the
+                # rate asked, shows a pilot's mode change within 1 / CURRENT_MODE_RATE_HZ.
+                rates.setdefault(mavlink.MAVLINK_MSG_ID_CURRENT_MODE, CURRENT_MODE_RATE_HZ)
+            for msg_id, hz in rates.items():
 
                 def done(result: CommandResult, msg_id=msg_id):
                     if not result.accepted and result.note != "link lost":

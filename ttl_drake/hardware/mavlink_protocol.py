@@ -2,8 +2,9 @@
 SET_POSITION_TARGET type masks, gimbal flags, command results, signing keys.
 
 Pure definitions and conversions, no I/O. MAVLink 2 is forced: importing this module sets
-``MAVLINK20=1`` for the process (pymavlink's switch) and selects the ``ardupilotmega`` dialect (a
-superset of ``common``).
+``MAVLINK20=1`` for the process (pymavlink's switch) and selects pymavlink's ``all`` dialect:
+``ardupilotmega`` (a superset of ``common``) with the same ids and fields, plus ``development``,
+which holds CURRENT_MODE (PX4's mode on change; its HEARTBEAT comes at 1 Hz whatever is asked).
 """
 
 from __future__ import annotations
@@ -15,8 +16,9 @@ from pathlib import Path
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402  (after MAVLINK20: pymavlink reads it on dialect load)
 
-mavutil.set_dialect("ardupilotmega")
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+DIALECT = "all"
+mavutil.set_dialect(DIALECT)
+from pymavlink.dialects.v20 import all as mavlink  # noqa: E402
 
 # --- Flight modes -------------------------------------------------------------------------------
 # ArduCopter's custom_mode numbers (ArduCopter/mode.h).

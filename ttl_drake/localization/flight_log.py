@@ -61,10 +61,12 @@ def _open_log(path: Path):
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink import mavutil
 
+    from ttl_drake.hardware.mavlink_protocol import DIALECT  # the link's: reading a log keeps it
+
     if not path.is_file():
         raise RecordingError(f"flight log not found: {path}")
     try:
-        return mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+        return mavutil.mavlink_connection(str(path), dialect=DIALECT)
     except Exception as e:  # pymavlink raises whatever its reader hits
         raise RecordingError(f"{path}: not a MAVLink or DataFlash log ({type(e).__name__}: {e})") from e
 
