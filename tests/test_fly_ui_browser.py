@@ -90,7 +90,8 @@ def test_fly_with_the_ui(vehicle):
     # issue 11's targets, not this test's).
     view, flew = r["view_command"], r["flew_to"]
     assert view["azimuth_deg"] == pytest.approx(r["dragged_view"][0], abs=0.5)
-    assert flew["speed_m_s"] <= 0.3, f"still on its way to the view: {flew}"
+    # Arrived: cruising is ~1 m/s; PX4 SIH was still settling at 0.29 m/s, the emulator at rest.
+    assert flew["speed_m_s"] <= 0.5, f"still on its way to the view: {flew}"
     assert abs(_wrap(flew["azimuth_deg"] - view["azimuth_deg"])) <= 5.0, flew
     assert flew["distance_m"] == pytest.approx(flew["expected_distance_m"], rel=0.10), flew
 
