@@ -59,7 +59,7 @@ class Observer(threading.Thread):
     acts as the pilot.
 
     Why CURRENT_MODE: PX4 refuses a faster HEARTBEAT and sends it at 1 Hz, so the observer saw a
-    mode change up to a second late (Stops measured 0.29-0.97 s; with CURRENT_MODE 0.03-0.04 s).
+    mode change up to a second late (Stops measured 0.29-0.97 s; with CURRENT_MODE 0.02-0.10 s).
     PX4 sends CURRENT_MODE when its vehicle status changes, at the rate asked. ArduPilot does not
     send it (its GCS_MAVLink has none) and honours the HEARTBEAT rate."""
 
