@@ -110,7 +110,8 @@ class Observer(threading.Thread):
                     self._armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                     self._record_mode(now, msg.custom_mode)
                 elif kind == "CURRENT_MODE" and self.autopilot:
-                    self._record_mode(now, msg.custom_mode)
+                    if (msg.get_srcSystem(), msg.get_srcComponent()) == self.target:
+                        self._record_mode(now, msg.custom_mode)
                 elif kind == "LOCAL_POSITION_NED":
                     self.positions.append((now, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
                 elif kind == "STATUSTEXT":

@@ -807,9 +807,9 @@ def test_a_pilot_mode_change_ends_control_at_once_and_is_never_reverted(cleanup)
 
 def test_on_px4_a_pilot_mode_change_ends_control_before_the_next_heartbeat(cleanup):
     # PX4 as measured in SIH: HEARTBEAT at 1 Hz whatever is asked, a mode change shown at once only
-    # in CURRENT_MODE (when asked for). The pilot switches to POSCTL 0.5 s after a HEARTBEAT, so
-    # the next one is 0.5 s away: the link must see it in CURRENT_MODE, asked at 20 Hz (<= 50 ms,
-    # plus a poll).
+    # in CURRENT_MODE (when asked for). The pilot switches to POSCTL just after a HEARTBEAT, so the
+    # next one is a second away: the link must see it in CURRENT_MODE, asked at 20 Hz (<= 50 ms,
+    # plus a poll and a diagram step).
     rig = Rig(cleanup, _spec(), hover_setpoint([1.0, 1.0, 3.0]))
     emu = _emulator(
         cleanup, rig.port, autopilot="px4", position_ned=(0, 0, -3), armed=True, px4_mode_reports=True
@@ -818,16 +818,21 @@ def test_on_px4_a_pilot_mode_change_ends_control_before_the_next_heartbeat(clean
     assert rig.out("link_status").phase == "engaged" and emu.mode == "OFFBOARD"
     assert emu.intervals[mavlink.MAVLINK_MSG_ID_HEARTBEAT] == 1.0
     assert emu.intervals[mavlink.MAVLINK_MSG_ID_CURRENT_MODE] == pytest.approx(0.05)
-    # Half a second after a HEARTBEAT.
+    # Just after a HEARTBEAT, so the next one is a second away (the margin a loaded machine needs).
+    previous = emu.last_heartbeat
     deadline = time.monotonic() + 2.0
-    while time.monotonic() < deadline and not 0.45 < time.monotonic() - emu.last_heartbeat < 0.55:
-        rig.run(0.01)
+    while emu.last_heartbeat == previous and time.monotonic() < deadline:
+        rig.run(0.01)  # the diagram keeps streaming while it waits
     heartbeat_before = emu.last_heartbeat
+    assert heartbeat_before != previous, "no HEARTBEAT within 2 s"
     emu.pilot_mode("POSCTL")
     switched = time.monotonic()
-    rig.run(0.3)
-    assert emu.last_heartbeat == heartbeat_before  # no HEARTBEAT since: only CURRENT_MODE told it
     status = rig.out("link_status")
+    while status.phase != "hold" and time.monotonic() - switched < 0.3:
+        rig.run(0.02)
+        status = rig.out("link_status")
+    # In hold before any HEARTBEAT showed the pilot's mode: only CURRENT_MODE can have told it.
+    assert emu.last_heartbeat == heartbeat_before
     assert status.phase == "hold" and "POSCTL" in status.takeover, status
     late = _targets_after(emu, switched)
     assert not late or late[-1] - switched < 0.1, late

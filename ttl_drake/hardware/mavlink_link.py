@@ -27,7 +27,7 @@ What the thread does, per loop (every ``poll_period``, or sooner when bytes arri
   ``confirmation`` when no ack arrives, finished only by a COMMAND_ACK for that command id from the
   vehicle (addressed to us, if the ack says); MAV_RESULT_IN_PROGRESS extends the wait.
 * **control** (see ``set_intents``): while we control the vehicle, the thread asks for our flight
-  mode (once per request: retried until the HEARTBEAT shows it, never re-asked after), arms (only
+  mode (once per request: retried until its mode report shows it, never re-asked after), arms (only
   if ``allow_arming``; retried with backoff; the STATUSTEXT reasons kept, also those that arrive
   just after the refusal) and sends ArduPilot's MAV_CMD_NAV_TAKEOFF. **Pilot authority**: a mode
   change we did not ask for, a disarm, or an autopilot reboot ends our control at once, on the
@@ -346,7 +346,7 @@ class MavlinkLink:
         self._base_mode = 0
         self._system_status = 0
         self._landed_state = 0
-        self._heard_mode: str | None = None  # the mode of the last vehicle HEARTBEAT
+        self._heard_mode: str | None = None  # the vehicle's mode (last HEARTBEAT or CURRENT_MODE)
         self._heard_armed: bool | None = None
         self._last_heartbeat = -np.inf
         self._last_message = -np.inf
