@@ -55,10 +55,8 @@ import numpy as np
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
-mavutil.set_dialect("all")  # the link's (ttl_drake.hardware.mavlink_protocol.DIALECT)
-from pymavlink.dialects.v20 import all as mavlink  # noqa: E402
-
 from ttl_drake.hardware import frames  # noqa: E402
+from ttl_drake.hardware.mavlink_protocol import mavlink  # noqa: E402  (the link's dialect, set there)
 
 ARDUPILOT_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
 ARDUPILOT_ARMABLE = {"STABILIZE", "ALT_HOLD", "GUIDED", "LOITER"}
