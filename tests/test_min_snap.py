@@ -23,6 +23,7 @@ from ttl_drake.planning.messages import NO_REQUEST, PlanStatus, ViewpointRequest
 from ttl_drake.planning.min_snap import (
     KKT_SOLVER_NAME,
     KinematicLimits,
+    independent_rows,
     plan_min_snap,
     sample_kinematics,
     snap_hessian,
@@ -250,12 +251,39 @@ def test_a_velocity_given_at_a_knot_matches_the_independent_solution():
         bad = np.full(waypoints.shape, np.nan)
         bad[-1] = 1.0  # the end is at rest
         solve_min_snap(durations, waypoints, start, knot_velocities=bad)
-    # At a knot with a given velocity the optimum is C5, not C6: the full form imposing C6 is
-    # another problem, which the program refuses rather than answer differently.
-    c6, _ = solve_min_snap_kkt(durations, waypoints, start, continuity=6, knot_velocities=velocities)
-    assert np.abs(c6 - program).max() > 1e-4
+    # At a knot with a given velocity the optimum is C5, not C6. Imposing C6 there leaves a
+    # C6 septic spline through 6 waypoints with its start and end fixed: 12 conditions on its 12
+    # degrees of freedom, and the velocity is a 13th that contradicts them. Both forms refuse
+    # (the full form's KKT was singular here, and numpy returned a different answer per kernel).
+    with pytest.raises(ValueError, match="contradict"):
+        solve_min_snap_kkt(durations, waypoints, start, continuity=6, knot_velocities=velocities)
     with pytest.raises(ValueError, match="C5"):
         solve_min_snap(durations, waypoints, start, continuity=6, knot_velocities=velocities)
+
+
+def test_a_dependent_constraint_is_left_out_not_solved_around():
+    # The C6 spline of the same waypoints is determined by its constraints (40 rows, 40 unknowns).
+    # Giving a knot exactly the velocity that spline has there adds a 41st row that the others
+    # imply: the answer must be that same spline, not a singular KKT's noise.
+    durations, waypoints, start = _random_problem(11, 5)
+    c6, cost6 = solve_min_snap_kkt(durations, waypoints, start, continuity=6)
+    knot_time = durations[:3].sum()
+    velocities = np.full(waypoints.shape, np.nan)
+    velocities[3] = trajectory_from_coefficients(c6, durations).EvalDerivative(knot_time, 1).ravel()
+    again, cost = solve_min_snap_kkt(durations, waypoints, start, continuity=6, knot_velocities=velocities)
+    np.testing.assert_allclose(again, c6, atol=1e-8)
+    assert cost == pytest.approx(cost6, rel=1e-9)
+
+
+def test_independent_rows_by_hand():
+    # e1, e2, e1 + e2 (the sum of the first two), e3, 2 e3 (a multiple), e4: rows 2 and 4 go.
+    rows = np.array([[1, 0, 0, 0], [0, 1, 0, 0], [1, 1, 0, 0], [0, 0, 1, 0], [0, 0, 2, 0], [0, 0, 0, 1]])
+    rows = rows / np.linalg.norm(rows, axis=1, keepdims=True)
+    np.testing.assert_array_equal(independent_rows(rows), [0, 1, 3, 5])
+    # More rows than columns: at most as many as the columns are independent.
+    np.testing.assert_array_equal(
+        independent_rows(np.vstack([np.eye(3), np.ones((1, 3)) / 3**0.5])), [0, 1, 2]
+    )
 
 
 def test_a_moving_goal_is_passed_at_its_velocity_then_braked_to_rest():

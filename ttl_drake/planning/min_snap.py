@@ -74,6 +74,10 @@ _LIMIT_TOL = 1e-6
 _LENGTH_TOL = 1e-9
 _ALTITUDE_MARGIN = 1e-3
 KKT_SOLVER_NAME = "numpy KKT"
+# A unit-norm constraint row closer than this to the span of the others is dependent on them; a
+# dependent row the solution misses by more than this (relative to the data) contradicts them.
+_DEPENDENT_ROW_TOL = 1e-9
+_CONSISTENCY_TOL = 1e-7
 # The choices of plan_min_snap's ``solver``.
 SOLVERS = ("program", "clarabel", "kkt")
 # EqConstrainedQP accepts a solution when ||A x - b|| <= tol ||b||; its default (Eigen's dummy
@@ -653,6 +657,31 @@ def _solve_knot_form(durations, waypoints, start_derivatives, knot_velocities, d
     return coefficients, cost, solver_name
 
 
+def independent_rows(a: np.ndarray, tol: float = _DEPENDENT_ROW_TOL) -> np.ndarray:
+    """Indices of a maximal set of linearly independent rows of ``a`` (unit-norm rows), in order.
+
+    A row whose distance from the span of the rows kept before it is below ``tol`` is dropped.
+    That distance is ``|R_ii|`` of the QR factorization of the kept rows' transpose (Householder:
+    backward stable, so an exact dependency shows as ~1e-15 on every BLAS kernel). After a drop
+    the factorization is redone without that row: past a near-zero pivot an unpivoted QR's later
+    pivots are computed from a reflector of rounding noise, which is what made ``np.linalg.solve``
+    on the singular KKT return a different trajectory under each OpenBLAS kernel. Min-snap layouts
+    have at most a few dependent rows, so the loop runs once or twice.
+    """
+    rows = np.arange(a.shape[0])
+    while True:
+        limit = min(rows.size, a.shape[1])  # more rows than columns: the surplus is dependent
+        r = np.linalg.qr(a[rows].T, mode="r")
+        pivots = np.abs(np.diagonal(r))[:limit]
+        small = np.flatnonzero(pivots < tol)
+        if small.size:
+            rows = np.delete(rows, small[0])
+        elif rows.size > limit:
+            rows = rows[:limit]
+        else:
+            return rows
+
+
 def solve_min_snap_kkt(
     durations,
     waypoints,
@@ -670,6 +699,13 @@ def solve_min_snap_kkt(
     and ``plan_min_snap(solver="kkt")``; the default is ``solve_min_snap``. Returns
     ``(coefficients, cost)`` as it does. (numpy's OpenBLAS threads can slow this 10x on a busy
     2-core machine; ``OPENBLAS_NUM_THREADS=1`` avoids that.)
+
+    Rows that depend on the others (``independent_rows``) are left out before the solve, so the
+    KKT matrix is never singular and the answer does not depend on the BLAS kernel.
+
+    Raises:
+        ValueError: if the constraints contradict each other (e.g. C6 imposed at a knot whose
+            velocity is given: a C6 septic spline through the waypoints has no freedom left).
     """
     q, a, d, scale = min_snap_qp(
         durations,
@@ -679,14 +715,26 @@ def solve_min_snap_kkt(
         continuity=continuity,
         knot_velocities=knot_velocities,
     )
-    n, m = q.shape[0], a.shape[0]
+    independent = independent_rows(a)
+    kept_a, kept_d = a[independent], d[independent]
+    n, m = q.shape[0], kept_a.shape[0]
     kkt = np.zeros((n + m, n + m))
     kkt[:n, :n] = 2.0 * q
-    kkt[:n, n:] = a.T
-    kkt[n:, :n] = a
+    kkt[:n, n:] = kept_a.T
+    kkt[n:, :n] = kept_a
     rhs = np.zeros((n + m, d.shape[1]))
-    rhs[n:] = d
+    rhs[n:] = kept_d
     solution = np.linalg.solve(kkt, rhs)[:n]
+    if independent.size < a.shape[0]:
+        # A dropped row is implied by the kept ones only if the solution meets it too; else the
+        # constraints contradict each other and no trajectory meets them all.
+        residual = np.abs(a @ solution - d).max(initial=0.0)
+        if residual > _CONSISTENCY_TOL * max(1.0, np.abs(d).max()):
+            raise ValueError(
+                f"the min-snap constraints contradict each other ({a.shape[0] - independent.size} of "
+                f"{a.shape[0]} rows depend on the others, residual {residual:.3g}): with continuity "
+                f"C{continuity} and these waypoints and velocities no trajectory meets them all"
+            )
     cost = float(np.einsum("id,ij,jd->", solution, q, solution)) / scale
     coefficients = solution.T.reshape(d.shape[1], len(durations), -1).transpose(1, 0, 2)
     return coefficients, cost
