@@ -24,7 +24,7 @@ budget: {preset: paper}
 vehicle: !MavlinkVehicle
   url: "tcp:127.0.0.1:5760"
   video: render
-  allow_arming: true
+  # Arming needs `ttl-drake fly --allow-arming`: a file can never allow it.
   takeoff_altitude: 2.5
   geofence_radius: 25.0
   max_altitude: 10.0

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from ttl_drake.cli import main
+from ttl_drake.errors import EXIT_NO_FIX
 from ttl_drake.localization.offline import LoadRecording, LocalizeRecording, RecordingError
 from ttl_drake.scenario import LoadScenario
 from ttl_drake.simulate import run_simulation
@@ -149,7 +150,7 @@ def test_a_recording_without_a_fix_says_why(tmp_path, capsys):
     (folder / "frames").mkdir()
     for i in range(15):
         cv2.imwrite(str(folder / "frames" / f"{i:06d}.png"), np.full((48, 64, 3), 90, np.uint8))
-    assert main(["localize", str(folder), "--quiet", "--out", str(tmp_path / "out")]) == 0
+    assert main(["localize", str(folder), "--quiet", "--out", str(tmp_path / "out")]) == EXIT_NO_FIX
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["localized_fraction"] == 0.0
     reasons = summary["no_fix"]["reasons"]

@@ -48,6 +48,7 @@ from pydrake.systems.primitives import LogVectorOutput
 from pydrake.systems.sensors import ImageRgba8U
 from tqdm import tqdm
 
+from ttl_drake.errors import UserError
 from ttl_drake.localization.camera_pose_history import PoseHistory, interpolate_poses
 from ttl_drake.localization.localizer import LOC_FIX_TIME, LOC_SIZE, ScaleEstimator, SubjectLocalizer
 from ttl_drake.localization.scale_math import MIN_TRAVEL, camera_travel
@@ -62,7 +63,7 @@ from ttl_drake.recording import AbstractLogger
 OFFLINE_WINDOW_STEP = 0.06  # [m]
 
 
-class RecordingError(ValueError):
+class RecordingError(UserError):
     """A recording folder that cannot be read; the message names the file and the problem."""
 
 
@@ -95,6 +96,11 @@ def LoadRecording(folder: str | Path) -> Recording:
     """Reads and checks a recording folder (v1 or v2, see the module docstring); a
     ``RecordingError`` names the file, the row and the problem (nothing is half-read)."""
     folder = Path(folder)
+    if folder.is_file():
+        raise RecordingError(
+            f"{folder} is a file; a recording is a folder of camera.json, poses.csv and the frames "
+            "(format: ttl_drake/localization/offline.py; a video with a flight log: localize --log)"
+        )
     if not folder.is_dir():
         raise RecordingError(f"recording folder not found: {folder}")
     camera = read_camera(folder / "camera.json")

@@ -20,9 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from ttl_drake import skeleton
-from ttl_drake.motion.clips import REPO_ROOT, MotionClip
+from ttl_drake.motion.clips import MotionClip
+from ttl_drake.resources import models_dir
 
-BODIES_FILE = REPO_ROOT / "models" / "bodies" / "bodies.json"
+BODIES_FILE = models_dir() / "bodies" / "bodies.json"
 
 # Kinematic tree over the 14 joints plus pelvis (index 14) and neck (15): (parent, child), every
 # parent before its children.

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from ttl_drake import skeleton
+from ttl_drake.resources import models_dir
 
 # Repository root = the parent of the ttl_drake/ package directory.
-REPO_ROOT = Path(__file__).resolve().parents[2]
-MOTIONS_DIR = REPO_ROOT / "models" / "motions"
+MOTIONS_DIR = models_dir() / "motions"
 
 MIN_HEIGHT = 0.5  # m, exclusive bounds of a physically sane stature for retarget_height
 MAX_HEIGHT = 3.0

@@ -16,8 +16,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F  # noqa: N812 (torch's own spelling)
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-BLAZEPOSE_MODELS = REPO_ROOT / "models" / "blazepose"
+from ttl_drake.resources import models_dir
+
+BLAZEPOSE_MODELS = models_dir() / "blazepose"
 DETECTOR_FILE = "pose_detection.pt"
 LANDMARK_FILE = "pose_landmark_full.pt"
 

@@ -35,10 +35,10 @@ from torch import nn
 
 from ttl_drake.localization.camera_pose_history import PoseHistory
 from ttl_drake.perception.messages import Skeleton2d, Skeleton3d
+from ttl_drake.resources import models_dir
 from ttl_drake.skeleton import JOINT_NAMES, NUM_JOINTS
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-LIFTER_WEIGHTS = REPO_ROOT / "models" / "lifter" / "lifter.pt"
+LIFTER_WEIGHTS = models_dir() / "lifter" / "lifter.pt"
 
 DEFAULT_WINDOW = 10
 # Detector output is 5-30 Hz; training draws frame intervals in that range (scripts/train_lifter.py).
