@@ -54,6 +54,7 @@ class Behaviour:
 
 LINK = "ttl_drake/hardware/mavlink_link.py"
 VEHICLE = "ttl_drake/hardware/mavlink_vehicle.py"
+SAFETY = "ttl_drake/safety/limits.py"
 T = "tests/test_mavlink.py::"
 BEHAVIOURS = [
     Behaviour("a pilot's mode change does not end control", LINK,
@@ -114,17 +115,17 @@ BEHAVIOURS = [
               "    if snap.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND or not snap.armed:\n        return True",
               "    if False:\n        return True",
               (T + "test_landed_state_decides_the_takeoff_not_the_altitude_reading",)),
-    Behaviour("the first target snaps into the safe set", VEHICLE,
+    Behaviour("the first target snaps into the safe set", SAFETY,
               "        p0 = measured.copy()", "        p0, _ = project_position(measured, limits, subject)",
               (T + "test_every_target_respects_the_speed_and_acceleration_limits_and_never_jumps",)),
-    Behaviour("no descent limit near the floor", VEHICLE,
+    Behaviour("no descent limit near the floor", SAFETY,
               "    if v[2] < -max_descent:", "    if False:",
               (T + "test_engaging_from_a_climb_starts_at_the_vehicle_and_never_descends_below_the_floor",)),
-    Behaviour("the yaw rate limit read in degrees", VEHICLE,
+    Behaviour("the yaw rate limit read in degrees", SAFETY,
               "            max_yaw_rate=math.radians(spec.max_yaw_rate_deg),",
               "            max_yaw_rate=spec.max_yaw_rate_deg,",
               (T + "test_safety_limits_from_the_spec_by_hand",)),
-    Behaviour("min_subject_distance from the spec dropped", VEHICLE,
+    Behaviour("min_subject_distance from the spec dropped", SAFETY,
               "            min_subject_distance=spec.min_subject_distance,\n", "",
               (T + "test_safety_limits_from_the_spec_by_hand",)),
     Behaviour("a second link loss after the link came back goes unreported", VEHICLE,

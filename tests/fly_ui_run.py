@@ -112,7 +112,7 @@ class Fly:
         self.out = out
         env = dict(os.environ, OMP_NUM_THREADS="1")
         cmd = [sys.executable, "-m", "ttl_drake.cli", "fly", str(SCENARIO), "--mavlink", vehicle.url]
-        cmd += ["--autopilot", vehicle.autopilot, "--ui", "--host", host, "--port", "0"]
+        cmd += ["--autopilot", vehicle.autopilot, "--ui", "--host", host, "--port", "0", "--allow-arming"]
         cmd += ["--duration", str(duration), "--out", str(out / "run"), "--quiet", "--wait", "60"]
         self.log = open(out / "fly.log", "w+")  # noqa: SIM115 (closed in stop())
         self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=self.log, stderr=subprocess.STDOUT)

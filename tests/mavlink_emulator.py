@@ -125,6 +125,8 @@ class VehicleEmulator:
         gimbal_needs_configure: bool = False,
         text_after_ack: bool = False,
         px4_mode_reports: bool = False,
+        params: dict | None = None,
+        param_refusals: frozenset = frozenset(),
     ):
         self.autopilot = autopilot
         self.px4_mode_reports = px4_mode_reports
@@ -172,6 +174,17 @@ class VehicleEmulator:
         self.gimbal_needs_configure = gimbal_needs_configure
         self.text_after_ack = text_after_ack  # ArduPilot: the refusal's reason after its ack
         self.gimbal_controller: tuple[int, int] | None = None
+        # Parameters as each autopilot keeps them (its defaults for the ones we set), and the
+        # names whose PARAM_SET it ignores (ArduPilot: echoes the old value; PX4: no echo).
+        defaults = {
+            "ardupilot": {"WPNAV_SPEED": 1000.0, "WPNAV_SPEED_UP": 250.0, "WPNAV_SPEED_DN": 150.0,
+                          "WPNAV_ACCEL": 250.0, "GUID_TIMEOUT": 3.0},
+            "px4": {"MPC_XY_VEL_MAX": 12.0, "MPC_Z_VEL_MAX_UP": 3.0, "MPC_Z_VEL_MAX_DN": 1.5,
+                    "MPC_ACC_HOR": 3.0},
+        }[autopilot]  # fmt: skip
+        self.params: dict[str, float] = {**defaults, **(params or {})}
+        self.param_refusals = set(param_refusals)
+        self.param_sets: list[tuple[str, float]] = []
         url = f"tcpin:127.0.0.1:{port}" if tcp else f"udpout:127.0.0.1:{port}"
         self._conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
         if signing_key is not None:
@@ -310,6 +323,28 @@ class VehicleEmulator:
                 self._text(text)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self._position_target(msg)
+        elif kind in ("PARAM_SET", "PARAM_REQUEST_READ") and msg.target_system in (0, self._sysid):
+            self._param(msg, kind)
+
+    def _param(self, msg, kind: str) -> None:
+        name = msg.param_id
+        if name not in self.params:
+            return  # an unknown name: no answer (ArduPilot's older behaviour)
+        if kind == "PARAM_SET":
+            self.param_sets.append((name, float(msg.param_value)))
+            if name in self.param_refusals:
+                if self.autopilot == "px4":
+                    return  # a refusal PX4 answers with PARAM_ERROR (not modelled): no PARAM_VALUE
+            else:
+                self.params[name] = float(msg.param_value)
+        names = sorted(self.params)
+        # ArduPilot echoes with param_index -1 (65535 on the wire); PX4 with the real index.
+        index = 65535 if self.autopilot == "ardupilot" else names.index(name)
+        self.send(
+            self.mav.param_value_encode(
+                name.encode(), self.params[name], mavlink.MAV_PARAM_TYPE_REAL32, len(names), index
+            )
+        )
 
     def _command(self, command: int, p: tuple) -> int:
         R = mavlink

@@ -309,7 +309,8 @@ def _scenario(autopilot: Autopilot, duration: float):
     scenario = LoadScenario(SCENARIO)
     scenario.duration = duration
     scenario.flight.commands = [c for c in scenario.flight.commands if c.at < duration]
-    return hardware_scenario(scenario, url=autopilot.url, autopilot=autopilot.kind)
+    # As `fly --allow-arming` does: no scenario file may allow arming.
+    return hardware_scenario(scenario, url=autopilot.url, autopilot=autopilot.kind, allow_arming=True)
 
 
 def _engaged(link: MavlinkLink, observer: Observer, takeoff: float):
@@ -331,9 +332,18 @@ def fly_case(case: str, kind: str, out: Path) -> dict:
     try:
         autopilot.start()
         obs = autopilot.observer
-        durations = {"mission": 45.0, "pilot": 30.0, "kill": 25.0, "kill_udp": 25.0, "kill_twice": 75.0}
+        durations = {
+            "mission": 45.0, "pilot": 30.0, "kill": 25.0, "kill_udp": 25.0, "kill_twice": 75.0,
+            "looped_video": 40.0, "stall": 30.0,
+        }  # fmt: skip
         duration = durations.get(case, 12.0)  # arming_refused: 12 s
         scenario = _scenario(autopilot, duration)
+        if case == "looped_video":
+            # A perception fault: a recorded clip of a person, looped, as the camera; what it shows
+            # disagrees with where the drone is (a poster, a reflection, the wrong person), and at
+            # each loop the "person" jumps.
+            scenario.vehicle.video = str(_looped_clip(out))
+            scenario.vehicle.video_loop = True
         if case == "arming_refused":
             scenario.vehicle.arming_timeout = 6.0
         # The flight's telemetry log, as `ttl-drake fly` writes it (compared with the autopilot's
@@ -415,6 +425,12 @@ def _act(case: str, autopilot: Autopilot, link: MavlinkLink, spec, events: dict)
         obs.pilot_set_mode(mode)
         obs.wait(lambda o: o.mode() == mode, 5.0)
         events["pilot_mode_seen_at"] = time.monotonic()
+    elif case == "stall":
+        # The whole process stopped for 2 s (as the system can stop it), link thread included.
+        time.sleep(12.0)
+        events["stall_at"] = time.monotonic()
+        subprocess.Popen(["sh", "-c", f"kill -STOP {os.getpid()}; sleep 2; kill -CONT {os.getpid()}"])
+        time.sleep(4.0)
     elif case in ("kill", "kill_udp", "kill_twice"):
         time.sleep(5.0)
         if autopilot.kind == "px4":
@@ -492,8 +508,42 @@ def _measure(obs: Observer, link: MavlinkLink, summary: dict, scenario, events: 
         result["final_reason"] = (summary.get("link") or {}).get("reason")
         result["link_events"] = [text for _, text in snap.events if "link" in text][-10:]
     result["overshoot_m"] = _overshoot(run, obs, link)
+    # What the promise is judged on, from the autopilot's own telemetry after the takeoff: the top
+    # speed, the highest altitude against the ceiling; and from our side the loop's record.
+    if len(took_off):
+        result["max_altitude_m"] = round(float(up[took_off[0] :].max()), 3)
+    result["ceiling_m"] = spec.max_altitude
+    result["loop"] = summary.get("loop")
+    result["autopilot_limits"] = summary.get("autopilot_limits")
+    result["jump_back_m"] = _jump_back(link)
     result["takeover"] = (summary.get("link") or {}).get("takeover")
     return result
+
+
+def _jump_back(link: MavlinkLink) -> float:
+    """The largest step of the sent targets against their own direction of travel [m] (a new
+    plan's first target behind where the stream had got to)."""
+    log = link.stream_log()
+    if len(log) < 3:
+        return 0.0
+    p, v = log[:, 1:4], log[:, 4:7]
+    steps = np.diff(p, axis=0)
+    speed = np.linalg.norm(v[:-1], axis=1)
+    moving = speed > 0.2
+    back = -(np.einsum("ij,ij->i", steps, v[:-1]) / np.maximum(speed, 1e-9))
+    return round(float(back[moving].max(initial=0.0)), 3)
+
+
+def _looped_clip(out: Path) -> Path:
+    """A 6 s clip of a dancing person from the simulator's camera (640x360, 10 fps)."""
+    from ttl_drake.scenario import LoadScenario
+    from ttl_drake.simulate import run_simulation
+
+    text = "duration: 6.0\ncamera: {width: 640, height: 360, fps: 10}\n"
+    text += "output: {video_width: 640, video_height: 360, video_fps: 10}\n"
+    scenario = LoadScenario(data=text)
+    run_simulation(scenario, out / "clip", progress=False)
+    return out / "clip" / "camera.mp4"
 
 
 def _overshoot(run: Path, obs: Observer, link: MavlinkLink) -> float | None:

@@ -16,6 +16,7 @@ import pytest
 from test_hardware_diagram import _emulate_vehicle, _scenario, video  # noqa: F401  (fixture)
 
 from ttl_drake import cli
+from ttl_drake.errors import EXIT_NO_FIX
 from ttl_drake.fly import fly
 from ttl_drake.hardware import frames
 from ttl_drake.hardware.mavlink_protocol import mavlink
@@ -101,7 +102,9 @@ def test_a_flight_log_round_trips_to_the_emulators_camera_poses(video, tmp_path,
          "--camera", str(recorded / "camera.json"), "--time-offset", str(boot0 + rec.times[0]),
          "--out", str(out), "--quiet"]
     )  # fmt: skip
-    assert code == 0
+    # A few seconds of emulated flight need not localize (exit 5, no fix): what is checked here is
+    # the recording built from the log.
+    assert code in (0, EXIT_NO_FIX)
     info = json.loads((out / "recording" / "from_log.json").read_text())
     assert info["frames_with_pose"] > 0.8 * info["frames"]
     assert json.loads((out / "summary.json").read_text())["frames"] == info["frames_with_pose"]

@@ -73,9 +73,15 @@ def test_dry_run_from_the_command_line_prints_the_first_commands_and_sends_none(
     assert not emu.targets and not emu.armed and emu.mode == "STABILIZE"
 
 
-def test_dry_run_without_a_vehicle_exits_1(capsys):
+def test_dry_run_without_a_vehicle_says_so_in_one_line(capsys):
     port = _free_udp_port()
-    assert cli.main(["fly", "--dry-run", "--mavlink", f"udpin:127.0.0.1:{port}", "--wait", "0.5"]) == 1
+    url = f"udpin:127.0.0.1:{port}"
+    assert cli.main(["fly", "--dry-run", "--mavlink", url, "--wait", "0.5"]) == EXIT_NO_TELEMETRY == 4
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"ttl-drake fly: no autopilot heard on {url} within 0.5 s: is it running and sending there? "
+        "(--mavlink URL, --wait S)"
+    ]
 
 
 def test_exit_codes_say_how_the_flight_ended():

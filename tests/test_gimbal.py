@@ -10,7 +10,7 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from ttl_drake.control.tracking_controller import TrajectorySetpoint
 from ttl_drake.diagrams import MakeSimVehicle
-from ttl_drake.scenario import GimbalSpec, Scenario
+from ttl_drake.scenario import GimbalSpec, IdealTracking, Scenario, SimVehicle
 from ttl_drake.world.gimbal import camera_rotation, gimbal_step, look_angles
 
 
@@ -76,13 +76,21 @@ def test_gimbal_holds_world_fixed_aim_through_roll_and_pitch():
     builder = DiagramBuilder()
     scene_graph = builder.AddSystem(SceneGraph())
     command = np.radians([30.0, -20.0])
-    vehicle = builder.AddSystem(MakeSimVehicle(Scenario(), scene_graph, initial_gimbal=command))
+    # The airframe must tilt hard: no autopilot model, and the safety layer's limits opened up
+    # (its 2.5 m/s^2 keeps a real vehicle within ~15 degrees of tilt).
+    airframe = SimVehicle(autopilot=IdealTracking(), max_speed=20.0, max_acceleration=20.0, max_jerk=50.0)
+    scenario = Scenario(vehicle=airframe)
+    trajectory = _aggressive_trajectory()
+    x0 = np.zeros(12)
+    x0[0:3] = trajectory.value(0).ravel()[:3]
+    vehicle = builder.AddSystem(
+        MakeSimVehicle(scenario, scene_graph, initial_gimbal=command, initial_state=x0)
+    )
     geometry = vehicle.GetSubsystemByName("vehicle_geometry")
     builder.Connect(
         vehicle.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(geometry.source_id)
     )
     builder.Connect(scene_graph.get_query_output_port(), vehicle.GetInputPort("query_object"))
-    trajectory = _aggressive_trajectory()
     source = builder.AddSystem(ConstantValueSource(AbstractValue.Make(trajectory)))
     setpoint = builder.AddSystem(TrajectorySetpoint())
     builder.Connect(source.get_output_port(), setpoint.GetInputPort("trajectory"))
@@ -95,8 +103,6 @@ def test_gimbal_holds_world_fixed_aim_through_roll_and_pitch():
 
     simulator = Simulator(diagram)
     context = simulator.get_mutable_context()
-    x0 = np.zeros(12)
-    x0[0:3] = trajectory.value(0).ravel()[:3]
     vehicle.GetSubsystemByName("quadrotor").GetMyMutableContextFromRoot(context).SetContinuousState(x0)
     sg_context = scene_graph.GetMyContextFromRoot(context)
     # The commanded optical axis, worked out by hand from yaw and pitch.

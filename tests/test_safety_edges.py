@@ -14,29 +14,41 @@ from ttl_drake.control.tracking_controller import hover_setpoint, make_setpoint
 from ttl_drake.hardware import frames
 from ttl_drake.hardware.config import MavlinkVehicle
 from ttl_drake.hardware.mavlink_link import LinkSnapshot, Received
-from ttl_drake.hardware.mavlink_protocol import mavlink
+from ttl_drake.hardware.mavlink_protocol import autopilot_limit_params, mavlink
 from ttl_drake.hardware.mavlink_vehicle import (
+    Supervision,
+    supervise,
+    telemetry_from_snapshot,
+)
+from ttl_drake.safety.limits import (
     SafeTarget,
     SafetyLimits,
-    Supervision,
     _fraction_outside,
     _inside_band_and_fence,
     _remove_outward,
     limit_setpoint,
     project_position,
-    supervise,
-    telemetry_from_snapshot,
 )
 
 DT = 0.05
-LIMITS = SafetyLimits()  # centre (0, 0), 30 m fence, 1-20 m band, 2 m keep-out, 1.5 m/s, 2.5 m/s^2
+LIMITS = SafetyLimits()  # centre (0, 0), 30 m fence, 1-10 m band, 2 m keep-out, 1.5 m/s, 2.5 m/s^2
+# The carrot's shaper (see limit_setpoint): position gain KP = 1.25 /s (a square root beyond
+# 0.5 A / KP^2 = 0.8 m), velocity gain KV = 5 /s (a square root beyond J / KV^2 = 0.2 m/s); one
+# step changes the acceleration by at most J dt = 0.25 m/s^2 (J = 5 m/s^3).
+J, A = LIMITS.max_jerk, LIMITS.max_acceleration
+KP, KV = 1.25, 5.0
 BOX = SafetyLimits(center_xy=(10.0, 0.0), geofence_radius=5.0, max_altitude=8.0)
 SUBJECT = np.array([0.0, 0.0, 3.0])
 
+# The autopilot has confirmed our limits (a link that set them at engagement: see test_autopilot_promises).
+LIMITS_CONFIRMED = {
+    name: "confirmed" for ap in ("ardupilot", "px4") for name in autopilot_limit_params(ap, MavlinkVehicle())
+}
 
-def _at(position, velocity=(0.0, 0.0, 0.0)) -> SafeTarget:
+
+def _at(position, velocity=(0.0, 0.0, 0.0), a=(0.0, 0.0, 0.0)) -> SafeTarget:
     """A previous target (the carrot's state one step ago)."""
-    return SafeTarget(np.array(position, float), np.array(velocity, float))
+    return SafeTarget(np.array(position, float), np.array(velocity, float), np.array(a, float))
 
 
 # --- The limits from the spec ----------------------------------------------------------------------
@@ -88,9 +100,9 @@ def test_a_projection_of_integer_coordinates_is_not_rounded():
 # --- Velocities through an active limit ------------------------------------------------------------
 def test_only_the_active_limits_remove_velocity_and_small_ones_are_active():
     up, out = np.array([0.0, 0.0, 0.5]), np.array([0.5, 0.2, 0.0])
-    # 0.5 m below the ceiling nothing is removed; at it a slow climb is.
-    np.testing.assert_array_equal(_remove_outward(up, np.array([0, 0, 19.5]), LIMITS, None), up)
-    np.testing.assert_array_equal(_remove_outward(up, np.array([0, 0, 20.0]), LIMITS, None), [0, 0, 0])
+    # 0.5 m below the (10 m) ceiling nothing is removed; at it a slow climb is.
+    np.testing.assert_array_equal(_remove_outward(up, np.array([0, 0, 9.5]), LIMITS, None), up)
+    np.testing.assert_array_equal(_remove_outward(up, np.array([0, 0, 10.0]), LIMITS, None), [0, 0, 0])
     # 0.5 m inside the fence nothing is removed; on a 1 m fence (the spec's smallest) it is.
     np.testing.assert_array_equal(_remove_outward(out, np.array([29.5, 0, 3]), LIMITS, None), out)
     small_fence = SafetyLimits(geofence_radius=1.0)
@@ -147,23 +159,24 @@ def test_a_subject_far_away_changes_nothing():
 
 def test_on_the_keep_out_the_carrot_slides_along_it_toward_its_goal():
     # On the sphere at (2, 0, 3), asked for (1, 1, 3): the goal is pushed out to 2 m along (1, 1),
-    # e = goal - p0 = (sqrt(2) - 2, sqrt(2), 0); from rest the carrot accelerates at 2.5 m/s^2 along
-    # e: v = 0.125 e / |e|, minus its part into the subject (-x): v = (0, 0.125 sqrt(2) / |e|, 0).
+    # e = goal - p0 = (sqrt(2) - 2, sqrt(2), 0) (1.53 m: the shaper's linear range). From rest the
+    # carrot's acceleration along e starts at the jerk limit, J dt: v = J dt^2 e / |e|, minus its
+    # part into the subject (-x): v = (0, J dt^2 sqrt(2) / |e|, 0).
     t = limit_setpoint(hover_setpoint([1, 1, 3]), _at([2, 0, 3]), [2, 0, 3], 0.0, LIMITS, DT, SUBJECT)
     e = np.array([math.sqrt(2) - 2, math.sqrt(2)])
-    np.testing.assert_allclose(t.velocity, [0, 0.125 * math.sqrt(2) / np.linalg.norm(e), 0], atol=1e-7)
+    np.testing.assert_allclose(t.velocity, [0, J * DT**2 * math.sqrt(2) / np.linalg.norm(e), 0], atol=1e-9)
     assert t.position[1] > 0 and "subject distance (stop)" not in t.limited
     assert np.linalg.norm(t.position - SUBJECT) >= 2.0
 
 
 def test_a_feedforward_into_the_subject_at_the_goal_is_dropped():
     # Asked for 1 m from the subject, moving and accelerating into it at 1 m/s, 1 m/s^2: the goal
-    # is 2 m away, where both point into the keep-out, so both go. From rest 0.1 m from that goal
-    # the carrot closes the gap at 0.1 / 0.8 m/s within 0.2 s: v = 0.125 / 0.2 * 0.05 = 0.03125.
+    # is 2 m away, where both point into the keep-out, so both go. From rest 0.1 m from that goal:
+    # v_des = KP 0.1 = 0.125 m/s; the acceleration toward it starts at the jerk limit: v = J dt^2.
     sp = make_setpoint([1.0, 0, 3], [-1.0, 0, 0], [-1.0, 0, 0])
     t = limit_setpoint(sp, _at([2.1, 0, 3]), [2.1, 0, 3], 0.0, LIMITS, DT, SUBJECT)
-    np.testing.assert_allclose(t.velocity, [-0.03125, 0, 0], atol=1e-8)
-    assert t.limited == ("subject distance",)
+    np.testing.assert_allclose(t.velocity, [-J * DT**2, 0, 0], atol=1e-12)
+    assert t.limited == ("subject distance", "jerk")
 
 
 def test_a_request_straight_above_the_subject_is_pushed_toward_the_carrot():
@@ -195,11 +208,13 @@ def test_once_inside_the_band_and_fence_the_carrot_stops_on_their_boundary(start
 
 def test_from_below_the_floor_the_sent_velocity_is_the_end_of_the_step():
     # Measured 0.4 m below the floor, asked to hover there: the goal is the floor, 0.4 m up; from rest
-    # v_des = 0.4 / 0.8 = 0.5 m/s, a = 0.5 / 0.2 = 2.5 m/s^2, v = 0.125 m/s, z = 0.6 + 0.5 v dt.
+    # v_des = KP 0.4 = 0.5 m/s, a = sqrt(2 J (0.5 - 0.1)) = 2 m/s^2, above J dt: the jerk limit,
+    # v = J dt^2 = 0.0125 m/s, z = 0.6 + 0.5 v dt.
     t = limit_setpoint(hover_setpoint([0, 0, 0.6]), None, [0, 0, 0.6], 0.0, LIMITS, DT)
-    np.testing.assert_allclose(t.velocity, [0, 0, 0.125], atol=1e-9)
-    np.testing.assert_allclose(t.acceleration, [0, 0, 2.5], atol=1e-7)
-    np.testing.assert_allclose(t.position, [0, 0, 0.6 + 0.5 * 0.125 * DT], atol=1e-12)
+    np.testing.assert_allclose(t.velocity, [0, 0, J * DT * DT], atol=1e-12)
+    np.testing.assert_allclose(t.acceleration, [0, 0, J * DT], atol=1e-9)
+    np.testing.assert_allclose(t.position, [0, 0, 0.6 + 0.5 * J * DT**3], atol=1e-12)
+    assert "jerk" in t.limited and "below the floor: climbing" in t.limited
 
 
 def test_the_descent_limit_uses_the_lower_of_carrot_and_vehicle():
@@ -230,44 +245,64 @@ def test_a_request_exactly_at_the_speed_or_acceleration_limit_is_not_reported():
                        0.0, LIMITS, dt)  # fmt: skip
     assert t.limited == ()
     np.testing.assert_array_equal(t.velocity, [1.5, 0, 0])
-    # Accelerating from rest at exactly 2.5 m/s^2, on the path: v = 2.5 dt, p = 0.5 v dt.
+    # Accelerating at exactly 2.5 m/s^2 (the carrot already is), on the path: v = 2.5 dt, p = 0.5 v dt.
     v = 2.5 * dt
-    t = limit_setpoint(make_setpoint([v * dt, 0, 3], [v, 0, 0], [2.5, 0, 0]), _at([0, 0, 3]), [0, 0, 3], 0.0,
-                       LIMITS, dt)  # fmt: skip
+    accelerating = _at([0, 0, 3], a=[2.5, 0, 0])
+    request = make_setpoint([0.5 * v * dt, 0, 3], [v, 0, 0], [2.5, 0, 0])
+    t = limit_setpoint(request, accelerating, [0, 0, 3], 0.0, LIMITS, dt)
     assert t.limited == ()
     np.testing.assert_array_equal(t.acceleration, [2.5, 0, 0])
+    # From rest the same request is a jump of acceleration: the jerk limit takes it in J dt steps.
+    t = limit_setpoint(make_setpoint([0.5 * v * dt, 0, 3], [v, 0, 0], [2.5, 0, 0]), _at([0, 0, 3]), [0, 0, 3],
+                       0.0, LIMITS, dt)  # fmt: skip
+    assert "jerk" in t.limited
+    np.testing.assert_allclose(t.acceleration, [J * dt, 0, 0], atol=1e-12)
 
 
-def test_a_goal_two_metres_away_from_rest_is_speed_limited():
-    # Braking-limited approach sqrt(2 * 0.5 * 2.5 * 2) = 2.24 m/s (< 2 / 0.8 = 2.5): above 1.5 m/s.
-    t = limit_setpoint(hover_setpoint([2.0, 0, 3]), _at([0, 0, 3]), [0, 0, 3], 0.0, LIMITS, DT)
+def stoppable(d: float) -> float:
+    """The approach speed from which the carrot can stop within d when it must first reach its
+    braking (A / 2) at the jerk limit: v^2 / A + v A / J = d."""
+    return 0.5 * A * (math.sqrt((A / J) ** 2 + 4.0 * d / A) - A / J)
+
+
+def test_a_far_goal_from_rest_is_speed_limited_and_a_near_one_stoppable():
+    # 10 m: stoppable 4.4 m/s, above 1.5 m/s. 1 m: sqrt(2 * 1.25 * (1 - 0.4)) = 1.22 m/s by the
+    # square root and stoppable(1) = 1.08 m/s: under the limit, not reported.
+    assert stoppable(10.0) > 1.5 > stoppable(1.0)
+    t = limit_setpoint(hover_setpoint([10.0, 0, 3]), _at([0, 0, 3]), [0, 0, 3], 0.0, LIMITS, DT)
     assert "speed" in t.limited
+    t = limit_setpoint(hover_setpoint([1.0, 0, 3]), _at([0, 0, 3]), [0, 0, 3], 0.0, LIMITS, DT)
+    assert "speed" not in t.limited
 
 
 def test_a_far_goal_is_approached_no_faster_than_half_the_acceleration_can_brake():
-    # 4 m from the goal (after this step) at 2 m/s with 1 m/s^2: sqrt(2 * 0.5 * 1 * 4) = 2 m/s is
-    # just the speed it can brake from within 4 m at 0.5 m/s^2, so it coasts: no acceleration.
+    # 4 m from the goal (after this step) at 2 m/s with 1 m/s^2: the square root allows
+    # sqrt(2 0.5 (4 - 0.16)) = 1.96 m/s, and stopping with the braking (0.5 m/s^2) reached at the
+    # jerk limit first (0.2 s): v^2 / 1 + 0.2 v = 4, v = 1.90 m/s, under the 2 m/s it could brake
+    # from at 0.5 m/s^2 alone; so it slows: a = KV (1.90 - 2) = -0.49, the jerk limit's -J dt.
     limits = SafetyLimits(max_speed=10.0, max_acceleration=1.0)
     t = limit_setpoint(hover_setpoint([4.1, 0, 3]), _at([0, 0, 3], [2.0, 0, 0]), [0, 0, 3], 0.0, limits, DT)
-    np.testing.assert_allclose(t.velocity, [2.0, 0, 0], atol=1e-9)
-    np.testing.assert_allclose(t.position, [0.1, 0, 3], atol=1e-12)
+    v_des = min(math.sqrt(2 * 0.5 * (4.0 - 0.5 / KP**2 / 2)), 0.5 * (math.sqrt(0.2**2 + 2 * 4.0 / 0.5) - 0.2))
+    assert v_des < math.sqrt(2 * 0.5 * 1.0 * 4.0) and KV * (2.0 - v_des) > J * DT
+    np.testing.assert_allclose(t.velocity, [2.0 - J * DT**2, 0, 0], atol=1e-9)
 
 
-def test_the_velocity_correction_has_a_time_constant_of_at_least_two_steps():
-    # dt = 0.1 (two periods at 20 Hz): 1 cm from the goal from rest, v_des = 0.01 / 0.8 m/s reached
-    # with the time constant max(0.2, 2 dt) = 0.2 s: v = 0.0125 / 0.2 * 0.1 = 0.00625 m/s.
+def test_a_small_offset_is_closed_by_the_linear_shaper():
+    # dt = 0.1 (two periods at 20 Hz): 1 cm from the goal from rest, v_des = min(KP 0.01,
+    # stoppable(0.01)) = 0.0125 m/s and a = KV v_des, well under the jerk limit: v = a dt.
     t = limit_setpoint(hover_setpoint([0.01, 0, 3]), _at([0, 0, 3]), [0, 0, 3], 0.0, LIMITS, 0.1)
-    np.testing.assert_allclose(t.velocity, [0.00625, 0, 0], atol=1e-12)
+    v_des = min(KP * 0.01, stoppable(0.01))
+    np.testing.assert_allclose(t.velocity, [KV * v_des * 0.1, 0, 0], atol=1e-12)
 
 
 def test_non_finite_feedforward_components_are_zero_and_the_others_stay():
     # Hovering, with a velocity feed-forward of (+-inf, 0.5, 0): the y part stays; from rest that
-    # is a = 0.5 / 0.2 = 2.5 m/s^2, v = 0.125 m/s north. A NaN feed-forward is none at all.
+    # is a = KV 0.5 = 0.6 m/s^2, above J dt: v = J dt^2 north. A NaN feed-forward is none at all.
     for bad in (np.inf, -np.inf):
         t = limit_setpoint(
             make_setpoint([0, 0, 3], [bad, 0.5, 0]), _at([0, 0, 3]), [0, 0, 3], 0.0, LIMITS, DT
         )
-        np.testing.assert_allclose(t.velocity, [0, 0.125, 0], atol=1e-9)
+        np.testing.assert_allclose(t.velocity, [0, J * DT**2, 0], atol=1e-12)
     t = limit_setpoint(make_setpoint([0, 0, 3], [np.nan, 0, 0]), _at([0, 0, 3]), [0, 0, 3], 0.0, LIMITS, DT)
     np.testing.assert_array_equal(t.velocity, [0, 0, 0])
     np.testing.assert_array_equal(t.position, [0, 0, 3])
@@ -366,7 +401,7 @@ def _snap(t, *, mode="GUIDED", armed=True, connected=True, autopilot="ardupilot"
     att = mavlink.MAVLink_attitude_quaternion_message(0, *q, 0.0, 0.0, 0.0, [0, 0, 0, 0])
     messages = {"LOCAL_POSITION_NED": Received(pos, received), "ATTITUDE_QUATERNION": Received(att, received)}
     return LinkSnapshot(time=t, connected=connected, autopilot=autopilot, mode=mode, armed=armed,
-                        messages=messages, **kw)  # fmt: skip
+                        messages=messages, **{"params": LIMITS_CONFIRMED, **kw})  # fmt: skip
 
 
 def _step(sup, snap, spec=None, setpoint=None, requests=0, subject=None):
@@ -518,18 +553,18 @@ def test_a_vehicle_left_to_its_own_mode_is_reported_once():
 
 def test_the_first_engaged_target_starts_from_the_measured_heading_and_motion():
     # Heading north (W yaw pi/2) and asked for it: no turn. Moving north at 0.5 m/s, asked to hover
-    # where it is: e = -0.025 m, v_des = -0.025 / 0.8, a = (v_des - 0.5) / 0.2 < -2.5: braking at
-    # 2.5 m/s^2, v = 0.5 - 0.125 = 0.375 m/s north.
+    # where it is: it brakes, from an acceleration of zero (unknown at engagement) at the jerk
+    # limit: v = 0.5 - J dt^2 = 0.4925 m/s north.
     sup = _step(Supervision(), _snap(0.0, vel_ned=(0.5, 0.0, 0.0)))
     assert sup.phase == "engaged" and sup.target.yaw == pytest.approx(math.pi / 2)
-    np.testing.assert_allclose(sup.target.velocity, [0, 0.375, 0], atol=1e-9)
+    np.testing.assert_allclose(sup.target.velocity, [0, 0.5 - J * DT**2, 0], atol=1e-9)
 
 
 def test_px4_engaging_hover_starts_from_the_measured_motion_and_keeps_out_of_the_subject():
     px4 = dict(autopilot="px4", mode="AUTO.LOITER")
     sup = _step(Supervision(), _snap(0.0, vel_ned=(0.5, 0.0, 0.0), **px4))
     assert sup.phase == "engaging"
-    np.testing.assert_allclose(sup.target.velocity, [0, 0.375, 0], atol=1e-9)  # as above
+    np.testing.assert_allclose(sup.target.velocity, [0, 0.5 - J * DT**2, 0], atol=1e-9)  # as above
     # A subject 1 m below the engage point: the hover is pushed out of the 2 m keep-out.
     sup = _step(Supervision(), _snap(0.0, **px4), subject=np.array([2.0, 1.0, 2.0]))
     assert "subject distance" in sup.target.limited
@@ -556,10 +591,10 @@ def test_px4_engaged_targets_continue_the_engaging_hover_without_a_jump():
 
 
 def test_inside_the_band_and_fence_by_hand():
-    # The 1-20 m band and the 30 m fence about (0, 0), boundaries included, nothing beyond them.
-    assert _inside_band_and_fence(np.array([0.0, 0.0, 20.0]), LIMITS)
+    # The 1-10 m band and the 30 m fence about (0, 0), boundaries included, nothing beyond them.
+    assert _inside_band_and_fence(np.array([0.0, 0.0, 10.0]), LIMITS)
     assert _inside_band_and_fence(np.array([30.0, 0.0, 1.0]), LIMITS)
-    assert not _inside_band_and_fence(np.array([0.0, 0.0, 20.5]), LIMITS)  # half a metre too high
+    assert not _inside_band_and_fence(np.array([0.0, 0.0, 10.5]), LIMITS)  # half a metre too high
     assert not _inside_band_and_fence(np.array([0.0, 0.0, 0.5]), LIMITS)
     assert not _inside_band_and_fence(np.array([45.0, 0.0, 5.0]), LIMITS)  # 1.5x the fence radius
     assert not _inside_band_and_fence(np.array([0.0, 31.0, 5.0]), LIMITS)

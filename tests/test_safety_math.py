@@ -14,20 +14,27 @@ from ttl_drake.control.tracking_controller import hover_setpoint
 from ttl_drake.hardware import frames
 from ttl_drake.hardware.config import MavlinkVehicle
 from ttl_drake.hardware.mavlink_link import LinkSnapshot, Received
-from ttl_drake.hardware.mavlink_protocol import mavlink
+from ttl_drake.hardware.mavlink_protocol import autopilot_limit_params, mavlink
 from ttl_drake.hardware.mavlink_vehicle import (
-    SafetyLimits,
     Supervision,
+    supervise,
+    telemetry_from_snapshot,
+)
+from ttl_drake.safety.limits import (
+    SafetyLimits,
     _fraction_outside,
     _remove_outward,
     limit_setpoint,
     project_position,
-    supervise,
-    telemetry_from_snapshot,
 )
 
 LIMITS = SafetyLimits(center_xy=(10.0, 0.0), geofence_radius=5.0, max_altitude=8.0, min_subject_distance=2.0)
 ORIGIN = np.zeros(3)
+
+# The autopilot has confirmed our limits (a link that set them at engagement: see test_autopilot_promises).
+LIMITS_CONFIRMED = {
+    name: "confirmed" for ap in ("ardupilot", "px4") for name in autopilot_limit_params(ap, MavlinkVehicle())
+}
 
 
 # --- Keep-out, fence and altitude band, by hand ----------------------------------------------------
@@ -88,7 +95,8 @@ def test_a_feedforward_beyond_the_limits_and_the_acceleration_limit_are_reported
     sp = hover_setpoint([10, 0, 4])
     sp[3:6] = [100.0, 0, 0]  # 100 m/s feed-forward: not a feasible request
     t = limit_setpoint(sp, None, [10, 0, 4], 0.0, LIMITS, 0.05)
-    assert np.linalg.norm(t.velocity) <= LIMITS.max_speed + 1e-9 and "acceleration" in t.limited
+    # The feed-forward is clipped to the speed limit; from rest its acceleration is the jerk limit's.
+    assert np.linalg.norm(t.velocity) <= LIMITS.max_speed + 1e-9 and "jerk" in t.limited
     # Exactly at the speed and acceleration limits: not "limited".
     calm = limit_setpoint(hover_setpoint([10, 0, 4]), None, [10, 0, 4], 0.0, LIMITS, 0.05)
     assert calm.limited == () and np.allclose(calm.position, [10, 0, 4])
@@ -140,8 +148,9 @@ def _snap(t, *, mode="GUIDED", armed=True, connected=True, z=-3.0, x=1.0, autopi
     messages = _messages(t, t, z=z)
     pos = messages["LOCAL_POSITION_NED"].msg
     pos.x = x
+    kw = {"params": LIMITS_CONFIRMED, "engagement": 0, **kw}
     return LinkSnapshot(time=t, connected=connected, autopilot=autopilot, mode=mode, armed=armed,
-                        messages=messages, engagement=kw.pop("engagement", 0), **kw)  # fmt: skip
+                        messages=messages, **kw)  # fmt: skip
 
 
 def _step(sup, snap, spec=None, setpoint=None, requests=0):
@@ -257,7 +266,7 @@ def test_every_limit_that_changed_a_request_is_named():
     sp = hover_setpoint([40.0, 0.0, 30.0])
     sp[3:6] = [100.0, 0, 0]
     t = limit_setpoint(sp, None, [10.0, 0, 4.0], 0.0, LIMITS, 0.05)
-    assert t.limited[:2] == ("altitude", "geofence") and "speed" in t.limited and "acceleration" in t.limited
+    assert t.limited[:2] == ("altitude", "geofence") and "speed" in t.limited and "jerk" in t.limited
     assert len(set(t.limited)) == len(t.limited)
     # An infinite feed-forward is no feed-forward (not a huge one, clipped).
     sp = hover_setpoint([10.0, 0.0, 4.0])
@@ -288,16 +297,34 @@ def test_a_disarm_seen_only_by_the_supervisor_is_the_pilots_too():
     assert disarmed.takeover == disarmed.failsafe_reason
 
 
-def test_the_step_grows_with_a_late_update_up_to_two_periods():
-    spec = MavlinkVehicle(stream_rate_hz=20.0, max_speed=1.0, max_acceleration=100.0)
+def test_a_late_update_is_taken_on_to_real_time_a_stale_one_brakes_and_a_stall_restarts():
+    spec = MavlinkVehicle(stream_rate_hz=20.0, max_speed=1.0, max_acceleration=2.5, max_jerk=50.0)
     far = hover_setpoint([50.0, 1.0, 3.0])
     sup = _step(Supervision(), _snap(0.0), spec, far)
-    for k in range(1, 6):  # on time, speeding up
-        previous, sup = sup, _step(sup, _snap(0.05 * k), spec, far)
-    on_time = sup.target.position[0] - previous.target.position[0]
-    late = _step(sup, _snap(0.25 + 0.5), spec, far)  # 0.5 s late: two periods' worth at most
-    late_step = late.target.position[0] - sup.target.position[0]
-    assert 1.5 * on_time < late_step <= 1.0 * 0.1 + 1e-9
+    for k in range(1, 41):  # on time, up to the 1 m/s cruise
+        sup = _step(sup, _snap(0.05 * k), spec, far)
+    v = sup.target.velocity[0]
+    assert v == pytest.approx(1.0, abs=0.01)
+    # 0.15 s since the last update, the diagram one period on: 0.1 s behind real time. The carrot
+    # steps as far as the link extrapolated the last target (v x 0.15 s), no jump back, and the
+    # plan's sample counts as caught up (within CATCH_UP_TIME).
+    late = _step(sup, _snap(2.0 + 0.15), spec, far)
+    assert late.target.position[0] - sup.target.position[0] == pytest.approx(0.15 * v, abs=2e-3)
+    assert late.loop_lag == pytest.approx(0.1) and late.caught_up_updates == 1 and not late.behind
+    # Another 0.15 s for one period: 0.2 s behind, beyond CATCH_UP_TIME, the plan is stale: the
+    # carrot brakes, at most v x 0.15 s on and no less than braking at 2.5 m/s^2 all the way allows
+    # (0.15 - 2.5 x 0.15^2 / 2 = 0.122 m).
+    stale = _step(late, _snap(2.0 + 0.3), spec, far)
+    step = stale.target.position[0] - late.target.position[0]
+    assert 0.15 * v - 0.5 * 2.5 * 0.15**2 - 2e-3 <= step <= 0.15 * v + 1e-9
+    assert stale.behind and stale.behind_updates == 1 and "behind real time: braking" in stale.last_note
+    assert stale.target.velocity[0] < v - 0.1
+    assert late.stalls == 0
+    # 0.5 s (beyond the link's 0.3 s, after which it told the vehicle to stop): the targets restart
+    # from the vehicle's measured state (the snapshot's W (2, 1, 3), moving at 0.5 m/s), one step on.
+    stalled = _step(sup, _snap(2.0 + 0.5), spec, far)
+    assert stalled.stalls == 1 and "loop stalled for 0.50 s" in stalled.last_note
+    assert np.linalg.norm(stalled.target.position - [2.0, 1.0, 3.0]) < 0.1
 
 
 def test_px4_engaging_targets_are_one_motion_and_engaged_ones_keep_out_of_the_subject():

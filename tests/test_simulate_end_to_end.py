@@ -10,10 +10,12 @@ from ttl_drake.cli import main
 from ttl_drake.scenario import LoadScenario
 from ttl_drake.simulate import run_simulation
 
+# A ramp the vehicle can fly (within 2.5 m/s^2 and 5 m/s^3: the autopilot model flies it; a
+# 0.5 s ramp asked for 3.4 m/s^2, which no real vehicle follows to 5 cm).
 SHORT = """
 duration: 2.0
 camera: {width: 320, height: 180, processing_width: 160, processing_height: 90, fps: 15}
-flight: {radius: 4.0, altitude: 2.5, ramp_time: 0.5}
+flight: {radius: 4.0, altitude: 2.5, ramp_time: 1.5}
 """
 
 

@@ -109,3 +109,31 @@ def test_refused_arming_is_reported_with_the_autopilots_reason(autopilot, tmp_pa
     r = _fly(autopilot, "arming_refused", tmp_path)
     assert r["exit_code"] != 0 and r["summary_outcome"]["arming_failed"], r
     assert "arm" in r["arming"].lower() and ":" in r["arming"], r["arming"]
+
+
+def _within_the_promise(r: dict) -> None:
+    """What we promise on a real autopilot, from its own telemetry: never faster than the 1.5 m/s
+    limit + 10 %, never more than 0.5 m above the ceiling, no target jumping back along the path."""
+    assert r["max_speed_m_s"] <= 1.5 * 1.1, r
+    assert r["max_altitude_m"] <= r["ceiling_m"] + 0.5, r
+    assert r["jump_back_m"] <= 0.05, r
+    assert r["min_altitude_after_takeoff_m"] >= 1.0, r
+    assert all(v == "restored" for v in (r["autopilot_limits"] or {}).get("restored", {}).values()), r
+
+
+def test_a_looped_video_cannot_push_the_vehicle_out_of_its_promise(autopilot, tmp_path):
+    # The perception fault that flew ArduCopter at 3.2 m/s and PX4 up to 20 m: a recorded clip,
+    # looped, as the camera.
+    r = _fly(autopilot, "looped_video", tmp_path)
+    _within_the_promise(r)
+    assert r["autopilot_limits"]["set"] and all(
+        v == "confirmed" for v in r["autopilot_limits"]["set"].values()
+    ), r
+
+
+def test_a_stalled_loop_holds_and_restarts_without_a_jump_back(autopilot, tmp_path):
+    # The process stopped for 2 s mid-flight: the autopilot flies on its last target for at most
+    # its (our) target timeout, then the loop restarts the targets at the vehicle.
+    r = _fly(autopilot, "stall", tmp_path)
+    _within_the_promise(r)
+    assert r["loop"]["stalls"] >= 1 or r["loop"]["behind_updates"] >= 1, r["loop"]

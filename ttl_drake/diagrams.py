@@ -39,6 +39,7 @@ from pydrake.trajectories import PiecewisePolynomial
 from ttl_drake import skeleton as sk
 from ttl_drake.budgets import STAGES, Budgets, ResolveBudgets
 from ttl_drake.camera import intrinsic_matrix
+from ttl_drake.control.autopilot_model import AutopilotPositionControl
 from ttl_drake.control.gimbal_aim import GimbalAim
 from ttl_drake.control.tracking_controller import TrackingController, TrajectorySetpoint
 from ttl_drake.geometry import rotation_z
@@ -58,7 +59,9 @@ from ttl_drake.planning.planner import FollowerTiming, PlannerConfig, Trajectory
 from ttl_drake.planning.viewpoint import ViewpointLimits
 from ttl_drake.planning.viewpoint_mapper import MapperState, ViewpointMapper
 from ttl_drake.recording import AbstractLogger, CameraVideoWriter
-from ttl_drake.scenario import BlazePoseDetector, Scenario, ScriptedOrbit, video_format
+from ttl_drake.safety.layer import SafetyLayer
+from ttl_drake.safety.limits import SafetyLimits
+from ttl_drake.scenario import BlazePoseDetector, IdealTracking, Scenario, ScriptedOrbit, video_format
 from ttl_drake.world.gimbal import Gimbal, GimbalAimAtPoint, look_angles
 from ttl_drake.world.mannequin import MannequinGeometry
 from ttl_drake.world.scene import AddCameraSensor, AddGroundAndProps, AddRenderer, camera_info
@@ -77,13 +80,42 @@ def initial_vehicle_state(trajectory: PiecewisePolynomial) -> np.ndarray:
     return x0
 
 
-def MakeSimVehicle(scenario: Scenario, scene_graph: SceneGraph, initial_gimbal=(0.0, 0.0)) -> Diagram:
-    """QuadrotorPlant + tracking controller + gimbal + camera, behind the vehicle block's ports."""
+def MakeSimVehicle(
+    scenario: Scenario, scene_graph: SceneGraph, initial_gimbal=(0.0, 0.0), initial_state=None
+) -> Diagram:
+    """Safety layer + autopilot model + QuadrotorPlant with its tracking controller + gimbal +
+    camera, behind the vehicle block's ports (the MAVLink vehicle's: ``setpoint`` and
+    ``subject_position_W`` in; ``target``, the stream as sent, out)."""
+    spec = scenario.vehicle
+    x0 = np.zeros(12) if initial_state is None else np.asarray(initial_state, float)
     builder = DiagramBuilder()
     plant = builder.AddNamedSystem("quadrotor", QuadrotorPlant())
     controller = builder.AddNamedSystem(
-        "tracking_controller", TrackingController(plant, period=scenario.vehicle.controller_period)
+        "tracking_controller", TrackingController(plant, period=spec.controller_period)
     )
+    safety = builder.AddNamedSystem(
+        "safety_layer", SafetyLayer(SafetyLimits.FromSpec(spec, x0[0:2]), stream_rate=spec.stream_rate_hz)
+    )
+    builder.Connect(plant.get_output_port(0), safety.GetInputPort("vehicle_state"))
+    builder.ExportInput(safety.GetInputPort("setpoint"), "setpoint")
+    builder.ExportInput(safety.GetInputPort("subject_position_W"), "subject_position_W")
+    builder.ExportOutput(safety.GetOutputPort("target"), "target")
+    if isinstance(spec.autopilot, IdealTracking):
+        builder.Connect(safety.GetOutputPort("target"), controller.GetInputPort("setpoint"))
+    else:
+        autopilot = builder.AddNamedSystem(
+            "autopilot",
+            AutopilotPositionControl(
+                spec.autopilot,
+                x0[0:3],
+                float(x0[5]),
+                max_speed=spec.max_speed,
+                max_acceleration=spec.max_acceleration,
+                stream_rate=spec.stream_rate_hz,
+            ),
+        )
+        builder.Connect(safety.GetOutputPort("target"), autopilot.GetInputPort("target"))
+        builder.Connect(autopilot.GetOutputPort("setpoint"), controller.GetInputPort("setpoint"))
     gimbal = builder.AddNamedSystem("gimbal", Gimbal(scenario.gimbal, initial_gimbal))
     geometry = builder.AddNamedSystem("vehicle_geometry", VehicleGeometry(scene_graph))
     builder.Connect(plant.get_output_port(0), controller.GetInputPort("state"))
@@ -96,7 +128,6 @@ def MakeSimVehicle(scenario: Scenario, scene_graph: SceneGraph, initial_gimbal=(
     engaged = builder.AddNamedSystem("engagement", ConstantVectorSource(np.array([1.0, 0.0])))
     builder.ExportOutput(engaged.get_output_port(), "engagement")
 
-    builder.ExportInput(controller.GetInputPort("setpoint"), "setpoint")
     builder.ExportInput(gimbal.GetInputPort("attitude_command"), "gimbal_command")
     builder.ExportInput(sensor.query_object_input_port(), "query_object")
     # The video's own camera when it is smaller: the full-resolution image is then rendered only
@@ -436,7 +467,10 @@ def _AddPipeline(
             request = mapper.GetOutputPort("viewpoint_request")
         config = PlannerConfig(
             limits=KinematicLimits(
-                max_speed=f.max_speed, max_acceleration=f.max_acceleration, min_altitude=f.min_altitude
+                max_speed=f.max_speed,
+                max_acceleration=f.max_acceleration,
+                min_altitude=f.min_altitude,
+                max_jerk=f.max_jerk,
             ),
             min_distance=f.min_distance,
             intercept_horizons=tuple(f.tracking_intercept_horizons),
@@ -547,6 +581,15 @@ def _AddWorld(builder, scenario: Scenario):
     return scene_graph, human
 
 
+def _ConnectSubjectToVehicle(builder, pipe, vehicle) -> None:
+    """The vehicle keeps its distance to the localized subject (safety limits): pelvis position."""
+    from pydrake.systems.primitives import Demultiplexer
+
+    demux = builder.AddNamedSystem("localization_position", Demultiplexer([3, LOC_SIZE - 3]))
+    builder.Connect(pipe.subject, demux.get_input_port())
+    builder.Connect(demux.get_output_port(0), vehicle.GetInputPort("subject_position_W"))
+
+
 def MakeSimDiagram(
     scenario: Scenario, *, video_filename=None, meshcat=None, recording_folder=None, user_commands=None
 ) -> SimDiagram:
@@ -580,7 +623,7 @@ def MakeSimDiagram(
         x0 = _launch_state(scenario, joints0)
     gimbal0 = look_angles(x0[0:3], joints0.mean(axis=0))
 
-    vehicle = builder.AddNamedSystem("vehicle", MakeSimVehicle(scenario, scene_graph, gimbal0))
+    vehicle = builder.AddNamedSystem("vehicle", MakeSimVehicle(scenario, scene_graph, gimbal0, x0))
     vehicle_geometry = vehicle.GetSubsystemByName("vehicle_geometry")
     builder.Connect(
         vehicle.GetOutputPort("geometry_pose"), scene_graph.get_source_pose_port(vehicle_geometry.source_id)
@@ -588,6 +631,7 @@ def MakeSimDiagram(
     builder.Connect(scene_graph.get_query_output_port(), vehicle.GetInputPort("query_object"))
 
     pipe = _AddPipeline(builder, scenario, budgets, times, vehicle, gimbal0, human, orbit, user_commands)
+    _ConnectSubjectToVehicle(builder, pipe, vehicle)
     joints_2d, pose_3d, scale_out, localization = pipe.joints_2d, pipe.pose_3d, pipe.scale, pipe.localization
     setpoint, aim, abstract_loggers, shortcuts = (
         pipe.setpoint,
@@ -623,6 +667,7 @@ def MakeSimDiagram(
     loggers = {
         "vehicle_state": LogVectorOutput(vehicle.GetOutputPort("vehicle_state"), builder, period),
         "setpoint": LogVectorOutput(setpoint.GetOutputPort("setpoint"), builder, period),
+        "target": LogVectorOutput(vehicle.GetOutputPort("target"), builder, period),
         "gimbal_command": LogVectorOutput(aim.GetOutputPort("attitude_command"), builder, period),
         "gimbal_angles": LogVectorOutput(vehicle.GetOutputPort("gimbal_angles"), builder, period),
         "subject_position_W": LogVectorOutput(human.GetOutputPort("subject_position_W"), builder, period),
@@ -684,7 +729,6 @@ def MakeHardwareDiagram(
     (``scenario.vehicle: !MavlinkVehicle``) and a real video source. Building it connects; nothing
     is commanded until the diagram runs. ``recording_folder``: also write the clean camera frames
     with the camera pose of each (``ttl-drake localize``'s format). Call ``Close()`` when done."""
-    from pydrake.systems.primitives import Demultiplexer
 
     from ttl_drake.hardware.config import MavlinkVehicle
     from ttl_drake.hardware.diagram import RENDERED_VIDEO, MakeHardwareVehicle
@@ -716,10 +760,7 @@ def MakeHardwareDiagram(
         builder.Connect(scene_graph.get_query_output_port(), vehicle.GetInputPort("query_object"))
     # The gimbal starts level, looking ahead; GimbalAim takes over at the first detection.
     pipe = _AddPipeline(builder, scenario, budgets, times, vehicle, (0.0, -0.2), user_commands=user_commands)
-    # The vehicle keeps its distance to the localized subject (safety limits): pelvis position.
-    demux = builder.AddNamedSystem("localization_position", Demultiplexer([3, LOC_SIZE - 3]))
-    builder.Connect(pipe.subject, demux.get_input_port())
-    builder.Connect(demux.get_output_port(0), vehicle.GetInputPort("subject_position_W"))
+    _ConnectSubjectToVehicle(builder, pipe, vehicle)
     # The camera's full frames, resized by the writer to the video's size, at the video's rate.
     video_size, video_fps = video_format(scenario.output, scenario.camera, recording_folder is not None)
     writer = builder.AddNamedSystem(

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import signal
 import sys
 import threading
@@ -29,14 +30,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from pydrake.systems.analysis import Simulator
+from pydrake.systems.analysis import InitializeParams, Simulator
 
+from ttl_drake.errors import EXIT_FLIGHT_ENDED_BADLY, EXIT_NO_TELEMETRY  # noqa: F401 (the fly API)
 from ttl_drake.hardware.config import MavlinkVehicle
 from ttl_drake.scenario import Scenario, ScenarioError, ValidateScenario
 
-# `ttl-drake fly` exit codes besides 0 (and 2: an invalid scenario).
-EXIT_NO_TELEMETRY = 1
-EXIT_FLIGHT_ENDED_BADLY = 3
 _PHASES = ("connecting", "engaging", "engaged", "hold")
 
 
@@ -53,8 +52,15 @@ def dry_run(scenario: Scenario, timeout: float) -> int:
     from ttl_drake.hardware.mavlink_vehicle import DryRun
 
     report = DryRun(scenario.vehicle, scenario.gimbal, timeout=timeout)
+    if not report.connected:
+        print(
+            f"ttl-drake fly: no autopilot heard on {scenario.vehicle.url} within {timeout:g} s: is it "
+            "running and sending there? (--mavlink URL, --wait S)",
+            file=sys.stderr,
+        )
+        return EXIT_NO_TELEMETRY
     print(report.summary())
-    return 0 if report.connected else EXIT_NO_TELEMETRY
+    return 0
 
 
 def exit_code(summary: dict) -> int:
@@ -106,12 +112,17 @@ def fly(
         hw.video_writer.wall_clock_origin = start  # the recording's clock: boot time - this offset
         summary["autopilot_boot_s_at_start"] = _boot_time_at(vehicle.link.snapshot(), start)
         t = 0.0
+        skips = summary["clock_skips"] = {"count": 0, "seconds": 0.0, "events": []}
         try:
             with _interrupts_end_the_flight() as interrupted:
+                # One target period a step: the clock is checked against the wall clock as often
+                # as a target goes out, so the vehicle block sees at most a period of lag.
+                period = 1.0 / scenario.vehicle.stream_rate_hz
                 while t < scenario.duration and not interrupted.is_set():
-                    t = min(scenario.duration, t + 0.1)
+                    t = min(scenario.duration, t + period)
                     simulator.AdvanceTo(t)
-                    if progress and int(10 * t) % 10 == 0:
+                    t = _keep_real_time(simulator, start, period, skips)
+                    if progress and int(t / period) % int(round(1.0 / period)) == 0:
                         print("\r" + _progress_line(hw, simulator.get_context(), t), end="", flush=True)
             if interrupted.is_set():
                 summary["interrupted_at_s"] = round(t, 2)
@@ -125,7 +136,8 @@ def fly(
             context = simulator.get_context()
             signals = _signals(hw, context, snap, start)
             np.savez_compressed(out / "signals.npz", **signals)
-            summary.update(_summary(hw, signals, snap, time.monotonic() - start, start))
+            skipped = summary.get("clock_skips", {}).get("events", [])
+            summary.update(_summary(hw, signals, snap, time.monotonic() - start, start, skipped))
             if ui is not None:
                 from ttl_drake.simulate import planning_responses
 
@@ -155,6 +167,29 @@ def fly(
         if progress:
             print()
     return summary
+
+
+def _keep_real_time(simulator, start: float, period: float, skips: dict) -> float:
+    """The diagram's time is the wall clock since ``start``: when the loop has fallen behind it by
+    more than a target period (a loaded machine runs it slower than real time), its clock moves
+    forward to now, as a real-time system drops the work it cannot do rather than act on the
+    past: the perception stages take the newest frame, the plan is evaluated now, and the vehicle
+    block, which took a late target on along the plan (or braked to a hold when it was too late),
+    flies the plan again (the carrot follows within its limits). Returns the diagram's time."""
+    context = simulator.get_mutable_context()
+    lag = (time.monotonic() - start) - context.get_time()
+    if lag > period:
+        context.SetTime(context.get_time() + lag)
+        # Events are scheduled again from the new time (no initialization events: nothing restarts).
+        simulator.Initialize(InitializeParams(suppress_initialization_events=True))
+        skips["count"] += 1
+        skips["seconds"] = round(skips["seconds"] + lag, 3)
+        if len(skips["events"]) < 200:
+            wall = round(time.monotonic() - start, 3)
+            skips["events"].append(
+                (wall, round(context.get_time(), 3), f"clock moved {lag:.2f} s to real time")
+            )
+    return context.get_time()
 
 
 @contextlib.contextmanager
@@ -232,7 +267,7 @@ def _signals(hw, context, snap, start: float) -> dict[str, np.ndarray]:
     return signals
 
 
-def _summary(hw, signals, snap, wall: float, start: float) -> dict:
+def _summary(hw, signals, snap, wall: float, start: float, summary_skips=()) -> dict:
     statuses = [s for _, s in hw.abstract_loggers["link_status"].samples]
     last = statuses[-1] if statuses else None
     loc = signals["localization"]
@@ -251,12 +286,23 @@ def _summary(hw, signals, snap, wall: float, start: float) -> dict:
         "failsafes": sorted({s.failsafe_reason for s in statuses if s.failsafe_reason}),
     }
     outcome["ok"] = engaged and not arming_failed and not outcome["link_lost"] and not takeovers
-    timeline = [(round(t - start, 3), text) for t, text in snap.events]
-    phase = None
+    # One clock: the wall clock since the start of the run (the link's events are on it; each
+    # status carries the wall time of its update, so a diagram running behind real time does not
+    # shift its entries), with the diagram's own time beside it where there is one.
+    timeline = [(round(t - start, 3), None, text) for t, text in snap.events]
+    phase, note = None, ""
     for t, s in hw.abstract_loggers["link_status"].samples:
+        wall_t = round(s.wall_time - start, 3) if math.isfinite(s.wall_time) else None
         if s.phase != phase:
-            timeline.append((round(t, 3), f"phase {s.phase}" + (f": {s.reason}" if s.reason else "")))
+            timeline.append((wall_t, round(t, 3), f"phase {s.phase}" + (f": {s.reason}" if s.reason else "")))
             phase = s.phase
+        kind = next((k for k in ("behind", "late", "stalled") if k in s.loop_note), "")
+        if kind != note:
+            entry = s.loop_note or "loop back in step: the plan's targets again"
+            timeline.append((wall_t, round(t, 3), entry))
+            note = kind
+    timeline += [tuple(e) for e in summary_skips]
+    timeline = [e for e in timeline if e[0] is not None]
     timeline.sort(key=lambda e: e[0])
     return {
         "connected": bool(snap.connected),
@@ -291,6 +337,22 @@ def _summary(hw, signals, snap, wall: float, start: float) -> dict:
         if len(state) > 1
         else 0.0,
         "timeline": timeline,
+        # The autopilot's own limits we set at engagement (name -> confirmed or why not), their
+        # values before, and their restoring at the end.
+        "autopilot_limits": {
+            "set": dict(hw.mavlink_vehicle.params_set),
+            "before": dict(snap.params_original),
+            "restored": dict(hw.mavlink_vehicle.params_restored),
+        },
+        # The loop against the wall clock: how far behind it fell, how many late updates took the
+        # plan on to real time (<= 0.15 s late), how many braked to a hold for it (later), how many
+        # restarted the targets after a stall (> 0.3 s without an update).
+        "loop": {
+            "max_lag_s": round(max((s.max_loop_lag for s in statuses), default=0.0), 3),
+            "behind_updates": max((s.behind_updates for s in statuses), default=0),
+            "caught_up_updates": max((s.caught_up_updates for s in statuses), default=0),
+            "stalls": max((s.stalls for s in statuses), default=0),
+        },
     }
 
 
@@ -304,7 +366,9 @@ def _engaged_min(signals, column: int):
 
 
 def _write_timeline(filename: Path, timeline) -> None:
-    lines = ["t_s,event"] + [f"{t},{json.dumps(text)}" for t, text in timeline]
+    lines = ["t_s,diagram_t_s,event"] + [
+        f"{t},{'' if d is None else d},{json.dumps(text)}" for t, d, text in timeline
+    ]
     filename.write_text("\n".join(lines) + "\n")
 
 

@@ -10,6 +10,7 @@ Frames: world W is z-up with the ground at z = 0. Angles in files are degrees.
 
 import dataclasses
 import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,13 +18,16 @@ from pathlib import Path
 from pydrake.common.yaml import yaml_load, yaml_load_typed
 from pydrake.systems.analysis import SimulatorConfig
 
+from ttl_drake.control.autopilot_model import ArduCopterGuided, Px4Offboard
+from ttl_drake.errors import UserError
 from ttl_drake.hardware.config import CheckMavlinkVehicle, MavlinkVehicle
 from ttl_drake.localization.scale_math import SCALE_METHODS
+from ttl_drake.resources import scenarios_dir
 
-DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "diagrams" / "default.yaml"
+DEFAULT_SCENARIO = scenarios_dir() / "default.yaml"
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UserError):
     """A scenario file that cannot be run; the message names the file and the field."""
 
 
@@ -72,11 +76,40 @@ class GimbalSpec:
 
 
 @dataclass(kw_only=True)
+class IdealTracking:
+    """No autopilot model: the targets go straight to the quadrotor's tracking controller, which
+    follows them to millimetres (the paper's simulation; controlled perception experiments)."""
+
+
+@dataclass(kw_only=True)
 class SimVehicle:
-    """The simulated quadrotor (pydrake.examples.QuadrotorPlant)."""
+    """The simulated quadrotor (pydrake.examples.QuadrotorPlant) behind a simulated autopilot.
+
+    The plan reaches it as it reaches a real one: a safety layer streams limited targets at
+    ``stream_rate_hz`` (the limits below are ``MavlinkVehicle``'s, with its defaults), an
+    autopilot model flies them as ArduCopter GUIDED or PX4 OFFBOARD would
+    (``ttl_drake/control/autopilot_model.py``), and the quadrotor follows the model's motion."""
 
     # Control loop period of the trajectory-tracking controller [s].
     controller_period: float = _bounded(0.004, 1e-4, 0.05)
+    # How the autopilot flies the targets: !ArduCopterGuided {...}, !Px4Offboard {...} (their
+    # parameters, the autopilots' names in the comments) or !IdealTracking {} (no model).
+    autopilot: ArduCopterGuided | Px4Offboard | IdealTracking = field(default_factory=ArduCopterGuided)
+    # Rate of the target stream [Hz] (the MAVLink link's SET_POSITION_TARGET_LOCAL_NED rate).
+    stream_rate_hz: float = _bounded(20.0, 5.0, 100.0)
+    # The safety limits of every target (as MavlinkVehicle's): a cylinder about the launch point,
+    # an altitude band, the distance to the localized subject, speed, acceleration, yaw rate.
+    geofence_radius: float = _bounded(30.0, 1.0, 10000.0)
+    max_altitude: float = _bounded(10.0, 1.5, 1000.0)
+    min_altitude: float = _bounded(1.0, 1.0, 100.0)
+    min_subject_distance: float = _bounded(2.0, 0.0, 100.0)
+    max_speed: float = _bounded(1.5, 0.1, 20.0)
+    max_acceleration: float = _bounded(2.5, 0.1, 20.0)
+    max_yaw_rate_deg: float = _bounded(90.0, 1.0, 720.0)
+    # How fast the sent acceleration may change [m/s^3]: within the autopilot's own shaping (ArduCopter
+    # PSC_JERK_NE 5 m/s^3), so its position-tracking shaper follows the targets instead of lagging
+    # and then overshooting them.
+    max_jerk: float = _bounded(5.0, 0.5, 50.0)
 
 
 @dataclass(kw_only=True)
@@ -200,6 +233,11 @@ class ThroughTheLens:
     # Speed and acceleration limits of the trajectory [m/s, m/s^2] (paper: 1.5, 2.5).
     max_speed: float = _bounded(1.5, 0.1, 10.0)
     max_acceleration: float = _bounded(2.5, 0.1, 20.0)
+    # Jerk limit of the trajectory [m/s^3] (ours; the paper checks none). Plans that changed their
+    # acceleration at up to 29 m/s^3 were flown 40 % faster than planned by ArduCopter SITL (1.83
+    # on 1.34 m/s); the vehicle's max_jerk (5) smooths what is sent. At 3 tracking a turning subject
+    # lost 73 deg of its view (refused follower plans), at 8: 14 deg, flown at 1.54 on 1.31 m/s.
+    max_jerk: float = _bounded(8.0, 0.5, 100.0)
     # Never below this altitude [m] (paper: 1 m) nor closer to the subject than min_distance [m].
     min_altitude: float = _bounded(1.0, 0.5, 100.0)
     min_distance: float = _bounded(2.0, 1.0, 50.0)
@@ -385,18 +423,38 @@ def LoadScenario(filename: str | Path | None = None, *, data: str | None = None)
     """
     if data is None:
         filename = Path(filename) if filename is not None else DEFAULT_SCENARIO
-        if not filename.is_file():
-            raise ScenarioError(f"scenario file not found: {filename}")
-        data = filename.read_text()
+        data = _read_scenario_file(filename)
     where = str(filename) if filename is not None else "<string>"
+    if not data.strip() or all(not ln.strip() or ln.lstrip().startswith("#") for ln in data.splitlines()):
+        raise ScenarioError(f"{where}: the file is empty (no fields); with no file the default scenario runs")
     try:
         scenario = yaml_load_typed(schema=Scenario, data=data)
     except Exception as e:
         # Drake's message names unknown fields and tags, but not a scalar that failed to parse.
-        detail = _find_unparsable_scalar(data) or str(e)
+        detail = _find_unparsable_scalar(data) or _drake_message(e)
         raise ScenarioError(f"{where}: {detail}") from e
+    if isinstance(scenario.vehicle, MavlinkVehicle) and scenario.vehicle.allow_arming:
+        # Arming is the operator's decision at the moment of flight, never a file's.
+        raise ScenarioError(
+            f"{where}: vehicle.allow_arming cannot be set in a file: arming is allowed only by "
+            "`ttl-drake fly --allow-arming` on the command line"
+        )
     ValidateScenario(scenario, where=where)
     return scenario
+
+
+def _read_scenario_file(filename: Path) -> str:
+    """The text of a scenario file, or a ScenarioError that says why it cannot be read."""
+    if not filename.exists():
+        raise ScenarioError(f"scenario file not found: {filename}")
+    if not filename.is_file():
+        raise ScenarioError(f"{filename} is not a file (a scenario is one YAML file)")
+    try:
+        return filename.read_text(encoding="utf-8")
+    except PermissionError:
+        raise ScenarioError(f"{filename}: permission denied (cannot read it)") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{filename}: not a text file (a scenario is YAML, UTF-8)") from None
 
 
 def ValidateScenario(scenario: Scenario, *, where: str = "scenario") -> None:
@@ -444,6 +502,16 @@ def _check_rules(s: Scenario):
         )
     if s.output.video_codec not in ("mp4v", "vp09"):
         yield f"output.video_codec = {s.output.video_codec!r} must be 'mp4v' or 'vp09'"
+    clip = s.subject.clip
+    if clip.endswith(".npz"):
+        if not Path(clip).is_file():
+            yield f"subject.clip = {clip!r}: no such file (a clip .npz of scripts/import_mocap.py)"
+    else:
+        from ttl_drake.motion.clips import available_clips
+
+        if clip not in available_clips():
+            shipped = ", ".join(available_clips())
+            yield f"subject.clip = {clip!r} is not a shipped clip ({shipped}: `ttl-drake clips`)"
     if s.subject.body:
         from ttl_drake.motion.bodies import load_bodies
 
@@ -521,8 +589,26 @@ def _find_unparsable_scalar(data: str) -> str | None:
     try:
         raw = yaml_load(data=data)
     except Exception as e:
-        return f"not valid YAML: {e}"
+        # PyYAML's message spans lines (context, a caret); one line with the position is enough.
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        return f"not valid YAML{where}: {getattr(e, 'problem', None) or str(e).splitlines()[0]}"
+    if not isinstance(raw, dict):
+        return f"the file must be a mapping of fields (e.g. `duration: 20`), not a {type(raw).__name__}"
     return _walk_scalars(raw, Scenario, "")
+
+
+def _drake_message(error: Exception) -> str:
+    """Drake's yaml_load_typed message in the file's own words (tags as written, one line)."""
+    text = str(error).splitlines()[0]
+    found = re.search(
+        r"type tag value '(\w+)' did not match any of the allowed type options for '(\w+)' \((.*)\)", text
+    )
+    if found:
+        tag, name, options = found.groups()
+        names = re.findall(r"\.(\w+)'>", options)
+        return f"{name}: unknown tag !{tag} (one of {', '.join('!' + n for n in names)})"
+    return text
 
 
 def _walk_scalars(raw, schema, prefix: str) -> str | None:

@@ -22,6 +22,7 @@ from ttl_drake.localization.subject_filter import (
     STATE_REJECTED,
     STATE_STATUS,
 )
+from ttl_drake.safety.layer import interventions_summary
 from ttl_drake.scenario import Scenario
 
 
@@ -78,10 +79,15 @@ def run_simulation(
         mininterval=1.0,
         bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]",
     ) as bar:
-        for k in range(1, steps + 1):
-            t = min(scenario.duration, k * 0.1)
-            simulator.AdvanceTo(t)
-            bar.update(t - bar.n)
+        interrupted_at = None
+        try:
+            for k in range(1, steps + 1):
+                t = min(scenario.duration, k * 0.1)
+                simulator.AdvanceTo(t)
+                bar.update(t - bar.n)
+        except KeyboardInterrupt:
+            # Ctrl-C: the run folder is still written, up to where the simulation got.
+            interrupted_at = round(context.get_time(), 2)
     wall = time.perf_counter() - wall_start
     sim.video_writer.close(subject_height=scenario.subject.height)
     if meshcat is not None:
@@ -98,6 +104,8 @@ def run_simulation(
         signals["command_times"] = np.array([c.at for c in commands])
     np.savez_compressed(out / "signals.npz", **signals)
     summary = summarize(sim, signals, wall)
+    if interrupted_at is not None:
+        summary["interrupted_at_s"] = interrupted_at
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_flight(signals, out / "flight.png")
     return summary
@@ -288,6 +296,11 @@ def planning_responses(s: dict[str, np.ndarray]) -> list[dict]:
     return out
 
 
+def _refused_fixes(localizer) -> dict:
+    refused = localizer.refused_fixes
+    return {"count": len(refused), "first": [[round(t, 2), why] for t, why in refused[:5]]}
+
+
 def summarize(sim: SimDiagram, s: dict[str, np.ndarray], wall_seconds: float) -> dict:
     scenario = sim.scenario
     state, setpoint = s["vehicle_state"], s["setpoint"]
@@ -345,7 +358,15 @@ def summarize(sim: SimDiagram, s: dict[str, np.ndarray], wall_seconds: float) ->
         "subject_travel_m": _r(np.linalg.norm(subject[-1, :2] - subject[0, :2])),
         "joint_height_range_m": [_r(joints[..., 2].min()), _r(joints[..., 2].max())],
         "perception": _perception_summary(s),
-        "localization": _localization_summary(s, sim.scenario.subject.height),
+        "localization": {
+            **_localization_summary(s, sim.scenario.subject.height),
+            # Fixes that could not be a person (localizer.implausible_fix), never handed on.
+            "refused_fixes": _refused_fixes(sim.diagram.GetSubsystemByName("subject_localizer")),
+        },
+        # How often the safety layer changed the plan's targets, and why (seconds per reason).
+        "safety_layer": interventions_summary(
+            sim.diagram.GetSubsystemByName("vehicle").GetSubsystemByName("safety_layer").interventions
+        ),
         "planning": _planning_summary(s),
         "budget": {
             "preset": scenario.budget.preset,

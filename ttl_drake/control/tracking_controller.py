@@ -126,6 +126,21 @@ class VehicleParams:
         return self.mixer_inverse @ np.array([self.mass * self.gravity, 0.0, 0.0, 0.0])
 
 
+def advance_setpoint(setpoint, dt: float) -> np.ndarray:
+    """The setpoint ``dt`` later along its own motion: a third-order Taylor step of the position
+    (constant jerk), of the velocity and acceleration to match, and of the yaw at its rate. Used
+    where a plan's sample arrives late and the plan itself is not at hand."""
+    s = np.array(setpoint, dtype=float)
+    p, v, a, j = (
+        s[k].copy() for k in (SETPOINT_POSITION, SETPOINT_VELOCITY, SETPOINT_ACCELERATION, SETPOINT_JERK)
+    )
+    s[SETPOINT_POSITION] = p + v * dt + a * dt**2 / 2 + j * dt**3 / 6
+    s[SETPOINT_VELOCITY] = v + a * dt + j * dt**2 / 2
+    s[SETPOINT_ACCELERATION] = a + j * dt
+    s[SETPOINT_YAW] = s[SETPOINT_YAW] + s[SETPOINT_YAW_RATE] * dt
+    return s
+
+
 def mixer_matrix(plant: QuadrotorPlant) -> np.ndarray:
     """The (4, 4) matrix mapping QuadrotorPlant propeller forces to ``[thrust, Mx, My, Mz]``.
 

@@ -12,6 +12,7 @@ Distances are metres, in the world frame W (ENU, origin = the autopilot's local 
 
 # No `from __future__ import annotations`: pydrake's yaml_load_typed needs real field types.
 from dataclasses import dataclass, field
+from pathlib import Path
 
 AUTOPILOTS = ("auto", "ardupilot", "px4")
 GIMBAL_PROTOCOLS = ("auto", "v2", "mount")
@@ -50,12 +51,22 @@ class MavlinkVehicle:
     # Safety limits on every target sent: a cylinder about the start point, altitude band, distance to
     # the subject, speed, acceleration, yaw rate.
     geofence_radius: float = _bounded(30.0, 1.0, 10000.0)
-    max_altitude: float = _bounded(20.0, 1.5, 1000.0)
+    # A height to film people from, not to get lost at: perception that puts the subject in the air
+    # cannot take the drone up further than this (PX4 SITL climbed to 20.6 m under a 20 m default).
+    max_altitude: float = _bounded(10.0, 1.5, 1000.0)
     min_altitude: float = _bounded(1.0, 1.0, 100.0)
     min_subject_distance: float = _bounded(2.0, 0.0, 100.0)
     max_speed: float = _bounded(1.5, 0.1, 20.0)
     max_acceleration: float = _bounded(2.5, 0.1, 20.0)
     max_yaw_rate_deg: float = _bounded(90.0, 1.0, 720.0)
+    # How fast the sent acceleration may change [m/s^3]: within the autopilot's own shaping (ArduCopter
+    # PSC_JERK_NE 5 m/s^3), so its position-tracking shaper follows the targets instead of lagging
+    # and then overshooting them.
+    max_jerk: float = _bounded(5.0, 0.5, 50.0)
+    # Set the autopilot's own speed, acceleration and target-timeout parameters to ours while
+    # engaging (ArduCopter WPNAV_*, GUID_TIMEOUT; PX4 MPC_*: hardware/mavlink_protocol.py), each
+    # confirmed, and restore them at the end of the run; engagement is refused if one cannot be.
+    set_autopilot_limits: bool = True
     # A file holding the MAVLink 2 signing key: 32 raw bytes, 64 hex digits, or a passphrase
     # (SHA-256 of it, as MAVProxy's `signing setup`). Empty: no signing.
     signing_key_file: str = ""
@@ -102,6 +113,16 @@ def CheckMavlinkVehicle(spec: MavlinkVehicle, prefix: str = "vehicle."):
         yield f"{prefix}video_pace = {spec.video_pace!r} must be one of {VIDEO_PACING}"
     if not spec.url:
         yield f"{prefix}url must not be empty"
+    video = spec.video
+    # A file, a device index, a URL, "render" (software in the loop) or "" (black frames).
+    is_stream = not video or video == "render" or video.isdigit() or "://" in video
+    if not is_stream and not Path(video).is_file():
+        yield (
+            f"{prefix}video = {video!r}: no such file (a video file, a camera index 0, 1, ..., "
+            "an rtsp:// or udp:// URL, or 'render')"
+        )
+    if spec.signing_key_file and not Path(spec.signing_key_file).is_file():
+        yield f"{prefix}signing_key_file = {spec.signing_key_file!r}: no such file"
     if spec.min_altitude >= spec.max_altitude:
         yield f"{prefix}min_altitude must be less than max_altitude"
     if not spec.min_altitude <= spec.takeoff_altitude <= spec.max_altitude:

@@ -67,6 +67,8 @@ from ttl_drake.hardware.mavlink_protocol import (
     HOLD_MODE,
     LAND_MODE,
     NON_VEHICLE_TYPES,
+    PARAM_RETRY_INTERVAL,
+    PARAM_TRIES,
     REBOOT_JUMP_MS,
     TYPE_MASK_FULL,
     TYPE_MASK_POSITION_YAW,
@@ -76,6 +78,9 @@ from ttl_drake.hardware.mavlink_protocol import (
     mavutil,
     message_fields,
     mode_name,
+    param_value_from_wire,
+    param_value_to_wire,
+    params_equal,
     result_name,
     set_mode_params,
 )
@@ -97,6 +102,10 @@ _STOP_RETRIES = 5
 _STOP_HEARTBEAT_WAIT = 0.3
 # PX4 only: CURRENT_MODE's rate [Hz], asked on every connection (it is sent only when it changes).
 CURRENT_MODE_RATE_HZ = 20.0
+
+
+# How long the link extrapolates the diagram's last target before telling the vehicle to stop [s].
+LINK_TARGET_HOLD_TIME = 0.3
 
 
 @dataclass(frozen=True)
@@ -161,6 +170,18 @@ class LinkSnapshot:
     takeover_at: float | None = None
     events: tuple[tuple[float, str], ...] = ()  # timeline: mode, armed, link, control (monotonic)
     counters: Mapping[str, int] = field(default_factory=dict)
+    # The autopilot limits asked for this engagement: name -> "confirmed", "pending ..." or
+    # "failed: ..." (set_intents' params); their values before we set them.
+    params: Mapping[str, str] = field(default_factory=dict)
+    params_original: Mapping[str, float] = field(default_factory=dict)
+
+    @property
+    def params_confirmed(self) -> bool:
+        return all(v == "confirmed" for v in self.params.values())
+
+    @property
+    def params_failed(self) -> str:
+        return "; ".join(f"{k} {v}" for k, v in self.params.items() if v.startswith("failed"))
 
     def age(self, message_type: str) -> float:
         r = self.messages.get(message_type)
@@ -276,7 +297,7 @@ class MavlinkLink:
         gimbal_rate_hz: float = 10.0,
         heartbeat_period: float = 1.0,
         stream_rate_hz: float = 20.0,
-        target_hold_time: float = 0.3,
+        target_hold_time: float = LINK_TARGET_HOLD_TIME,
         baud: int = 57600,
         dry_run: bool = False,
         poll_period: float = 0.01,
@@ -383,6 +404,14 @@ class MavlinkLink:
         self._want_takeoff: float | None = None
         self._takeoff_done = False
         self._takeoff_next_try = 0.0
+        # The autopilot's own limits for this engagement: name -> wanted value; what it reported
+        # before we first set it (restored at the end); name -> "confirmed" or why not yet.
+        self._params_wanted: dict[str, float] = {}
+        self._params_original: dict[str, float] = {}
+        self._params_reported: dict[str, float] = {}
+        self._params_state: dict[str, str] = {}
+        self._params_tries: dict[str, int] = {}
+        self._params_next_try = 0.0
         # Position-target stream: (p, v, a, yaw, yaw_rate, time set) in W, or None.
         self._stream_target: tuple | None = None
         self._next_stream = 0.0
@@ -547,6 +576,8 @@ class MavlinkLink:
                 takeover_at=self._takeover_at,
                 events=tuple(self._events),
                 counters=dict(self._counters),
+                params=dict(self._params_state),
+                params_original=dict(self._params_original),
             )
 
     def wait_for(self, predicate: Callable[[LinkSnapshot], bool], timeout: float) -> LinkSnapshot | None:
@@ -605,6 +636,7 @@ class MavlinkLink:
         takeoff_altitude: float | None = None,
         engagement: int = 1,
         control: bool = True,
+        params: Mapping[str, float] | None = None,
     ) -> None:
         """What the vehicle should be doing; the thread reconciles (idempotent, non-blocking).
 
@@ -620,6 +652,9 @@ class MavlinkLink:
                 by a takeover comes back only with a new engagement number.
             control: False releases the vehicle: nothing is asked of it any more (the mode is the
                 pilot's), but a takeover is still reported.
+            params: autopilot parameters to set (PARAM_SET, each confirmed by the autopilot's
+                PARAM_VALUE echo, retried, its value before kept for ``restore_params``); the
+                snapshot's ``params`` says which are confirmed. Set once per engagement.
         """
         with self._lock:
             now = self._clock()
@@ -633,6 +668,10 @@ class MavlinkLink:
                 self._mode_request = None
                 self._operator_hold = None
                 self._modes_asked = set()
+                # A new engagement tries the limits that failed in the last one again.
+                for name, state in list(self._params_state.items()):
+                    if state.startswith("failed"):
+                        del self._params_state[name]
             keep_mode = False
             if self._operator_hold is not None and self._operator_hold[0] == engagement:
                 # Stopped by the operator: in this engagement nothing but holding or landing. A
@@ -650,6 +689,8 @@ class MavlinkLink:
             if not self._in_control:
                 self._event(now, f"control taken (engagement {engagement})")
             self._in_control = True
+            if params is not None:
+                self._want_params(params, now)
             if keep_mode:
                 pass
             elif mode is None:
@@ -715,6 +756,80 @@ class MavlinkLink:
         if np.isfinite(yaw_W) and np.isfinite(pitch):
             with self._lock:
                 self._gimbal_target = (float(yaw_W), float(pitch))
+
+    # --- autopilot parameters ---------------------------------------------------------------------
+    def _want_params(self, params: Mapping[str, float], now: float) -> None:
+        """Asked on every publish: only a new value (or a new engagement, see set_intents) starts
+        a parameter's tries again; one already confirmed, pending or failed is left as it is."""
+        for name, value in params.items():
+            value = float(value)
+            if self._params_wanted.get(name) == value and name in self._params_state:
+                continue
+            self._params_wanted[name] = value
+            self._params_state[name] = "pending: not yet read"
+            self._params_tries[name] = 0
+            self._params_next_try = min(self._params_next_try, now)
+
+    def restore_params(self, timeout: float = 2.0) -> dict[str, str]:
+        """Sets every parameter we changed back to the value it had before (wall clock, blocking up
+        to ``timeout``); name -> "restored" or why not. Call at the end of a run."""
+        with self._lock:
+            originals = {k: v for k, v in self._params_original.items() if k in self._params_wanted}
+            if not originals:
+                return {}
+            self._params_wanted = dict(originals)
+            for name in originals:
+                self._params_state[name] = "pending: restoring"
+                self._params_tries[name] = 0
+            self._params_next_try = 0.0
+        done = self.wait_for(lambda s: all(s.params.get(k) == "confirmed" for k in originals), timeout)
+        with self._lock:
+            states = {k: self._params_state.get(k, "") for k in originals}
+            result = {k: "restored" if v == "confirmed" else v for k, v in states.items()}
+            self._params_wanted = {}
+        if done is None:
+            self._event(self._clock(), f"parameters not restored: {result}")
+        return result
+
+    def _handle_param_value(self, msg, now: float) -> None:
+        name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id
+        value = param_value_from_wire(msg.param_value, int(msg.param_type), self._autopilot)
+        self._params_reported[name] = value
+        wanted = self._params_wanted.get(name)
+        if wanted is None:
+            return
+        if name not in self._params_original:
+            self._params_original[name] = value
+        if params_equal(value, wanted):
+            if self._params_state.get(name) != "confirmed":
+                self._event(now, f"parameter {name} = {value:g} confirmed")
+            self._params_state[name] = "confirmed"
+        elif self._params_state.get(name, "").startswith("pending: not yet read"):
+            self._params_state[name] = "pending: set sent"
+
+    def _service_params(self, now: float) -> None:
+        if now < self._params_next_try or self.dry_run:
+            return
+        self._params_next_try = now + PARAM_RETRY_INTERVAL
+        for name, wanted in self._params_wanted.items():
+            state = self._params_state.get(name, "")
+            if state == "confirmed" or state.startswith("failed"):
+                continue
+            tries = self._params_tries.get(name, 0)
+            if tries >= PARAM_TRIES:
+                reported = self._params_reported.get(name)
+                self._params_state[name] = (
+                    f"failed: not confirmed after {tries} tries (asked {wanted:g}, the autopilot reports "
+                    + (f"{reported:g})" if reported is not None else "nothing)")
+                )
+                self._event(now, f"parameter {name}: {self._params_state[name]}")
+                continue
+            self._params_tries[name] = tries + 1
+            if name not in self._params_original and tries == 0:
+                # Its value before ours, to restore at the end (the PARAM_VALUE answers).
+                self._send(self._encoder.param_request_read_encode(*self._target, name.encode(), -1))
+            raw, kind = param_value_to_wire(wanted, name, self._autopilot)
+            self._send(self._encoder.param_set_encode(*self._target, name.encode(), raw, kind))
 
     # --- streaming ------------------------------------------------------------------------------
     def position_target_message(
@@ -908,6 +1023,8 @@ class MavlinkLink:
                     self._arming_reasons.append(text)
             elif kind == "EXTENDED_SYS_STATE":
                 self._landed_state = int(msg.landed_state)
+            elif kind == "PARAM_VALUE":
+                self._handle_param_value(msg, now)
             boot_ms = getattr(msg, "time_boot_ms", None)
             previous = self._latest.get(kind)
             if boot_ms is not None and previous is not None:
@@ -1048,6 +1165,8 @@ class MavlinkLink:
             self._update_liveness(now)
             self._service_transactions(now)
             if self._connected:
+                if self._params_wanted:
+                    self._service_params(now)
                 if self._in_control:
                     self._service_mode(now)
                     self._service_arming(now)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import struct
 from pathlib import Path
 
 os.environ["MAVLINK20"] = "1"
@@ -85,6 +86,66 @@ TYPE_MASK_YAW_RATE_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 TYPE_MASK_FULL = 0
 # Position + yaw only (a hold): velocity, acceleration and yaw rate ignored, 8|16|...|256|2048 = 2552.
 TYPE_MASK_POSITION_YAW = TYPE_MASK_VELOCITY_IGNORE | TYPE_MASK_ACCELERATION_IGNORE | TYPE_MASK_YAW_RATE_IGNORE
+
+# --- The autopilot's own limits, set at engagement (PARAM_SET, confirmed by PARAM_VALUE) ----------
+# A PARAM_SET is retried this often [s], this many times, before engagement is refused.
+PARAM_RETRY_INTERVAL = 0.5
+PARAM_TRIES = 6
+# PX4 parameters that are INT32: their PARAM_SET / PARAM_VALUE carry the integer's bytes in the
+# float field (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE); a REAL32 set of one is refused.
+PX4_INT32_PARAMS = frozenset({"GF_ACTION", "COM_OBL_RC_ACT", "MPC_ACC_DECOUPLE", "COM_ARM_MIS_REQ"})
+
+
+def autopilot_limit_params(autopilot: str, spec) -> dict[str, float]:
+    """The autopilot's own limits set to ours for an engagement (restored after): so that the
+    autopilot's corrections and its own failsafe behaviour stay within what the scenario promises.
+
+    ArduCopter (units cm/s, cm/s^2): WPNAV_SPEED, WPNAV_SPEED_UP, WPNAV_SPEED_DN, WPNAV_ACCEL cap
+    GUIDED's position corrections (not our feed-forward); GUID_TIMEOUT [s]: how long it flies on
+    the last target's velocity when our stream stops (3 s by default: 4.5 m at 1.5 m/s after a
+    stalled loop; 0.5 s: 0.75 m). PX4 (m/s, m/s^2): MPC_XY_VEL_MAX caps the total horizontal
+    velocity setpoint in OFFBOARD, MPC_Z_VEL_MAX_UP / _DN the vertical one; MPC_ACC_HOR the
+    horizontal acceleration of its own modes (a hold, a return)."""
+    speed, accel = float(spec.max_speed), float(spec.max_acceleration)
+    climb, descent = min(speed, 1.5), 1.0
+    if autopilot == "ardupilot":
+        return {
+            "WPNAV_SPEED": round(100.0 * speed, 1),
+            "WPNAV_SPEED_UP": round(100.0 * climb, 1),
+            "WPNAV_SPEED_DN": round(100.0 * descent, 1),
+            "WPNAV_ACCEL": round(100.0 * min(max(accel, 0.5), 5.0), 1),
+            "GUID_TIMEOUT": 0.5,
+        }
+    if autopilot == "px4":
+        return {
+            "MPC_XY_VEL_MAX": speed,
+            "MPC_Z_VEL_MAX_UP": climb,
+            "MPC_Z_VEL_MAX_DN": descent,
+            "MPC_ACC_HOR": max(accel, 2.0),  # its range starts at 2 m/s^2
+        }
+    return {}
+
+
+def param_value_to_wire(value: float, name: str, autopilot: str) -> tuple[float, int]:
+    """(param_value, param_type) of a PARAM_SET: PX4's INT32 parameters bytewise, else REAL32
+    (ArduPilot takes the float whatever the type says)."""
+    if autopilot == "px4" and name in PX4_INT32_PARAMS:
+        return struct.unpack("<f", struct.pack("<i", int(round(value))))[0], mavlink.MAV_PARAM_TYPE_INT32
+    return float(value), mavlink.MAV_PARAM_TYPE_REAL32
+
+
+def param_value_from_wire(raw: float, param_type: int, autopilot: str) -> float:
+    """A PARAM_VALUE's value: PX4's integers are bytewise in the float field; ArduPilot sends the
+    value itself as a float whatever its type."""
+    if autopilot == "px4" and param_type in (mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32):
+        return float(struct.unpack("<i", struct.pack("<f", raw))[0])
+    return float(raw)
+
+
+def params_equal(reported: float, wanted: float) -> bool:
+    """A parameter reads back as set: equal to float32 precision (0.1 comes back 0.10000000149)."""
+    return abs(reported - wanted) <= 1e-6 * max(1.0, abs(wanted))
+
 
 # GIMBAL_MANAGER_FLAGS for our commands: roll and pitch horizon-stabilized, yaw locked to north
 # (earth frame), which is how our gimbal angles are defined (see world/gimbal.py).

@@ -2,7 +2,8 @@
 
 Three pieces, each testable alone:
 
-* ``limit_setpoint`` (pure): every target passes the safety limits before it is sent. The target is
+* ``limit_setpoint`` (pure, ``ttl_drake/safety/limits.py``): every target passes the safety
+  limits before it is sent. The target is
   a "carrot" — one smooth motion whose position, velocity and acceleration belong together — that
   follows the plan within ``max_speed``, ``max_acceleration`` and ``max_yaw_rate``, starting from
   the vehicle's measured state (never a jump, also at engagement), toward a goal projected into the
@@ -38,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,25 +48,25 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from ttl_drake.control.tracking_controller import (
-    SETPOINT_ACCELERATION,
     SETPOINT_POSITION,
     SETPOINT_SIZE,
-    SETPOINT_VELOCITY,
     SETPOINT_YAW,
-    SETPOINT_YAW_RATE,
+    advance_setpoint,
 )
 from ttl_drake.hardware import config, frames
-from ttl_drake.hardware.mavlink_link import LinkSnapshot, MavlinkLink
+from ttl_drake.hardware.mavlink_link import LINK_TARGET_HOLD_TIME, LinkSnapshot, MavlinkLink
 from ttl_drake.hardware.mavlink_protocol import (
     HOLD_MODE,
     LAND_MODE,
     LANDED_STATE_NAMES,
     OFFBOARD_MODE,
+    autopilot_limit_params,
     command_name,
     mavlink,
     message_fields,
     set_mode_params,
 )
+from ttl_drake.safety.limits import SafeTarget, SafetyLimits, limit_setpoint
 from ttl_drake.world.gimbal import camera_pose, camera_rotation
 
 STATE_SIZE = 12
@@ -73,261 +75,9 @@ _PUBLISH_DELAY = 1e-4
 # Below this height above the local origin the vehicle is on the ground [m].
 _LANDED_HEIGHT = 0.5
 _EPS = 1e-9
-# The carrot's correction toward the request: a critically damped pair (tau_p = 4 tau_v).
-_TAU_POSITION = 0.8
-_TAU_VELOCITY = 0.2
-
-
-# --- Safety limits -------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class SafetyLimits:
-    """Limits every sent target obeys (world frame W, metres, seconds, radians)."""
-
-    center_xy: tuple[float, float] = (0.0, 0.0)  # the geofence's centre: the start point
-    geofence_radius: float = 30.0
-    min_altitude: float = 1.0
-    max_altitude: float = 20.0
-    min_subject_distance: float = 2.0
-    max_speed: float = 1.5
-    max_acceleration: float = 2.5
-    max_yaw_rate: float = math.radians(90.0)
-    max_descent_speed: float = 1.0  # [m/s] (PX4's MPC_Z_VEL_MAX_DN default)
-    # Braking deceleration for descents near the floor [m/s^2]: 1 m/s at 2 m above it, 0.5 m/s at 0.5 m.
-    descent_braking: float = 0.25
-
-    @classmethod
-    def FromSpec(cls, spec: config.MavlinkVehicle, center_xy) -> SafetyLimits:
-        return cls(
-            center_xy=(float(center_xy[0]), float(center_xy[1])),
-            geofence_radius=spec.geofence_radius,
-            min_altitude=max(1.0, spec.min_altitude),  # the project's 1 m floor, whatever the file says
-            max_altitude=spec.max_altitude,
-            min_subject_distance=spec.min_subject_distance,
-            max_speed=spec.max_speed,
-            max_acceleration=spec.max_acceleration,
-            max_yaw_rate=math.radians(spec.max_yaw_rate_deg),
-        )
-
-
-@dataclass(frozen=True, eq=False)
-class SafeTarget:
-    """A target that passed the limits (W): a state of one smooth motion (see ``limit_setpoint``)."""
-
-    position: np.ndarray
-    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    acceleration: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    yaw: float = 0.0
-    yaw_rate: float = 0.0
-    limited: tuple[str, ...] = ()  # which limits changed the request
-
-
-def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    return v * (limit / n) if n > limit else v
-
-
-def project_position(p, limits: SafetyLimits, subject=None, away_from=None) -> tuple[np.ndarray, list[str]]:
-    """The nearest-ish safe position to ``p``: altitude band, then subject distance (horizontally,
-    so the altitude stays as decided), then the geofence (which wins a conflict with the subject).
-
-    ``away_from`` gives the direction to push in when ``p`` is straight above/below the subject.
-    """
-    p = np.array(p, float)
-    why = []
-    z = min(max(p[2], limits.min_altitude), limits.max_altitude)
-    if z != p[2]:
-        why.append("altitude")
-        p[2] = z
-    if subject is not None and np.all(np.isfinite(subject)) and limits.min_subject_distance > 0:
-        s = np.asarray(subject, float)
-        dz = p[2] - s[2]
-        need = limits.min_subject_distance**2 - dz**2
-        d_xy = p[:2] - s[:2]
-        if need > 0 and d_xy @ d_xy < need:
-            direction = d_xy
-            if np.linalg.norm(direction) < 1e-6 and away_from is not None:
-                direction = np.asarray(away_from, float)[:2] - s[:2]
-            if np.linalg.norm(direction) < 1e-6:
-                direction = np.array([1.0, 0.0])
-            p[:2] = s[:2] + direction / np.linalg.norm(direction) * math.sqrt(need) * (1 + 1e-9)
-            why.append("subject distance")
-    c = np.asarray(limits.center_xy, float)
-    r = p[:2] - c
-    if np.linalg.norm(r) > limits.geofence_radius:
-        p[:2] = c + r / np.linalg.norm(r) * limits.geofence_radius
-        why.append("geofence")
-    return p, why
-
-
-def _remove_outward(v: np.ndarray, p: np.ndarray, limits: SafetyLimits, subject) -> np.ndarray:
-    """Drops the components of a velocity/acceleration that push through an active limit."""
-    v = np.array(v, float)
-    if p[2] <= limits.min_altitude + 1e-6 and v[2] < 0:
-        v[2] = 0.0
-    if p[2] >= limits.max_altitude - 1e-6 and v[2] > 0:
-        v[2] = 0.0
-    r = p[:2] - np.asarray(limits.center_xy, float)
-    rn = np.linalg.norm(r)
-    if rn >= limits.geofence_radius - 1e-6 and rn > 0:
-        out = v[:2] @ (r / rn)
-        if out > 0:
-            v[:2] -= out * r / rn
-    if subject is not None and np.all(np.isfinite(subject)) and limits.min_subject_distance > 0:
-        d = p - np.asarray(subject, float)
-        dn = np.linalg.norm(d)
-        if 0 < dn <= limits.min_subject_distance + 1e-6:
-            inward = v @ (d / dn)
-            if inward < 0:
-                v -= inward * d / dn
-    return v
-
-
-def _finite(x) -> np.ndarray:
-    """Non-finite components as 0."""
-    return np.nan_to_num(np.asarray(x, float), nan=0.0, posinf=0.0, neginf=0.0)
-
-
-def _inside_band_and_fence(p, limits: SafetyLimits) -> bool:
-    r = np.linalg.norm(np.asarray(p[:2]) - np.asarray(limits.center_xy, float))
-    band = limits.min_altitude - 1e-9 <= p[2] <= limits.max_altitude + 1e-9
-    return bool(band and r <= limits.geofence_radius * (1 + 1e-9))
-
-
-def _fraction_outside(p0: np.ndarray, step: np.ndarray, subject: np.ndarray, radius: float) -> float:
-    """The largest fraction of ``step`` from ``p0`` that stays outside the sphere about ``subject``
-    (1 if the whole step does, or if ``p0`` is already inside: then only moving in is blocked)."""
-    d = p0 - subject
-    if d @ d < radius * radius:
-        return 1.0
-    # |d + f step|^2 = r^2: the first root in [0, 1], if any.
-    a, b, c = step @ step, 2.0 * d @ step, d @ d - radius * radius
-    disc = b * b - 4 * a * c
-    if a < _EPS or disc < 0 or b >= 0:
-        return 1.0
-    f = (-b - math.sqrt(disc)) / (2 * a)
-    return 1.0 if f >= 1.0 else max(f - 1e-9, 0.0)
-
-
-def limit_setpoint(
-    setpoint,
-    previous: SafeTarget | None,
-    current_position,
-    current_yaw: float,
-    limits: SafetyLimits,
-    dt: float,
-    subject=None,
-    current_velocity=None,
-) -> SafeTarget:
-    """The target to send for a flat ``setpoint`` [p, v, a, j, yaw, yaw_rate] (W), one step of ``dt``.
-
-    The target is a point mass (the "carrot") that follows the setpoint within the limits, so that
-    what is sent is always one smooth, consistent path (position, velocity and acceleration of the
-    same motion), whatever the request does:
-
-    1. The requested position is projected into the safe set (``project_position``); the request's
-       velocity and acceleration lose their components through an active limit.
-    2. The carrot's acceleration is the request's plus a critically damped correction toward it
-       (time constants ``_TAU_POSITION`` and ``_TAU_VELOCITY``), the approach speed capped so the
-       carrot can brake within half of ``max_acceleration``; then ``|a| <= max_acceleration`` and
-       ``|v| <= max_speed``. On a feasible trajectory the correction is zero and the sent velocity
-       and acceleration are the trajectory's own (a smooth feed-forward); after a jump (engagement,
-       a subject that steps closer) the carrot closes the gap at the limits, never faster.
-    3. Near the ground: the descent speed is at most ``sqrt(2 a_down h)`` for the height ``h`` of
-       the lower of the carrot and the measured vehicle above the floor (so it can always stop at
-       the floor, and slows down as the vehicle nears it), and at most ``max_descent_speed``. A
-       vehicle measured below the floor is never asked to descend.
-    4. The yaw moves toward the requested yaw at most ``max_yaw_rate``.
-
-    The first target (``previous`` None) starts from the vehicle's measured position and velocity.
-    A non-finite setpoint position holds the carrot where it is (braking to rest).
-    """
-    sp = np.asarray(setpoint, float)
-    why: list[str] = []
-    measured = np.asarray(current_position, float)
-    if previous is not None:
-        p0, v0, yaw0 = previous.position, previous.velocity, previous.yaw
-    else:
-        p0 = measured.copy()
-        v0 = np.zeros(3) if current_velocity is None else _finite(current_velocity)
-        v0 = _clip_norm(v0, limits.max_speed)
-        yaw0 = float(current_yaw) if np.isfinite(current_yaw) else 0.0
-    dt = max(float(dt), _EPS)
-    amax, vmax = limits.max_acceleration, limits.max_speed
-    valid = sp.shape == (SETPOINT_SIZE,) and np.all(np.isfinite(sp[SETPOINT_POSITION]))
-    if not valid:
-        why.append("non-finite setpoint: hold")
-        goal, v_sp, a_sp = p0, np.zeros(3), np.zeros(3)
-    else:
-        goal, w = project_position(sp[SETPOINT_POSITION], limits, subject, away_from=p0)
-        why += w
-        # A feed-forward beyond the limits is not the request of a feasible trajectory: clip it.
-        v_sp = _clip_norm(_finite(sp[SETPOINT_VELOCITY]), vmax)
-        a_sp = _clip_norm(_finite(sp[SETPOINT_ACCELERATION]), amax)
-        v_sp = _remove_outward(v_sp, goal, limits, subject)
-        a_sp = _remove_outward(a_sp, goal, limits, subject)
-
-    # Where the carrot (a state at t - dt) would be at t under the request's acceleration alone;
-    # the correction toward the goal from there: linear near it, braking-limited far from it.
-    v_pred = v0 + a_sp * dt
-    e = goal - (p0 + v_pred * dt)
-    dist = float(np.linalg.norm(e))
-    approach = min(dist / _TAU_POSITION, math.sqrt(2.0 * 0.5 * amax * dist))
-    v_des = v_sp + (e / dist * approach if dist > _EPS else 0.0)
-    if np.linalg.norm(v_des) > vmax + 1e-9:
-        why.append("speed")
-        v_des = _clip_norm(v_des, vmax)
-    a = a_sp + (v_des - v_pred) / max(_TAU_VELOCITY, 2.0 * dt)
-    if np.linalg.norm(a) > amax + 1e-9:
-        why.append("acceleration")
-        a = _clip_norm(a, amax)
-    v = _clip_norm(v0 + a * dt, vmax)
-
-    # Near the ground: a descent the carrot can always stop from, slower as the vehicle nears it.
-    low = min(p0[2], measured[2]) if np.isfinite(measured[2]) else p0[2]
-    height = max(low - limits.min_altitude, 0.0)
-    max_descent = min(limits.max_descent_speed, math.sqrt(2.0 * limits.descent_braking * height))
-    if np.isfinite(measured[2]) and measured[2] < limits.min_altitude:
-        max_descent = 0.0
-        if "below the floor: climbing" not in why:
-            why.append("below the floor: climbing")
-    if v[2] < -max_descent:
-        v[2] = -max_descent
-        why.append("descent near the ground")
-    # Keep out of the subject: no velocity into it once at its boundary, no step into it.
-    v = _remove_outward(v, p0, limits, subject)
-    # Trapezoidal: the step is the mean velocity over it (the exact path of a constant acceleration).
-    p = p0 + 0.5 * (v0 + v) * dt
-    stopped = False
-    if _inside_band_and_fence(p0, limits):
-        # Once inside the altitude band and the fence, stay: the projection onto that convex set
-        # never lengthens the step (a stop at the fence may brake harder than max_acceleration).
-        p, w = project_position(p, limits)
-        why += [f"{x} (stop)" for x in w]
-        stopped = bool(w)
-    if subject is not None and np.all(np.isfinite(subject)) and limits.min_subject_distance > 0:
-        fraction = _fraction_outside(p0, p - p0, np.asarray(subject, float), limits.min_subject_distance)
-        if fraction < 1.0:
-            why.append("subject distance (stop)")
-            p, stopped = p0 + fraction * (p - p0), True
-    if stopped:
-        v = (p - p0) / dt
-    # The acceleration of the motion actually sent (= a unless a limit bound; never above amax).
-    a = _clip_norm((v - v0) / dt, amax)
-
-    yaw_sp = (
-        float(sp[SETPOINT_YAW]) if sp.shape == (SETPOINT_SIZE,) and np.isfinite(sp[SETPOINT_YAW]) else yaw0
-    )
-    yaw_rate = float(sp[SETPOINT_YAW_RATE]) if sp.shape == (SETPOINT_SIZE,) else 0.0
-    yaw_rate = 0.0 if not np.isfinite(yaw_rate) else yaw_rate
-    step = float(frames.wrap_angle(yaw_sp - yaw0))
-    if abs(step) > limits.max_yaw_rate * dt + 1e-9:
-        why.append("yaw rate")
-        step = math.copysign(limits.max_yaw_rate * dt, step)
-        yaw_rate = step / dt
-    elif abs(yaw_rate) > limits.max_yaw_rate:
-        why.append("yaw rate")
-        yaw_rate = math.copysign(limits.max_yaw_rate, yaw_rate)
-    return SafeTarget(p, v, a, float(frames.wrap_angle(yaw0 + step)), yaw_rate, tuple(dict.fromkeys(why)))
+# How late a plan's sample may come and still be taken on to real time along the plan; later,
+# the loop brakes to a hold for it (and past LINK_TARGET_HOLD_TIME the targets restart).
+CATCH_UP_TIME = 0.15
 
 
 # --- Telemetry and supervision -----------------------------------------------------------------
@@ -399,6 +149,15 @@ class Supervision:
     takeover: str = ""  # the pilot's (or autopilot's) act that ended our control, if any
     arming_failed: str = ""
     last_update: float = math.nan  # wall clock
+    last_diagram_time: float = math.nan  # the diagram's clock at that update
+    loop_lag: float = 0.0  # how far the diagram's clock (the plan's sample) is behind real time [s]
+    behind: bool = False  # braking to hold because the loop fell behind
+    behind_updates: int = 0  # updates that held for it
+    caught_up_updates: int = 0  # late updates whose target was taken on along the plan to real time
+    max_loop_lag: float = 0.0
+    stalls: int = 0  # updates more than LINK_TARGET_HOLD_TIME after the last: the targets restarted
+    last_note: str = ""  # why the last target was not the plan's (behind, stalled), "" when it was
+    params_wanted: dict | None = None  # the autopilot's limits to set while engaging and engaged
 
 
 def on_ground(snap: LinkSnapshot, z: float) -> bool:
@@ -421,8 +180,10 @@ def supervise(
     engage_requests: int,
     hold_requests: int = 0,
     land_requests: int = 0,
+    diagram_time: float = math.nan,
 ) -> Supervision:
-    """One step of the engagement state machine (pure; wall time from ``snap.time``).
+    """One step of the engagement state machine (pure; wall time from ``snap.time``, the diagram's
+    time from ``diagram_time``: when not given, it is taken to move one target period per update).
 
     * connecting -> engaging once connected with good telemetry (or -> hold, waiting for
       ``RequestEngage()``, when ``engage_on_start`` is false).
@@ -446,9 +207,38 @@ def supervise(
     """
     now = snap.time
     period = 1.0 / spec.stream_rate_hz
-    dt = period if math.isnan(sup.last_update) else min(max(now - sup.last_update, 0.0), 2 * period)
+    # The carrot steps by the wall time since the last update, the time the link went on
+    # extrapolating the last target; after longer (a stalled loop) the link has told the vehicle
+    # to stop, and the carrot restarts from the vehicle's measured state, never from an old one.
+    since = period if math.isnan(sup.last_update) else max(now - sup.last_update, 0.0)
+    stalled = since > LINK_TARGET_HOLD_TIME
+    dt = period if stalled else since
+    # How far the diagram's clock, and so the plan's sample, is behind real time: what the wall
+    # clock moved beyond the diagram's, summed (ttl-drake fly moves the diagram's clock to real
+    # time between steps, which brings it back to zero; a simulator that cannot keep up lets it
+    # grow). More than a target period behind, the plan's sample is in the past: up to
+    # CATCH_UP_TIME it is taken on to real time along its own derivatives (a min-snap plan's Taylor
+    # step: at the 8 m/s^3 jerk limit, 8 x 0.15^3 / 6 = 5 mm off); further behind it is stale:
+    # brake to a hold for it. Measured on 2 cores with BlazePose in the loop: updates 0.05-0.16 s
+    # late every few; braking for each cut a 1.2 m manoeuvre to 0.2 m.
+    known = math.isfinite(diagram_time) and math.isfinite(sup.last_diagram_time)
+    diagram_since = diagram_time - sup.last_diagram_time if known else period
+    lag = 0.0 if math.isnan(sup.last_update) else max(sup.loop_lag + since - diagram_since, 0.0)
+    late = period < lag and not stalled
+    behind = late and lag > CATCH_UP_TIME
+    catch_up = late and not behind
     s = dataclasses.replace(
-        sup, last_update=now, target=None, mode_wanted=None, arm_wanted=False, takeoff_altitude=None
+        sup,
+        last_update=now,
+        last_diagram_time=diagram_time,
+        target=None,
+        mode_wanted=None,
+        arm_wanted=False,
+        takeoff_altitude=None,
+        loop_lag=lag,
+        max_loop_lag=max(sup.max_loop_lag, lag),
+        behind=False,
+        last_note="",
     )
     if s.origin_xy is None and tele.good:
         s = dataclasses.replace(s, origin_xy=(float(tele.state[0]), float(tele.state[1])))
@@ -568,19 +358,48 @@ def supervise(
     limits = SafetyLimits.FromSpec(spec, s.origin_xy or (0.0, 0.0))
     current, yaw, velocity = tele.state[0:3], float(tele.state[5]), tele.state[6:9]
 
+    def px4_hover(state: Supervision) -> SafeTarget:
+        """The hover at the engage point (or the takeoff height) PX4 needs streamed before OFFBOARD."""
+        hover = np.array(state.engage_point)
+        if state.takeoff_needed:
+            hover[2] = max(hover[2], spec.takeoff_altitude)
+        sp = np.zeros(SETPOINT_SIZE)
+        sp[SETPOINT_POSITION], sp[SETPOINT_YAW] = hover, yaw
+        return limit_setpoint(sp, sup.target, current, yaw, limits, dt, subject, velocity)
+
+    wanted: dict[str, float] = {}
     if s.phase == "engaging":
+        # First the autopilot's own limits, set to ours and confirmed; refused if they cannot be.
+        wanted = autopilot_limit_params(ap, spec) if spec.set_autopilot_limits else {}
+        s = dataclasses.replace(s, control=True, params_wanted=wanted or None)
+        failed = "; ".join(
+            f"{k} {snap.params[k]}" for k in wanted if snap.params.get(k, "").startswith("failed")
+        )
+        if failed:
+            # Flying with the autopilot's limits other than ours is flying what we did not promise.
+            s = dataclasses.replace(
+                s,
+                phase="hold",
+                control=False,
+                command_hold=False,
+                params_wanted=None,
+                reason=f"engagement refused: the autopilot's limits were not set ({failed}); "
+                "hold until RequestEngage()",
+                failsafe_reason=f"engagement refused: {failed}",
+                failsafe_count=s.failsafe_count + 1,
+            )
+    limits_set = all(snap.params.get(k) == "confirmed" for k in wanted)
+    if s.phase == "engaging" and not limits_set:
+        pending = ", ".join(f"{k} = {v:g}" for k, v in wanted.items() if snap.params.get(k) != "confirmed")
+        s = dataclasses.replace(s, reason=f"setting the autopilot's limits: {pending}")
+        if ap == "px4":
+            # The 1 s of streaming PX4 needs before OFFBOARD counts from when the limits are set.
+            s = dataclasses.replace(s, target=px4_hover(s), engaging_since=now)
+    elif s.phase == "engaging":
         reasons = []
         streaming = ap == "px4"
-        s = dataclasses.replace(s, control=True)
         if streaming:
-            hover = np.array(s.engage_point)
-            if s.takeoff_needed:
-                hover[2] = max(hover[2], spec.takeoff_altitude)
-            sp = np.zeros(SETPOINT_SIZE)
-            sp[SETPOINT_POSITION], sp[SETPOINT_YAW] = hover, yaw
-            s = dataclasses.replace(
-                s, target=limit_setpoint(sp, sup.target, current, yaw, limits, dt, subject, velocity)
-            )
+            s = dataclasses.replace(s, target=px4_hover(s))
         if not streaming or now - s.engaging_since >= 1.0:
             s = dataclasses.replace(s, mode_wanted=offboard)
         if snap.mode != offboard:
@@ -604,9 +423,22 @@ def supervise(
         else:
             s = dataclasses.replace(s, reason="; ".join(reasons) or "engaging")
     if s.phase == "engaged":
-        previous = sup.target if sup.phase in ("engaging", "engaged") else None
+        previous = sup.target if sup.phase in ("engaging", "engaged") and not stalled else None
+        note = ""
+        if stalled and sup.phase == "engaged":
+            note = f"loop stalled for {since:.2f} s: targets restart from the measured state"
+            s = dataclasses.replace(s, stalls=sup.stalls + 1)
+        if behind:
+            # A NaN position brakes the carrot to rest where it is (limit_setpoint's hold).
+            setpoint = np.full(SETPOINT_SIZE, np.nan)
+            note = f"loop {lag:.2f} s behind real time: braking to hold (no stale plan)"
+            s = dataclasses.replace(s, behind=True, behind_updates=sup.behind_updates + 1)
+        elif catch_up:
+            setpoint = advance_setpoint(setpoint, lag)
+            note = f"loop {lag:.2f} s late: the plan's target taken on to real time"
+            s = dataclasses.replace(s, caught_up_updates=sup.caught_up_updates + 1)
         target = limit_setpoint(setpoint, previous, current, yaw, limits, dt, subject, velocity)
-        s = dataclasses.replace(s, target=target, mode_wanted=offboard, control=True)
+        s = dataclasses.replace(s, target=target, mode_wanted=offboard, control=True, last_note=note)
     if s.phase == "hold":
         s = dataclasses.replace(s, control=False)
         wanted = LAND_MODE.get(ap) if s.landing else hold_mode
@@ -664,6 +496,15 @@ class LinkStatus:
     battery_remaining: float = float("nan")  # [%]
     gps_fix: int = -1  # GPS_FIX_TYPE (3: 3D fix)
     gps_satellites: int = -1
+    # The one clock of a flight's record: the wall clock (time.monotonic) of this update, and how
+    # far the diagram's clock was behind it; why the target was not the plan's (a stall, a lag).
+    wall_time: float = float("nan")
+    loop_lag: float = 0.0
+    loop_note: str = ""
+    behind_updates: int = 0
+    caught_up_updates: int = 0
+    stalls: int = 0
+    max_loop_lag: float = 0.0
 
 
 def battery_and_gps(snap: LinkSnapshot) -> dict:
@@ -728,6 +569,9 @@ class MavlinkVehicle(LeafSystem):
         self._link = link if link is not None else MavlinkLink.FromSpec(spec)
         self._link.start()
         self._engage_lock = threading.Lock()
+        # The autopilot's limits as they stood at the end (ReleaseToHold), and their restoring.
+        self.params_set: dict[str, str] = {}
+        self.params_restored: dict[str, str] = {}
         self._engage_requests = self._hold_requests = self._land_requests = 0
         period = 1.0 / spec.stream_rate_hz
 
@@ -806,6 +650,11 @@ class MavlinkVehicle(LeafSystem):
             link.set_intents(mode=hold, engagement=snap.engagement)
             return link.wait_for(lambda s: s.mode == hold or bool(s.takeover), timeout) is not None
         finally:
+            # The autopilot's own limits back to what they were before us (whoever flies it now).
+            end = link.snapshot()
+            self.params_set = dict(end.params)
+            if end.connected:
+                self.params_restored = link.restore_params()
             link.release()
 
     def close(self) -> None:
@@ -831,6 +680,7 @@ class MavlinkVehicle(LeafSystem):
             subject if np.all(np.isfinite(subject)) else None,
             spec,
             *requests,
+            diagram_time=context.get_time(),
         )
         state.get_mutable_abstract_state(self._supervision).set_value(new)
         if new.phase == "engaged" and sup.phase != "engaged":
@@ -877,6 +727,13 @@ class MavlinkVehicle(LeafSystem):
             in_control=snap.in_control,
             landing=new.landing,
             **battery_and_gps(snap),
+            wall_time=snap.time,
+            loop_lag=new.loop_lag,
+            loop_note=new.last_note,
+            behind_updates=new.behind_updates,
+            caught_up_updates=new.caught_up_updates,
+            stalls=new.stalls,
+            max_loop_lag=new.max_loop_lag,
         )
         state.get_mutable_abstract_state(self._status).set_value(status)
 
@@ -889,6 +746,7 @@ class MavlinkVehicle(LeafSystem):
             takeoff_altitude=sup.takeoff_altitude,
             engagement=sup.engagement,
             control=sup.control,
+            params=sup.params_wanted,
         )
         t = sup.target
         if t is not None:
@@ -978,7 +836,12 @@ def DryRun(
     link.dry_run = True
     link.start()
     try:
+        start = time.monotonic()
         link.wait_for(lambda s: s.connected and telemetry_from_snapshot(s, spec.stale_timeout).good, timeout)
+        # The landed state (EXTENDED_SYS_STATE, streamed at its own rate) decides whether a takeoff
+        # comes first: give it up to a second of what is left, so the report shows it, not "undefined".
+        left = min(1.0, max(timeout - (time.monotonic() - start), 0.0))
+        link.wait_for(lambda s: "EXTENDED_SYS_STATE" in s.messages, left)
         snap = link.snapshot()
         tele = telemetry_from_snapshot(snap, spec.stale_timeout)
         limited: tuple[str, ...] = ()

@@ -287,6 +287,52 @@ class ScaleEstimator(LeafSystem):
         output.SetFromVector([s.alpha, s.height, float(valid), s.uncertainty, s.windows_accepted])
 
 
+# A standing person's pelvis is at about this fraction of the stature above the ground.
+PELVIS_HEIGHT_FRACTION = 0.53
+# The smallest a person can be in the frame and still be detected [px of stature]: a fix that
+# puts the subject farther than that allows is a wrong skeleton or scale (a 56 m fix of a real
+# recording came from a skeleton carried across a cut).
+MIN_PERSON_PIXELS = 40.0
+
+
+@dataclass(frozen=True)
+class FixLimits:
+    """What a fix of a person may be: on the ground, in front of the camera, not too far to see.
+
+    ``ground_z``: the ground's height in world [m] (NaN: unknown, e.g. footage without it; the
+    ground rules are off). ``max_lift``: how far above a standing person's pelvis a fix may be [m]
+    (a jump, a step up). ``max_depth_pixels``: the fix may be at most f * height / this far
+    (the person at least that many pixels tall)."""
+
+    ground_z: float = 0.0
+    max_lift: float = 1.0
+    below_ground: float = 0.3
+    max_depth_pixels: float = MIN_PERSON_PIXELS
+
+
+def implausible_fix(p_WS, height: float, p_WC, R_WC, focal: float, limits: FixLimits) -> str:
+    """Why a fix cannot be a person ("" when it can): pelvis far above a standing person's or
+    under the ground, behind the camera, or farther than a detectable person can be."""
+    p_WS, p_WC = np.asarray(p_WS, float), np.asarray(p_WC, float)
+    if not np.all(np.isfinite(p_WS)) or not np.isfinite(height):
+        return "non-finite fix"
+    depth = float((np.asarray(R_WC, float).T @ (p_WS - p_WC))[2])
+    if depth <= 0.0:
+        return f"behind the camera (depth {depth:.2f} m)"
+    farthest = focal * height / limits.max_depth_pixels
+    if depth > farthest:
+        pixels = limits.max_depth_pixels
+        return f"{depth:.1f} m away: a {height:.2f} m person there would be under {pixels:.0f} px"
+    if np.isfinite(limits.ground_z):
+        above = float(p_WS[2] - limits.ground_z)
+        standing = PELVIS_HEIGHT_FRACTION * height
+        if above > standing + limits.max_lift:
+            return f"pelvis {above:.2f} m above the ground (a standing person's: {standing:.2f} m)"
+        if above < -limits.below_ground:
+            return f"pelvis {-above:.2f} m under the ground"
+    return ""
+
+
 class SubjectLocalizer(LeafSystem):
     """Localizes the subject in world every frame once the scale is known (Eq. 6).
 
@@ -305,10 +351,20 @@ class SubjectLocalizer(LeafSystem):
     ``lost_timeout`` seconds the status becomes LOST and the last position is held.
     """
 
-    def __init__(self, K, period: float, lost_timeout: float = 1.0, offset: float = 0.0):
+    def __init__(
+        self,
+        K,
+        period: float,
+        lost_timeout: float = 1.0,
+        offset: float = 0.0,
+        fix_limits: FixLimits | None = None,
+    ):
         super().__init__()
         self._K = np.asarray(K, float)
         self._lost_timeout = lost_timeout
+        self._fix_limits = FixLimits() if fix_limits is None else fix_limits
+        # (time, reason) of every fix refused as implausible (a side record for the summary).
+        self.refused_fixes: list[tuple[float, str]] = []
         self._pose = self.DeclareAbstractInputPort("pose_3d_normalized", AbstractValue.Make(Skeleton3d()))
         self._history = self.DeclareAbstractInputPort(
             "camera_pose_history", AbstractValue.Make(PoseHistory())
@@ -328,8 +384,19 @@ class SubjectLocalizer(LeafSystem):
         pose = self._pose.Eval(context)
         obs, _ = observe(pose, self._history.Eval(context), self._K)
         t = context.get_time()
-        if obs is not None and (not np.isfinite(loc[LOC_FIX_TIME]) or obs.time > loc[LOC_FIX_TIME]):
-            loc[LOC_POSITION] = subject_position(scale[SCALE_ALPHA], obs.R_WC, obs.T_hat, obs.p_WC)
+        fresh = obs is not None and (not np.isfinite(loc[LOC_FIX_TIME]) or obs.time > loc[LOC_FIX_TIME])
+        if fresh:
+            p_WS = subject_position(scale[SCALE_ALPHA], obs.R_WC, obs.T_hat, obs.p_WC)
+            why = implausible_fix(
+                p_WS, scale[SCALE_HEIGHT], obs.p_WC, obs.R_WC, self._K[1, 1], self._fix_limits
+            )
+            if why:
+                # Never handed on: the planner and the safety limits keep the last plausible fix.
+                if not self.refused_fixes or self.refused_fixes[-1][0] != obs.time:
+                    self.refused_fixes.append((obs.time, why))
+                fresh = False
+        if fresh:
+            loc[LOC_POSITION] = p_WS
             loc[LOC_HEIGHT] = scale[SCALE_HEIGHT]
             loc[LOC_STATUS] = LocalizationStatus.LOCALIZED
             loc[LOC_FIX_TIME] = obs.time

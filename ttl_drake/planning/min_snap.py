@@ -113,6 +113,9 @@ class KinematicLimits:
             feasible in most cases, as the paper reports.
         brake_knot_speed: a start velocity component off the path direction (sideways or
             backward) above this adds a braking segment whose end has no waypoint, m/s.
+        max_jerk: translational jerk limit, m/s^3 (checked on the trajectory; the paper checks
+            none: inf). A real autopilot shapes its targets at its own jerk limit (ArduCopter
+            5 m/s^3) and overshoots the speed of a plan that changes acceleration faster.
     """
 
     max_speed: float = 1.5
@@ -124,6 +127,7 @@ class KinematicLimits:
     timing_speed_fraction: float = 0.9
     timing_acceleration_fraction: float = 0.5
     brake_knot_speed: float = 0.05
+    max_jerk: float = math.inf
 
 
 @dataclass(frozen=True, eq=False)
@@ -832,11 +836,11 @@ def trapezoidal_segment_times(
 
 @functools.cache
 def _basis(degree: int, samples: int) -> np.ndarray:
-    """(n + 1, 3 samples): tau^j and its first two tau-derivatives on a grid of [0, 1], side by side
-    (transposed, to multiply coefficient rows; one matrix product samples all three)."""
+    """(n + 1, 4 samples): tau^j and its first three tau-derivatives on a grid of [0, 1], side by
+    side (transposed, to multiply coefficient rows; one matrix product samples all four)."""
     tau = np.linspace(0.0, 1.0, samples)
     j = np.arange(degree + 1)
-    blocks = [_falling_factorial(j, k) * tau[:, None] ** np.maximum(j - k, 0) for k in range(3)]
+    blocks = [_falling_factorial(j, k) * tau[:, None] ** np.maximum(j - k, 0) for k in range(4)]
     return _read_only(np.ascontiguousarray(np.concatenate(blocks).T))
 
 
@@ -870,6 +874,7 @@ class _Check:
     distance_floor: float
     max_yaw_rate: float
     yaw_rate_ceiling: float
+    max_jerk: float = 0.0
 
 
 def _limit_reasons(
@@ -882,12 +887,15 @@ def _limit_reasons(
     max_yaw_rate: float,
     yaw_rate_ceiling: float,
     limits,
+    max_jerk: float = 0.0,
 ) -> str:
     reasons = []
     if max_speed > limits.max_speed * (1 + _LIMIT_TOL):
         reasons.append(f"speed {max_speed:.3f} > {limits.max_speed} m/s")
     if max_accel > limits.max_acceleration * (1 + _LIMIT_TOL):
         reasons.append(f"acceleration {max_accel:.3f} > {limits.max_acceleration} m/s^2")
+    if max_jerk > limits.max_jerk * (1 + _LIMIT_TOL):
+        reasons.append(f"jerk {max_jerk:.3f} > {limits.max_jerk} m/s^3")
     if max_yaw_rate > yaw_rate_ceiling * (1 + _LIMIT_TOL):
         reasons.append(f"yaw rate {max_yaw_rate:.3f} > {yaw_rate_ceiling:.3f} rad/s")
     if min_z < altitude_floor - _LIMIT_TOL:
@@ -901,7 +909,7 @@ def _rescaled_check(check: _Check, limits: KinematicLimits, time_scale: float) -
     """``check`` of a trajectory after every segment was stretched by ``time_scale``, the path
     itself unchanged (the stretch from rest): the same samples, slower."""
     max_speed, max_accel = check.max_speed / time_scale, check.max_accel / time_scale**2
-    max_yaw_rate = check.max_yaw_rate / time_scale
+    max_yaw_rate, max_jerk = check.max_yaw_rate / time_scale, check.max_jerk / time_scale**3
     reason = _limit_reasons(
         max_speed,
         max_accel,
@@ -912,8 +920,16 @@ def _rescaled_check(check: _Check, limits: KinematicLimits, time_scale: float) -
         max_yaw_rate,
         check.yaw_rate_ceiling,
         limits,
+        max_jerk,
     )
-    return replace(check, reason=reason, max_speed=max_speed, max_accel=max_accel, max_yaw_rate=max_yaw_rate)
+    return replace(
+        check,
+        reason=reason,
+        max_speed=max_speed,
+        max_accel=max_accel,
+        max_yaw_rate=max_yaw_rate,
+        max_jerk=max_jerk,
+    )
 
 
 def _check_limits(
@@ -926,7 +942,7 @@ def _check_limits(
 ) -> _Check:
     """Samples every segment on a tau grid (both ends included) and checks the limits."""
     k = samples_per_segment
-    # (M, 4, n + 1) @ (n + 1, 3K) -> (M, 4, 3K): positions, tau-velocities, tau-accelerations.
+    # (M, 4, n + 1) @ (n + 1, 4K) -> (M, 4, 4K): positions, tau-velocities, -accelerations, -jerks.
     samples = coefficients @ _basis(coefficients.shape[2] - 1, k)
     position = samples[:, :3, :k]
     xyz_derivatives = samples[:, :3, k:]
@@ -934,27 +950,29 @@ def _check_limits(
     norms = np.sqrt(np.einsum("mdk,mdk->mk", xyz_derivatives, xyz_derivatives))
     per_second = 1.0 / durations[:, None]
     keep_out = keep_out_center is not None and keep_out_radius > 0.0
-    # Peaks of speed, acceleration norm, -z, +-yaw rate and -distance to the keep-out centre.
-    kinds = np.empty((6 if keep_out else 5, *position[:, 0].shape))
+    # Peaks of speed, acceleration norm, jerk norm, -z, +-yaw rate and -distance to the keep-out.
+    kinds = np.empty((7 if keep_out else 6, *position[:, 0].shape))
     np.multiply(norms[:, :k], per_second, out=kinds[0])
-    np.multiply(norms[:, k:], per_second**2, out=kinds[1])
+    np.multiply(norms[:, k : 2 * k], per_second**2, out=kinds[1])
+    np.multiply(norms[:, 2 * k :], per_second**3, out=kinds[5])
     np.negative(position[:, 2], out=kinds[2])
     np.multiply(samples[:, 3, k : 2 * k], per_second, out=kinds[3])
     np.negative(kinds[3], out=kinds[4])
     start = coefficients[0, :3, 0]
     if keep_out:
         offset = position - np.asarray(keep_out_center, dtype=float)[None, :, None]
-        np.negative(np.sqrt(np.einsum("mdk,mdk->mk", offset, offset)), out=kinds[5])
+        np.negative(np.sqrt(np.einsum("mdk,mdk->mk", offset, offset)), out=kinds[6])
     peaks = _peaks(kinds)
     max_speed, max_accel, min_z = float(peaks[0]), float(peaks[1]), -float(peaks[2])
-    max_yaw_rate = max(float(peaks[3]), float(peaks[4]))
+    max_yaw_rate, max_jerk = max(float(peaks[3]), float(peaks[4])), float(peaks[5])
     # A start already beyond a limit (low, close, turning fast) cannot be refused for it: the
     # plan may not make it worse.
     altitude_floor = min(limits.min_altitude, float(start[2]))
     yaw_rate_ceiling = max(limits.max_yaw_rate, abs(float(samples[0, 3, k] * per_second[0, 0])))
+    jerk_ceiling = max(limits.max_jerk, float(kinds[5, 0, 0]))
     min_distance, distance_floor = float("inf"), 0.0
     if keep_out:
-        min_distance = -float(peaks[5])
+        min_distance = -float(peaks[6])
         distance_floor = min(keep_out_radius, float(np.linalg.norm(start - keep_out_center)))
     reason = _limit_reasons(
         max_speed,
@@ -966,6 +984,7 @@ def _check_limits(
         max_yaw_rate,
         yaw_rate_ceiling,
         limits,
+        max_jerk if max_jerk > jerk_ceiling * (1 + _LIMIT_TOL) else 0.0,
     )
     return _Check(
         reason,
@@ -977,6 +996,7 @@ def _check_limits(
         distance_floor,
         max_yaw_rate,
         yaw_rate_ceiling,
+        max_jerk,
     )
 
 

@@ -1,0 +1,1 @@
+"""Safety: the limits every target obeys, in simulation and on a real vehicle."""
