@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RotationMatrix
@@ -265,7 +266,7 @@ def _counting_detector_calls(frame_detector):
 
 
 @pytest.mark.parametrize("mode", ["downscale", "crop"])
-def test_a_tracked_frame_skips_the_pose_detector_and_agrees_with_a_fresh_detection(mannequin_frames, mode):
+def test_a_tracked_frame_needs_no_fresh_detection_and_agrees_with_one(mannequin_frames, mode):
     from ttl_drake.perception.detector import SkeletonDetector2D
 
     image, gt = mannequin_frames["front"]
@@ -281,7 +282,7 @@ def test_a_tracked_frame_skips_the_pose_detector_and_agrees_with_a_fresh_detecti
     hips = 0.5 * (gt[J["left_hip"]] + gt[J["right_hip"]])
     assert np.linalg.norm(region[:2] - (hips + 0.5)) < 0.05 * np.ptp(gt[:, 1])  # continuous px
     second = _step(tracking, context, simulator, image, 1, 0.1)
-    assert second.person_found and len(calls) == detector_runs  # the landmark model alone
+    assert second.person_found and len(calls) == detector_runs  # no full detection: the region held
     fresh_context = fresh.CreateDefaultContext()
     reference = _step(fresh, fresh_context, Simulator(fresh, fresh_context), image, 0, 0.1)
     # The same frame from the tracked region and from the detector's: within ~1 % of the body.
@@ -293,6 +294,36 @@ def test_a_tracked_frame_skips_the_pose_detector_and_agrees_with_a_fresh_detecti
     assert np.median(np.linalg.norm(second.uv - gt, axis=1)[second.observed]) < (
         4.0 if mode == "crop" else 6.0
     )
+
+
+def test_a_cut_hands_on_no_wrong_skeleton_the_tracked_region_is_checked_against_the_detector():
+    # Two real photos as a cut: a basketball player, then Messi elsewhere in the frame. Carried
+    # into the second photo, the player's region holds part of the crowd, where the landmark model
+    # reports a pose (presence above 0.5): the skeleton must come from a fresh detection instead.
+    from ttl_drake.perception.detector import BlazePoseFrameDetector
+
+    def photo(name):
+        image = cv2.imread(str(PHOTOS / name))
+        if image is None:
+            pytest.skip(f"{PHOTOS / name} missing: apt-get install opencv-doc")
+        return np.ascontiguousarray(cv2.cvtColor(cv2.resize(image, (640, 400)), cv2.COLOR_BGR2RGB))
+
+    before, after = photo("basketball1.png"), photo("messi5.jpg")
+
+    def mid_hip(detection):
+        joints, _ = blazepose_to_joints(detection.landmarks, detection.visibility)
+        return 0.5 * (joints[J["left_hip"]] + joints[J["right_hip"]])
+
+    # Messi's hips, read off the 640 x 400 photo by eye: u 260-360, v 240-310 px.
+    def on_messi(uv):
+        return 260 <= uv[0] <= 360 and 240 <= uv[1] <= 310
+
+    checked = BlazePoseFrameDetector("downscale")
+    unchecked = BlazePoseFrameDetector("downscale", verify=False)
+    region = checked.detect(before).region
+    assert on_messi(mid_hip(checked.detect(after, None, region)))
+    # What the check prevents (the region alone hands on a skeleton in the crowd, left of him).
+    assert not on_messi(mid_hip(unchecked.detect(after, None, region)))
 
 
 def test_a_region_without_the_person_falls_back_to_the_detector(mannequin_frames):

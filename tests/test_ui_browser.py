@@ -40,12 +40,15 @@ from ttl_drake.ui.browser import (  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO = REPO / "diagrams" / "ui_demo.yaml"
 ARTIFACTS = REPO / "runs" / "artifacts"
-DURATION = 34.0
+DURATION = 35.0
 ORBIT_DEG = 45.0  # drag left by this much of the canvas: the camera orbits counter-clockwise
 WHEEL_NOTCHES = 2  # scroll down: three.js dollies out by 1/0.95 a notch
 VIEW_SETTLE = 7.0  # simulated seconds given to the flight to the new view
-TRACK_SETTLE = 4.0  # ... and to tracking before the viewpoint is checked
-TRACK_END = 9.0  # simulated seconds of tracking
+# ... and to tracking before the viewpoint is checked: the simulated vehicle flies ArduCopter's
+# position controller (a square-root controller, KP 1.25 /s: 0.8 s per e-fold of a position
+# error, after the 1.5 s ramp into tracking), so the viewpoint settles over ~5 s, not at once.
+TRACK_SETTLE = 5.0
+TRACK_END = 10.0  # simulated seconds of tracking
 
 pytestmark = pytest.mark.skipif(
     not CHROMIUM.exists(),

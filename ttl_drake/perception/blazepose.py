@@ -262,6 +262,13 @@ class BlazePose:
 
     def detect_person(self, rgb: np.ndarray) -> Roi | None:
         """The landmark model's region for the best-scoring person in the image, or None."""
+        people = self.detect_people(rgb, most=1)
+        return people[0] if people else None
+
+    def detect_people(self, rgb: np.ndarray, most: int = 8) -> list[Roi]:
+        """The landmark model's regions for every person the pose detector sees (up to ``most``),
+        best-scoring first: weighted non-maximum suppression repeated on what the previous
+        clusters left (the first is MediaPipe's one detection)."""
         height, width = rgb.shape[:2]
         centre, side, (pad_x, pad_y) = letterbox(width, height)
         tensor = warp_roi(rgb, centre, (side, side), 0.0, DETECTOR_SIZE, cv2.BORDER_CONSTANT)[:, :, :3]
@@ -271,12 +278,15 @@ class BlazePose:
         boxes, keypoints, scores = decode_detections(
             out["Identity"].numpy(), out["Identity_1"].numpy(), self._anchors, self.min_detection_confidence
         )
-        if scores.size == 0:
-            return None
-        _, points, _ = first_weighted_detection(boxes, keypoints, scores)
-        # DetectionLetterboxRemovalCalculator: from the padded square back to the image.
-        points = (points - [pad_x, pad_y]) / [1.0 - 2.0 * pad_x, 1.0 - 2.0 * pad_y]
-        return roi_from_keypoints(points[0], points[1], width, height)
+        people = []
+        while scores.size and len(people) < most:
+            _, points, _ = first_weighted_detection(boxes, keypoints, scores)
+            # DetectionLetterboxRemovalCalculator: from the padded square back to the image.
+            points = (points - [pad_x, pad_y]) / [1.0 - 2.0 * pad_x, 1.0 - 2.0 * pad_y]
+            people.append(roi_from_keypoints(points[0], points[1], width, height))
+            rest = _iou(boxes[int(np.argmax(scores))], boxes) <= NMS_MIN_IOU  # the cluster just used
+            boxes, keypoints, scores = boxes[rest], keypoints[rest], scores[rest]
+        return people
 
     def landmarks_in_roi(self, rgb: np.ndarray, roi: Roi) -> PoseLandmarks | None:
         """The landmark model on ``roi``; None when its pose presence is not above the threshold."""

@@ -20,6 +20,7 @@ normalized x maps to ``x * width - 0.5`` pixels.
 
 from __future__ import annotations
 
+import math
 import time as _time
 from dataclasses import dataclass, field
 
@@ -174,6 +175,24 @@ def not_found(previous: Skeleton2d, time: float) -> Skeleton2d:
 # --- Image windows ------------------------------------------------------------------------------
 
 
+# Two regions hold the same person when their centres are within half the larger side and their
+# sides within a factor of 1.6 (the pose detector's and the landmark model's regions of one person
+# agree to ~10-20 % in centre and size; a neighbour or a cut is far outside both).
+SAME_PERSON_CENTRE = 0.5
+SAME_PERSON_SCALE = 1.6
+
+
+def same_person(a, b, width: int, height: int) -> bool:
+    """Whether two landmark regions (``blazepose.Roi``, normalized to a width x height image)
+    hold the same person: see SAME_PERSON_CENTRE and SAME_PERSON_SCALE."""
+    side_a, side_b = a.width * width, b.width * width
+    if not (side_a > 0 and side_b > 0):
+        return False
+    centre_distance = math.hypot((a.x_center - b.x_center) * width, (a.y_center - b.y_center) * height)
+    ratio = max(side_a, side_b) / min(side_a, side_b)
+    return centre_distance <= SAME_PERSON_CENTRE * max(side_a, side_b) and ratio <= SAME_PERSON_SCALE
+
+
 def landmark_box(landmarks_px: np.ndarray) -> np.ndarray:
     """[u_min, v_min, u_max, v_max] of all landmarks (continuous pixel coordinates)."""
     p = np.asarray(landmarks_px, float)[:, :2]
@@ -239,8 +258,9 @@ class BlazePoseFrameDetector:
 
     With ``track`` (MediaPipe's video mode), a previous detection's ``region`` gives this frame's
     region of interest directly: the landmark model runs on it (in the full-resolution frame, or
-    the downscaled one) without the pose detector, which runs only when the person is not found
-    there. Every result is a function of the image and the ``previous_*`` arguments.
+    the downscaled one); the full detection runs when the person is not found there, and, with
+    ``verify``, when the pose detector (run every frame, a few ms) sees people but none where the
+    tracked skeleton is. Every result is a function of the image and the ``previous_*`` arguments.
     ``threads``: torch's threads while the networks run (None: every core; see ``BlazePose``).
     """
 
@@ -256,6 +276,7 @@ class BlazePoseFrameDetector:
         min_detection_confidence: float = 0.5,
         track: bool = True,
         threads: int | None = None,
+        verify: bool = True,
     ):
         if mode not in self.MODES:
             raise ValueError(f"mode {mode!r} must be one of {self.MODES}")
@@ -265,6 +286,7 @@ class BlazePoseFrameDetector:
         self.margin = float(margin)
         self.search_fraction = float(search_fraction)
         self.track = bool(track)
+        self.verify = bool(verify)
         self._pose = BlazePose(min_detection_confidence=min_detection_confidence, threads=threads)
 
     @staticmethod
@@ -284,6 +306,14 @@ class BlazePoseFrameDetector:
         return self._run(crop, window[0], window[1], window[2], window[2], window)
 
     def _track(self, rgb: np.ndarray, region: np.ndarray) -> PoseDetection | None:
+        """The landmark model on the last detection's region, checked against a fresh run of the
+        pose detector: None (detect afresh) when the detector sees people and none of them where
+        the tracked skeleton is. A cut, a fast pan or a fast move otherwise hands on a skeleton
+        found where the person no longer is (the landmark model reports a pose, presence above
+        0.5, in a region holding a wrong or partial person): on a real recording whose camera
+        switches views that gave 0.57 m median and 56 m worst localization against 0.28 / 7.7 m
+        with a fresh detection every frame. The pose detector costs a few ms; the landmark
+        model runs again only when they disagree."""
         h, w = rgb.shape[:2]
         image = (
             rgb
@@ -294,7 +324,16 @@ class BlazePoseFrameDetector:
         points = np.reshape(region, (2, 2)) / [w, h]
         roi = roi_from_keypoints(points[0], points[1], image.shape[1], image.shape[0])
         found = self._pose.landmarks_in_roi(image, roi)
-        return None if found is None else self._in_frame(found, 0.0, 0.0, w, h, None)
+        if found is None:
+            return None
+        if self.verify:
+            people = self._pose.detect_people(image)
+            tracked = roi_from_keypoints(
+                found.auxiliary[0], found.auxiliary[1], image.shape[1], image.shape[0]
+            )
+            if people and not any(same_person(tracked, p, image.shape[1], image.shape[0]) for p in people):
+                return None
+        return self._in_frame(found, 0.0, 0.0, w, h, None)
 
     def detect(
         self,
