@@ -75,6 +75,7 @@ from ttl_drake.perception.detector import (
 FPS = 60.0
 MAX_PEOPLE = 4
 VIS_MIN = 0.5
+MAX_FILL = 6  # [frames] longest gap of a joint interpolated in time for the ground truth
 TORSO = [sk.JOINT_INDEX[n] for n in ("right_shoulder", "left_shoulder", "right_hip", "left_hip")]
 HIPS = [sk.JOINT_INDEX["right_hip"], sk.JOINT_INDEX["left_hip"]]
 
@@ -300,7 +301,7 @@ def detections(demo: Path, out: Path, cams: list[Camera], n_frames: int, threads
     uv, conf = to_joints(lm, vis, cams)
     prompts = [dict() for _ in cams]
     for f in range(n_frames):
-        for choice, _, _ in associate(cams, uv[:, f], conf[:, f], assoc_px):
+        for choice, *_ in associate(cams, uv[:, f], conf[:, f], assoc_px):
             X = triangulate_person(cams, uv[:, f], conf[:, f], choice, gate=assoc_px)[0]
             for c, cam in enumerate(cams):
                 if choice[c] < 0:
@@ -424,8 +425,9 @@ MIRROR = [(2, 5), (3, 6), (4, 7), (8, 11), (9, 12), (10, 13)]  # right/left join
 
 def centre_points(uv: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Points of a detection that a left/right swap (BlazePose's usual mistake seen from behind)
-    leaves in place: crown, nose, mid-shoulder, mid-hip, mid-knee, mid-ankle. (6, 2), ok (6,)."""
-    pts, ok = [uv[0], uv[1]], [conf[0] >= VIS_MIN, conf[1] >= VIS_MIN]
+    leaves in place: mid-shoulder, mid-hip, mid-knee, mid-ankle (not the face: from behind
+    BlazePose guesses the nose and the crown estimate is front-calibrated). (4, 2), ok (4,)."""
+    pts, ok = [], []
     for r, l in ((2, 5), (8, 11), (9, 12), (10, 13)):
         pts.append(0.5 * (uv[r] + uv[l]))
         ok.append(min(conf[r], conf[l]) >= VIS_MIN)
@@ -448,8 +450,8 @@ def associate(cams, uv_f, conf_f, max_px: float, view_penalty: float = 8.0):
         views = [c for c in range(C) if choice[c] >= 0]
         if len(views) < 2:
             continue
-        errs, Xs = [], []
-        for k in range(6):
+        errs, Xs = [], np.full((4, 3), np.nan)
+        for k in range(4):
             vv = [c for c in views if cp[c, choice[c]][1][k]]
             if len(vv) < 2:
                 continue
@@ -457,47 +459,118 @@ def associate(cams, uv_f, conf_f, max_px: float, view_penalty: float = 8.0):
             X = dlt(Ps[vv], pts)
             e = np.linalg.norm(reproject(cams, vv, X) - pts, axis=1)
             errs += list(e)
-            Xs.append(X)
-        if len(Xs) < 3:
+            Xs[k] = X
+        if np.isfinite(Xs[:, 0]).sum() < 3:
             continue
         rms = float(np.sqrt(np.mean(np.square(errs))))
         if rms < max_px:
-            hyps.append((rms + view_penalty * (C - len(views)), rms, choice, np.mean(Xs, axis=0)))
+            hyps.append((rms + view_penalty * (C - len(views)), rms, choice, Xs))
     hyps.sort(key=lambda h: h[0])
     used = set()
     people = []
-    for _, rms, choice, X in hyps:
+    for _, rms, choice, Xs in hyps:
         keys = {(c, p) for c, p in enumerate(choice) if p >= 0}
         if keys & used:
             continue
         used |= keys
-        people.append((np.array(choice), rms, X))
+        people.append((np.array(choice), rms, np.nanmean(Xs, axis=0), Xs))
     return people
 
 
-def track_people(per_frame, max_step: float = 0.5):
-    """Links each frame's people into tracks by nearest 3D torso point. Returns a list of tracks,
-    each a dict frame -> (choice, rms, X)."""
+def track_people(per_frame, base: float = 0.15, per_frame_step: float = 0.05, max_gap: int = 10):
+    """Links each frame's people into tracks by the nearest 3D centre: a track last seen ``gap``
+    frames ago may continue within ``base + per_frame_step * gap`` [m] (a person moves at most
+    ~3 cm per 60 fps frame; the rest is triangulation noise). Returns a list of tracks, each a
+    dict frame -> hypothesis (choice, rms, centre, centre points)."""
     tracks: list[dict] = []
     for f, people in enumerate(per_frame):
         taken = set()
-        for choice, rms, X in sorted(people, key=lambda p: -np.sum(p[0] >= 0)):
-            best, dist = None, max_step
+        for hyp in sorted(people, key=lambda p: -np.sum(p[0] >= 0)):
+            X = hyp[2]
+            best, best_d = None, np.inf
             for k, tr in enumerate(tracks):
-                if k in taken:
-                    continue
                 last = max(tr)
-                if f - last > 10:
+                gap = f - last
+                if k in taken or gap > max_gap:
                     continue
-                d = np.linalg.norm(tr[last][2] - X) / max(f - last, 1)
-                if d < dist:
-                    best, dist = k, d
+                d = np.linalg.norm(tr[last][2] - X)
+                if d < base + per_frame_step * gap and d < best_d:
+                    best, best_d = k, d
             if best is None:
                 tracks.append({})
                 best = len(tracks) - 1
-            tracks[best][f] = (choice, rms, X)
+            tracks[best][f] = hyp
             taken.add(best)
     return tracks
+
+
+def merge_tracks(tracks, dist: float = 0.35, gap: int = 10):
+    """Fragments of one person (the per-frame association may split a person into two partial
+    camera sets, or lose them for a few frames) merged: tracks whose points are within ``dist``
+    [m] (median over shared frames, or end to start across a gap of <= ``gap`` frames).
+    Returns a list of persons, each a dict frame -> list of hypotheses."""
+    persons = [{f: [h] for f, h in t.items()} for t in tracks]
+
+    def close(a, b):
+        shared = sorted(set(a) & set(b))
+        if shared:
+            d = [np.linalg.norm(np.mean([h[2] for h in a[f]], 0) - np.mean([h[2] for h in b[f]], 0)) for f in shared]
+            return np.median(d) < dist
+        first, second = (a, b) if max(a) < min(b) else (b, a)
+        if min(second) - max(first) > gap:
+            return False
+        pa = np.mean([h[2] for h in first[max(first)]], 0)
+        pb = np.mean([h[2] for h in second[min(second)]], 0)
+        return np.linalg.norm(pa - pb) < dist
+
+    merged = True
+    while merged:
+        merged = False
+        for i, j in itertools.combinations(range(len(persons)), 2):
+            if close(persons[i], persons[j]):
+                for f, hs in persons[j].items():
+                    persons[i].setdefault(f, []).extend(hs)
+                persons.pop(j)
+                merged = True
+                break
+    return persons
+
+
+def select_detections(cams, uv, conf, person, max_frac: float = 0.2):
+    """The detection of ``person`` in every camera and frame: its triangulated centre points
+    (interpolated over frames it was not associated in) projected into each camera, and the
+    detection whose centre points lie nearest (median, under ``max_frac`` of the detection's
+    height). Returns choice (F, C), -1 where none."""
+    C, F = uv.shape[:2]
+    track = np.full((F, 4, 3), np.nan)
+    for f, hs in person.items():
+        best = min(hs, key=lambda h: (-np.sum(h[0] >= 0), h[1]))
+        track[f] = best[3]
+    t = np.arange(F)
+    for k in range(4):
+        for a in range(3):
+            good = np.isfinite(track[:, k, a])
+            if good.sum() >= 2:
+                track[~good, k, a] = np.interp(t[~good], t[good], track[good, k, a])
+    choice = np.full((F, C), -1)
+    for f in range(F):
+        for c in range(C):
+            proj = cams[c].project(track[f])
+            best, best_d = -1, np.inf
+            for p in range(uv.shape[2]):
+                if conf[c, f, p].max() == 0:
+                    continue
+                cp, ok = centre_points(uv[c, f, p], conf[c, f, p])
+                ok &= np.isfinite(proj[:, 0])
+                if ok.sum() < 2:
+                    continue
+                d = np.median(np.linalg.norm(cp[ok] - proj[ok], axis=1))
+                good = uv[c, f, p][conf[c, f, p] >= VIS_MIN]
+                tall = np.ptp(good[:, 1]) if len(good) >= 2 else 0.0
+                if d < max_frac * tall and d < best_d:
+                    best, best_d = p, d
+            choice[f, c] = best
+    return choice
 
 
 def stature_estimate(joints: np.ndarray) -> dict:
@@ -584,7 +657,9 @@ def write_recording(args, cams, ref, gt_rows, order):
     with open(out / "ground_truth.csv", "w") as fh:
         fh.write("t,x,y,z,height,cx,cy,cz\n")
         for i in range(n):
-            fh.write(f"{i / FPS:.6f}," + ",".join(f"{v:.6f}" for v in gt_rows[args.start + i]) + "\n")
+            row = gt_rows[args.start + i]
+            if np.all(np.isfinite(row)):
+                fh.write(f"{i / FPS:.6f}," + ",".join(f"{v:.6f}" for v in row) + "\n")
     return np.array(which), np.array(Ks)
 
 
@@ -622,22 +697,26 @@ def main(argv=None):
     uv, conf = to_joints(lm, vis, cams)
     C, F = uv.shape[:2]
 
-    # Association and tracks.
+    # Association, tracks, persons.
     per_frame = [associate(cams, uv[:, f], conf[:, f], args.assoc_px) for f in range(F)]
-    tracks = track_people(per_frame)
-    tracks = [t for t in tracks if len(t) >= 5]
-    log(f"tracks (>= 5 frames): {len(tracks)}")
+    persons = [p for p in merge_tracks(track_people(per_frame)) if len(p) >= 5]
+    log(f"people (associated in >= 5 frames): {len(persons)}")
     summary = []
-    for k, tr in enumerate(tracks):
-        full = sum(np.all(v[0] >= 0) for v in tr.values())
-        med = float(np.median([v[1] for v in tr.values()]))
-        X = np.array([v[2] for v in tr.values()])
-        summary.append((full, -med, k))
-        log(f"  track {k}: frames {min(tr)}-{max(tr)} ({len(tr)}), with all {C} cameras {full}, "
-            f"torso RMS median {med:.1f} px, mean torso point {np.round(X.mean(0), 2)}")
+    for k, person in enumerate(persons):
+        full = sum(len({c for h in hs for c in np.nonzero(h[0] >= 0)[0]}) == C for hs in person.values())
+        four = [h[1] for hs in person.values() for h in hs if np.all(h[0] >= 0)]
+        rms = [h[1] for hs in person.values() for h in hs]
+        X = np.array([h[2] for hs in person.values() for h in hs])
+        summary.append((full, -float(np.median(four)) if four else -np.inf, k))
+        log(f"  person {k}: frames {min(person)}-{max(person)} ({len(person)}), seen by all {C} cameras in "
+            f"{full}, RMS median {np.median(rms):.1f} px (with all {C} cameras: "
+            f"{np.median(four) if four else float('nan'):.1f} px), mean centre {np.round(X.mean(0), 2)}")
     ref_k = max(summary)[2]
-    ref_track = tracks[ref_k]
-    log(f"reference person: track {ref_k} (most frames seen by all cameras, then lowest error)")
+    choice_fc = select_detections(cams, uv, conf, persons[ref_k])
+    ref_track = {f: (choice_fc[f], None, None) for f in range(F) if np.sum(choice_fc[f] >= 0) >= 2}
+    log(f"reference person: person {ref_k} (the most frames seen consistently by all {C} cameras, then the "
+        f"lowest {C}-camera RMS); detections selected by projection: "
+        + ", ".join(f"{cams[c].name} {np.sum(choice_fc[:, c] >= 0)}" for c in range(C)) + f" of {F} frames")
 
     # Per-joint gated triangulation of the reference person.
     joints = np.full((F, sk.NUM_JOINTS, 3), np.nan)
@@ -652,6 +731,18 @@ def main(argv=None):
             if choice[c] >= 0:
                 dropped += int(np.sum(conf[c, f, choice[c]] >= VIS_MIN)) - int(np.isfinite(errors[f, :, c]).sum())
     log(f"reference person: {len(ref_track)} frames; views with left/right swapped back: {swaps}")
+    # A joint no 2 views agree on within the gate is retried with twice the gate (e.g. an arm
+    # BlazePose places loosely in every view); those joints are counted, their errors reported.
+    loose = 0
+    for f, (choice, _, _) in ref_track.items():
+        missing = ~np.isfinite(joints[f, :, 0])
+        if missing.any():
+            X, E, _ = triangulate_person(cams, uv[:, f], conf[:, f], choice, 2 * args.gate_px)
+            redo = missing & np.isfinite(X[:, 0])
+            joints[f, redo], errors[f, redo] = X[redo], E[redo]
+            nviews[f, redo] = np.isfinite(E[redo]).sum(axis=1)
+            loose += int(redo.sum())
+    log(f"joints triangulated only with the {2 * args.gate_px:.0f} px gate: {loose}")
     e = errors[np.isfinite(errors)]
     log(f"triangulation: {np.isfinite(joints[..., 0]).sum()} joint-frames of {F * sk.NUM_JOINTS}; "
         f"reprojection error median {np.median(e):.2f} px, mean {e.mean():.2f}, p90 {np.percentile(e, 90):.2f}, "
@@ -668,20 +759,30 @@ def main(argv=None):
         f"lowest foot {np.nanmin(z[:, [10, 13]]):.3f} m")
     st = stature_estimate(joints)
     log("stature: " + ", ".join(f"{k} {v:.3f}" for k, v in st.items()) + " m")
-    height = st["upright"]
+    height = st["chain"]
 
-    # Fill per-joint gaps in time (centroid only), pelvis from both hips.
+    # A joint missing (gated out) in a few frames is interpolated in time over gaps of at most
+    # MAX_FILL frames; frames still missing a joint get no ground-truth row.
     filled = joints.copy()
     t = np.arange(F)
     for j in range(sk.NUM_JOINTS):
-        for a in range(3):
-            good = np.isfinite(filled[:, j, a])
-            if good.sum() >= 2:
-                filled[~good, j, a] = np.interp(t[~good], t[good], filled[good, j, a])
-    pelvis = sk.mid_hip(joints)
+        good = np.isfinite(joints[:, j, 0])
+        if good.sum() < 2:
+            continue
+        idx = np.nonzero(good)[0]
+        for f in np.nonzero(~good)[0]:
+            before, after = idx[idx < f], idx[idx > f]
+            if before.size and after.size and after[0] - before[-1] - 1 <= MAX_FILL:
+                for a in range(3):
+                    filled[f, j, a] = np.interp(f, t[good], joints[good, j, a])
+    pelvis = sk.mid_hip(filled)
     centroid = filled.mean(axis=1)
     gt_rows = np.column_stack([pelvis, np.full(F, height), centroid])
-    np.savez_compressed(out / "reference.npz", joints=joints, errors=errors, nviews=nviews,
+    known = np.all(np.isfinite(gt_rows), axis=1)
+    log(f"ground truth: {known.sum()} of {F} frames (joints interpolated over gaps <= {MAX_FILL} frames: "
+        f"{int(np.isfinite(filled[..., 0]).sum() - np.isfinite(joints[..., 0]).sum())} joint-frames; "
+        f"height = the chain stature {height:.3f} m)")
+    np.savez_compressed(out / "reference.npz", joints=joints, filled=filled, errors=errors, nviews=nviews,
                         height=height, **{f"stature_{k}": v for k, v in st.items()})
 
     # Virtual camera.
@@ -746,10 +847,16 @@ def write_source(out, args, cams, order, st, e, ref_k):
   joint triangulated by DLT from the views where it is visible (visibility >= 0.5), views
   reprojecting > {args.gate_px:.0f} px dropped and re-solved. Reprojection error of the used views: median
   {np.median(e):.2f} px, p90 {np.percentile(e, 90):.2f} px. pelvis = mid-hip; centroid = mean of the 14 joints;
-  height = {st["upright"]:.3f} m = the largest (crown z - lower ankle z) over the frames / (1 - 0.039)
-  (the subject lunges and dances, so this is a lower bound if he never stands straight; the
-  bone-chain estimate is {st["chain"]:.3f} m). This is a BlazePose-derived reference, not marker mocap:
-  its own error is a few cm.
+  height = {st["chain"]:.3f} m: the "chain" stature, median over frames of crown -> mid-shoulder +
+  mid-shoulder -> mid-hip + thigh + shank, over (1 - 0.039) (skeleton.ANKLE_HEIGHT_FRACTION: the
+  chain ends at the ankles). It does not depend on the pose, nor on where BlazePose puts the hip
+  joints along the chain; the crown is BlazePose's estimate. The subject walks and lunges on a
+  treadmill and never stands straight: the largest crown-to-lower-ankle span gives only a lower
+  bound, {st["upright"]:.3f} m. Joints gated out in <= 6 consecutive frames are interpolated in time;
+  frames still missing a joint have no ground-truth row. This is a BlazePose-derived reference,
+  not marker mocap: expect a few cm of error in it.
+* Scene: the floor is at z ~ 0 (the other, CG, woman's ankles triangulate at z ~ 0.07 m); the man
+  walks on a treadmill whose belt is ~ 0.09 m above the floor (his supporting ankle at z ~ 0.16 m).
 * The person rule: every cross-view association is tracked in 3D; the reference is the track seen
   by all 4 cameras in the most frames, ties broken by the lowest median torso reprojection error
   (track {ref_k}). It is the real man on the treadmill (checked visually); the other people are a CG

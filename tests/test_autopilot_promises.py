@@ -131,8 +131,8 @@ def test_a_loop_behind_real_time_brakes_to_a_hold_not_a_stale_plan(cleanup):  # 
 def test_a_stalled_loop_restarts_the_targets_at_the_vehicle_without_a_jump_back(cleanup):  # noqa: F811
     # A plan cruising east; at t = 2 s the whole loop stops for 2 s (as a process stopped by the
     # system would; the link thread goes on and, 0.3 s after the last target, tells the vehicle
-    # to stop). The first target after the stall starts where the vehicle is, not where the old
-    # target was heading, and not behind it.
+    # to stop). The first target after the stall goes on from the link's last one, the stop point
+    # the vehicle braked to: not where the old target was heading, and not behind it.
     rig = _rig_with_sleeper(cleanup, make_setpoint([30.0, 0.0, 3.0]), _Sleeper(0.05, 2.0, 2.0, once=True))
     emu = _emulator(cleanup, rig.port, position_ned=(0, 0, -3), armed=True)
     rig.run(4.0)
@@ -146,9 +146,9 @@ def test_a_stalled_loop_restarts_the_targets_at_the_vehicle_without_a_jump_back(
     first_stop = next(i for i, t in enumerate(targets) if t["type_mask"])
     last_before, stop = targets[first_stop - 1], targets[first_stop]
     restart = next(t for t in targets[first_stop:] if not t["type_mask"])
-    # (NED: east is y.) The restart is at the vehicle, which braked to the stop point: neither at
-    # the old plan's position 2 s on (2.3 m further) nor behind the last target.
-    assert abs(restart["y"] - stop["y"]) < 0.3, (restart, stop)
+    # (NED: east is y.) The restart is at the stop point (one step from rest: under 1 cm on):
+    # neither at the old plan's position 2 s on (2.3 m further) nor behind the last target.
+    assert 0.0 <= restart["y"] - stop["y"] < 0.01, (restart, stop)
     assert restart["y"] >= last_before["y"] - 0.05
 
 

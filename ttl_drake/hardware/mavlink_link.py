@@ -174,6 +174,8 @@ class LinkSnapshot:
     # "failed: ..." (set_intents' params); their values before we set them.
     params: Mapping[str, str] = field(default_factory=dict)
     params_original: Mapping[str, float] = field(default_factory=dict)
+    # The last position target sent: (time.monotonic, p, v, a) in W, None before the first.
+    last_sent: tuple | None = None
 
     @property
     def params_confirmed(self) -> bool:
@@ -578,6 +580,7 @@ class MavlinkLink:
                 counters=dict(self._counters),
                 params=dict(self._params_state),
                 params_original=dict(self._params_original),
+                last_sent=self._stream_log[-1] if self._stream_log else None,
             )
 
     def wait_for(self, predicate: Callable[[LinkSnapshot], bool], timeout: float) -> LinkSnapshot | None:

@@ -170,6 +170,26 @@ def on_ground(snap: LinkSnapshot, z: float) -> bool:
     return z < _LANDED_HEIGHT
 
 
+# After a stall, the targets go on from the link's last one when the vehicle is within this of it
+# (it was following them), else from the vehicle's measured state [m].
+RESTART_NEAR = 1.0
+
+
+def _restart_target(snap: LinkSnapshot, measured, last: SafeTarget | None, period: float):
+    """Where the targets go on after a stall: (previous target, step, what the note says)."""
+    sent = snap.last_sent
+    if (
+        sent is not None
+        and np.all(np.isfinite(measured))
+        and np.linalg.norm(sent[1] - measured) <= RESTART_NEAR
+    ):
+        t_sent, p, v, a = sent
+        yaw = last.yaw if last is not None else 0.0
+        step = min(max(snap.time - t_sent, 0.0), period)
+        return SafeTarget(np.array(p), np.array(v), np.array(a), yaw), step, "from the link's last target"
+    return None, period, "from the measured state"
+
+
 def supervise(
     sup: Supervision,
     snap: LinkSnapshot,
@@ -213,6 +233,12 @@ def supervise(
     since = period if math.isnan(sup.last_update) else max(now - sup.last_update, 0.0)
     stalled = since > LINK_TARGET_HOLD_TIME
     dt = period if stalled else since
+    # The target the vehicle has: ours, which the link extrapolated for `since`; after a stall the
+    # link's own last one (its stop point, or a late extrapolation), from which the targets go on
+    # (restarting at the measured state instead jumped 0.23 m back behind a PX4 climbing 1.1 m/s).
+    previous_target, restart = sup.target, ""
+    if stalled:
+        previous_target, dt, restart = _restart_target(snap, tele.state[0:3], sup.target, period)
     # How far the diagram's clock, and so the plan's sample, is behind real time: what the wall
     # clock moved beyond the diagram's, summed (ttl-drake fly moves the diagram's clock to real
     # time between steps, which brings it back to zero; a simulator that cannot keep up lets it
@@ -365,7 +391,7 @@ def supervise(
             hover[2] = max(hover[2], spec.takeoff_altitude)
         sp = np.zeros(SETPOINT_SIZE)
         sp[SETPOINT_POSITION], sp[SETPOINT_YAW] = hover, yaw
-        return limit_setpoint(sp, sup.target, current, yaw, limits, dt, subject, velocity)
+        return limit_setpoint(sp, previous_target, current, yaw, limits, dt, subject, velocity)
 
     wanted: dict[str, float] = {}
     if s.phase == "engaging":
@@ -423,10 +449,10 @@ def supervise(
         else:
             s = dataclasses.replace(s, reason="; ".join(reasons) or "engaging")
     if s.phase == "engaged":
-        previous = sup.target if sup.phase in ("engaging", "engaged") and not stalled else None
+        previous = previous_target if sup.phase in ("engaging", "engaged") else None
         note = ""
         if stalled and sup.phase == "engaged":
-            note = f"loop stalled for {since:.2f} s: targets restart from the measured state"
+            note = f"loop stalled for {since:.2f} s: targets restart {restart}"
             s = dataclasses.replace(s, stalls=sup.stalls + 1)
         if behind:
             # A NaN position brakes the carrot to rest where it is (limit_setpoint's hold).
