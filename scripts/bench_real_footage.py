@@ -120,7 +120,9 @@ def table(name: str, r: dict, held_out: bool) -> list[bool]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("recordings", nargs="+", type=Path, help="recording folders with ground_truth.csv")
     parser.add_argument("--out", type=Path, default=Path("runs/bench_real_footage"), help="output folder")
     parser.add_argument("--held-out", action="append", default=[], help="a recording name kept out of tuning")
@@ -147,7 +149,8 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(results, indent=2))
     missed = checks.count(False)
-    print(f"\n{len(checks) - missed} of {len(checks)} figures meet their targets; results: {args.out / 'results.json'}")
+    results_file = args.out / "results.json"
+    print(f"\n{len(checks) - missed} of {len(checks)} figures meet their targets; results: {results_file}")
     return 1 if missed else 0
 
 

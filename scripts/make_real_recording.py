@@ -67,7 +67,6 @@ from ttl_drake.perception.blazepose import BlazePose
 from ttl_drake.perception.detector import (
     BlazePoseFrameDetector,
     blazepose_to_joints,
-    crop_window_around,
     landmark_box,
     square_window,
 )
@@ -137,8 +136,11 @@ def read_qca(path: Path, distortion_units: float = 64.0) -> list[Camera]:
         left, top = float(fov.get("left")), float(fov.get("top"))
         w = int(float(fov.get("right")) - left + 1)
         h = int(float(fov.get("bottom")) - top + 1)
-        i = tag.find("intrinsic")
-        g = lambda k: float(i.get(k))  # noqa: E731
+        intrinsic = tag.find("intrinsic")
+
+        def g(k, intrinsic=intrinsic):
+            return float(intrinsic.get(k))
+
         K = np.array(
             [
                 [g("focalLengthU") / 64, 0.0, g("centerPointU") / 64 - left],
@@ -146,7 +148,17 @@ def read_qca(path: Path, distortion_units: float = 64.0) -> list[Camera]:
                 [0.0, 0.0, 1.0],
             ]
         )
-        D = np.array([g(k) for k in ("radialDistortion1", "radialDistortion2", "tangentalDistortion1", "tangentalDistortion2")])
+        D = np.array(
+            [
+                g(k)
+                for k in (
+                    "radialDistortion1",
+                    "radialDistortion2",
+                    "tangentalDistortion1",
+                    "tangentalDistortion2",
+                )
+            ]
+        )
         D = D / distortion_units
         t = tag.find("transform")
         M = np.array([[float(t.get(f"r{a}{b}")) for b in "123"] for a in "123"])
@@ -257,7 +269,7 @@ def prompted_video(video: Path, detector, prompts: dict, lm: np.ndarray, vis: np
     return added
 
 
-def projected_prompt(cam: "Camera", joints: np.ndarray, size: tuple[int, int]):
+def projected_prompt(cam: Camera, joints: np.ndarray, size: tuple[int, int]):
     """A person's (14, 3) world joints seen by ``cam`` (distorted pixels) as a BlazePose box and
     region (hip centre and a scale point above it enclosing the body), or None if off-image."""
     ok = np.all(np.isfinite(joints), axis=1)
@@ -405,7 +417,9 @@ def triangulate_person(cams, uv_f, conf_f, choice, gate: float):
             proj = cams[c].project(X)
             mine = uv_f[c, choice[c]]
             good = conf_f[c, choice[c]] >= VIS_MIN
-            straight = [np.linalg.norm(proj[j] - mine[j]) for j in lateral if good[j] and np.isfinite(proj[j, 0])]
+            straight = [
+                np.linalg.norm(proj[j] - mine[j]) for j in lateral if good[j] and np.isfinite(proj[j, 0])
+            ]
             crossed = [
                 np.linalg.norm(proj[swap_of[j]] - mine[j])
                 for j in lateral
@@ -514,7 +528,10 @@ def merge_tracks(tracks, dist: float = 0.35, gap: int = 10):
     def close(a, b):
         shared = sorted(set(a) & set(b))
         if shared:
-            d = [np.linalg.norm(np.mean([h[2] for h in a[f]], 0) - np.mean([h[2] for h in b[f]], 0)) for f in shared]
+            d = [
+                np.linalg.norm(np.mean([h[2] for h in a[f]], 0) - np.mean([h[2] for h in b[f]], 0))
+                for f in shared
+            ]
             return np.median(d) < dist
         first, second = (a, b) if max(a) < min(b) else (b, a)
         if min(second) - max(first) > gap:
@@ -642,9 +659,7 @@ def write_recording(args, cams, ref, gt_rows, order):
         cv2.imwrite(str(frames_dir / f"{i:06d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 92])
         X_WC = RigidTransform(RotationMatrix(cam.R_CW.T), cam.p_WC)
         q = X_WC.rotation().ToQuaternion()
-        rows.append(
-            [i, i / FPS, *cam.p_WC, q.w(), q.x(), q.y(), q.z(), K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
-        )
+        rows.append([i, i / FPS, *cam.p_WC, q.w(), q.x(), q.y(), q.z(), K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
         which.append(c)
         Ks.append(K)
     K0 = Ks[0]
@@ -675,7 +690,9 @@ def main(argv=None):
     ap.add_argument("--gate-px", type=float, default=15.0, help="triangulation reprojection gate [px]")
     ap.add_argument("--assoc-px", type=float, default=40.0, help="cross-view association gate [px]")
     ap.add_argument("--threads", type=int, default=2, help="torch threads for BlazePose")
-    ap.add_argument("--detections", default=None, help="detections.npz to reuse (default: OUT/detections.npz)")
+    ap.add_argument(
+        "--detections", default=None, help="detections.npz to reuse (default: OUT/detections.npz)"
+    )
     args = ap.parse_args(argv)
     demo, out = Path(args.demo), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -683,8 +700,11 @@ def main(argv=None):
     log("cameras (world z up, metres):")
     for c in cams:
         axis = c.R_CW[2]
-        log(f"  {c.name}: centre {np.round(c.p_WC, 3)}, optical axis {np.round(axis, 3)}, "
-            f"f {c.K[0, 0]:.1f}/{c.K[1, 1]:.1f} px, c ({c.K[0, 2]:.1f}, {c.K[1, 2]:.1f}), D {np.round(c.D, 6)}")
+        log(
+            f"  {c.name}: centre {np.round(c.p_WC, 3)}, optical axis {np.round(axis, 3)}, "
+            f"f {c.K[0, 0]:.1f}/{c.K[1, 1]:.1f} px, c ({c.K[0, 2]:.1f}, {c.K[1, 2]:.1f}), "
+            f"D {np.round(c.D, 6)}"
+        )
     cap = cv2.VideoCapture(str(demo / "videos" / f"{cams[0].name}.mp4"))
     n_src = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     cap.release()
@@ -708,15 +728,20 @@ def main(argv=None):
         rms = [h[1] for hs in person.values() for h in hs]
         X = np.array([h[2] for hs in person.values() for h in hs])
         summary.append((full, -float(np.median(four)) if four else -np.inf, k))
-        log(f"  person {k}: frames {min(person)}-{max(person)} ({len(person)}), seen by all {C} cameras in "
+        log(
+            f"  person {k}: frames {min(person)}-{max(person)} ({len(person)}), seen by all {C} cameras in "
             f"{full}, RMS median {np.median(rms):.1f} px (with all {C} cameras: "
-            f"{np.median(four) if four else float('nan'):.1f} px), mean centre {np.round(X.mean(0), 2)}")
+            f"{np.median(four) if four else float('nan'):.1f} px), mean centre {np.round(X.mean(0), 2)}"
+        )
     ref_k = max(summary)[2]
     choice_fc = select_detections(cams, uv, conf, persons[ref_k])
     ref_track = {f: (choice_fc[f], None, None) for f in range(F) if np.sum(choice_fc[f] >= 0) >= 2}
-    log(f"reference person: person {ref_k} (the most frames seen consistently by all {C} cameras, then the "
+    log(
+        f"reference person: person {ref_k} (the most frames seen consistently by all {C} cameras, then the "
         f"lowest {C}-camera RMS); detections selected by projection: "
-        + ", ".join(f"{cams[c].name} {np.sum(choice_fc[:, c] >= 0)}" for c in range(C)) + f" of {F} frames")
+        + ", ".join(f"{cams[c].name} {np.sum(choice_fc[:, c] >= 0)}" for c in range(C))
+        + f" of {F} frames"
+    )
 
     # Per-joint gated triangulation of the reference person.
     joints = np.full((F, sk.NUM_JOINTS, 3), np.nan)
@@ -729,7 +754,9 @@ def main(argv=None):
         swaps += swapped.sum()
         for c in range(C):
             if choice[c] >= 0:
-                dropped += int(np.sum(conf[c, f, choice[c]] >= VIS_MIN)) - int(np.isfinite(errors[f, :, c]).sum())
+                dropped += int(np.sum(conf[c, f, choice[c]] >= VIS_MIN)) - int(
+                    np.isfinite(errors[f, :, c]).sum()
+                )
     log(f"reference person: {len(ref_track)} frames; views with left/right swapped back: {swaps}")
     # A joint no 2 views agree on within the gate is retried with twice the gate (e.g. an arm
     # BlazePose places loosely in every view); those joints are counted, their errors reported.
@@ -744,19 +771,26 @@ def main(argv=None):
             loose += int(redo.sum())
     log(f"joints triangulated only with the {2 * args.gate_px:.0f} px gate: {loose}")
     e = errors[np.isfinite(errors)]
-    log(f"triangulation: {np.isfinite(joints[..., 0]).sum()} joint-frames of {F * sk.NUM_JOINTS}; "
-        f"reprojection error median {np.median(e):.2f} px, mean {e.mean():.2f}, p90 {np.percentile(e, 90):.2f}, "
+    log(
+        f"triangulation: {np.isfinite(joints[..., 0]).sum()} joint-frames of {F * sk.NUM_JOINTS}; "
+        f"reprojection error median {np.median(e):.2f} px, mean {e.mean():.2f}, "
+        f"p90 {np.percentile(e, 90):.2f}, "
         f"max {e.max():.2f}; views dropped by the {args.gate_px:.0f} px gate: {dropped}; "
-        f"views per joint: mean {nviews[nviews > 0].mean():.2f}")
+        f"views per joint: mean {nviews[nviews > 0].mean():.2f}"
+    )
     for j, name in enumerate(sk.JOINT_NAMES):
         ej = errors[:, j][np.isfinite(errors[:, j])]
         if ej.size:
-            log(f"  {name:15s} median {np.median(ej):5.2f} px  p90 {np.percentile(ej, 90):5.2f}  "
-                f"frames {np.isfinite(joints[:, j, 0]).sum()}")
+            log(
+                f"  {name:15s} median {np.median(ej):5.2f} px  p90 {np.percentile(ej, 90):5.2f}  "
+                f"frames {np.isfinite(joints[:, j, 0]).sum()}"
+            )
     z = joints[..., 2]
-    log(f"heights (z, median over frames): head {np.nanmedian(z[:, 0]):.3f}, "
+    log(
+        f"heights (z, median over frames): head {np.nanmedian(z[:, 0]):.3f}, "
         f"hips {np.nanmedian(z[:, HIPS]):.3f}, feet {np.nanmedian(z[:, [10, 13]]):.3f}, "
-        f"lowest foot {np.nanmin(z[:, [10, 13]]):.3f} m")
+        f"lowest foot {np.nanmin(z[:, [10, 13]]):.3f} m"
+    )
     st = stature_estimate(joints)
     log("stature: " + ", ".join(f"{k} {v:.3f}" for k, v in st.items()) + " m")
     height = st["chain"]
@@ -779,11 +813,20 @@ def main(argv=None):
     centroid = filled.mean(axis=1)
     gt_rows = np.column_stack([pelvis, np.full(F, height), centroid])
     known = np.all(np.isfinite(gt_rows), axis=1)
-    log(f"ground truth: {known.sum()} of {F} frames (joints interpolated over gaps <= {MAX_FILL} frames: "
+    log(
+        f"ground truth: {known.sum()} of {F} frames (joints interpolated over gaps <= {MAX_FILL} frames: "
         f"{int(np.isfinite(filled[..., 0]).sum() - np.isfinite(joints[..., 0]).sum())} joint-frames; "
-        f"height = the chain stature {height:.3f} m)")
-    np.savez_compressed(out / "reference.npz", joints=joints, filled=filled, errors=errors, nviews=nviews,
-                        height=height, **{f"stature_{k}": v for k, v in st.items()})
+        f"height = the chain stature {height:.3f} m)"
+    )
+    np.savez_compressed(
+        out / "reference.npz",
+        joints=joints,
+        filled=filled,
+        errors=errors,
+        nviews=nviews,
+        height=height,
+        **{f"stature_{k}": v for k, v in st.items()},
+    )
 
     # Virtual camera.
     centre = np.nanmean(pelvis, axis=0)
@@ -796,7 +839,7 @@ def main(argv=None):
     if args.start < 0 or args.start + args.frames > F or args.frames < 2:
         raise SystemExit(f"--start {args.start} --frames {args.frames} outside 0..{F}")
     log("camera order: " + " -> ".join(cams[c].name for c in order))
-    for a, b in zip(order, order[1:] + order[:1]):
+    for a, b in zip(order, order[1:] + order[:1], strict=False):
         d = np.linalg.norm(cams[a].p_WC - cams[b].p_WC)
         va, vb = cams[a].p_WC[:2] - centre[:2], cams[b].p_WC[:2] - centre[:2]
         ang = np.degrees(np.arccos(np.dot(va, vb) / np.linalg.norm(va) / np.linalg.norm(vb)))
@@ -822,8 +865,10 @@ def main(argv=None):
         errs.append(np.linalg.norm(px - det[:2]) / s)
     errs = np.array(errs)
     if errs.size:
-        log(f"check: triangulated pelvis projected with poses.csv vs detected mid-hip in {errs.size} frames: "
-            f"median {np.median(errs):.1f} px, max {errs.max():.1f} px (full-size pixels)")
+        log(
+            f"check: triangulated pelvis projected with poses.csv vs detected mid-hip in {errs.size} frames: "
+            f"median {np.median(errs):.1f} px, max {errs.max():.1f} px (full-size pixels)"
+        )
     write_source(out, args, cams, order, st, e, ref_k)
     return 0
 
@@ -845,8 +890,9 @@ def write_source(out, args, cams, order, st, e, ref_k):
   +x right, +y down).
 * Reference (ground_truth.csv): BlazePose (ttl_drake's detector) in all 4 views, undistorted, each
   joint triangulated by DLT from the views where it is visible (visibility >= 0.5), views
-  reprojecting > {args.gate_px:.0f} px dropped and re-solved. Reprojection error of the used views: median
-  {np.median(e):.2f} px, p90 {np.percentile(e, 90):.2f} px. pelvis = mid-hip; centroid = mean of the 14 joints;
+  reprojecting > {args.gate_px:.0f} px dropped and re-solved. Reprojection error of the used views:
+  median {np.median(e):.2f} px, p90 {np.percentile(e, 90):.2f} px. pelvis = mid-hip; centroid = mean
+  of the 14 joints;
   height = {st["chain"]:.3f} m: the "chain" stature, median over frames of crown -> mid-shoulder +
   mid-shoulder -> mid-hip + thigh + shank, over (1 - 0.039) (skeleton.ANKLE_HEIGHT_FRACTION: the
   chain ends at the ankles). It does not depend on the pose, nor on where BlazePose puts the hip

@@ -495,7 +495,13 @@ def _measure(obs: Observer, link: MavlinkLink, summary: dict, scenario, events: 
         result["mode_while_cut"] = events.get("mode_while_cut")
         if "restored_at" in events:
             restored = events["restored_at"]
-            result["modes_after_restore"] = [(m, a) for ti, m, a in obs.modes if ti > restored]
+            # Each mode change with the landed state the autopilot reported just before it
+            # (EXTENDED_SYS_STATE; 1 on the ground), as PX4 shows OFFBOARD again once landed.
+            def landed_at(ti):
+                before = [state for tl, state in obs.landed if tl <= ti]
+                return before[-1] if before else 0
+
+            result["modes_after_restore"] = [(m, a, landed_at(ti)) for ti, m, a in obs.modes if ti > restored]
             result["final_mode"] = obs.mode()
             # What our link asked of the vehicle once it was back (its own event log).
             result["our_requests_after_restore"] = [

@@ -311,12 +311,13 @@ def test_a_late_update_is_taken_on_to_real_time_a_stale_one_brakes_and_a_stall_r
     late = _step(sup, _snap(2.0 + 0.15), spec, far)
     assert late.target.position[0] - sup.target.position[0] == pytest.approx(0.15 * v, abs=2e-3)
     assert late.loop_lag == pytest.approx(0.1) and late.caught_up_updates == 1 and not late.behind
-    # Another 0.15 s for one period: 0.2 s behind, beyond CATCH_UP_TIME, the plan is stale: the
-    # carrot brakes, at most v x 0.15 s on and no less than braking at 2.5 m/s^2 all the way allows
-    # (0.15 - 2.5 x 0.15^2 / 2 = 0.122 m).
-    stale = _step(late, _snap(2.0 + 0.3), spec, far)
+    # Another 0.28 s for one period: 0.33 s behind, beyond CATCH_UP_TIME (the 0.3 s the link
+    # extrapolates a target), the plan is stale: the carrot brakes, at most v x 0.28 s on and no
+    # less than braking at 2.5 m/s^2 all the way allows (0.28 - 2.5 x 0.28^2 / 2 = 0.182 m).
+    stale = _step(late, _snap(2.15 + 0.28), spec, far)
     step = stale.target.position[0] - late.target.position[0]
-    assert 0.15 * v - 0.5 * 2.5 * 0.15**2 - 2e-3 <= step <= 0.15 * v + 1e-9
+    assert 0.28 * v - 0.5 * 2.5 * 0.28**2 - 2e-3 <= step <= 0.28 * v + 1e-9
+    assert stale.loop_lag == pytest.approx(0.33)
     assert stale.behind and stale.behind_updates == 1 and "behind real time: braking" in stale.last_note
     assert stale.target.velocity[0] < v - 0.1
     assert late.stalls == 0

@@ -80,12 +80,15 @@ def test_link_loss_is_detected_within_a_second(autopilot, tmp_path):
     assert r["summary_outcome"]["link_lost"] and r["exit_code"] != 0
     if autopilot == "px4":
         # PX4 decided for itself while the link was cut (its RTL); back, we asked for nothing, and
-        # it was never in our modes again while armed (after landing and disarming, PX4 shows the
-        # user's last intended mode, OFFBOARD, by itself).
+        # it was never in our modes again while armed in the air (once its RTL has landed, PX4
+        # shows the user's last intended mode, OFFBOARD, by itself, armed until it disarms).
         assert r["mode_while_cut"] not in ("OFFBOARD", "AUTO.LOITER"), r["modes"]
         assert r["our_requests_after_restore"] == [], r
+        on_ground = 1  # MAV_LANDED_STATE_ON_GROUND
         assert not [
-            m for m, armed in r["modes_after_restore"] if armed and m in ("OFFBOARD", "AUTO.LOITER")
+            m
+            for m, armed, landed in r["modes_after_restore"]
+            if armed and landed != on_ground and m in ("OFFBOARD", "AUTO.LOITER")
         ], r
 
 

@@ -34,6 +34,7 @@ from pydrake.systems.analysis import InitializeParams, Simulator
 
 from ttl_drake.errors import EXIT_FLIGHT_ENDED_BADLY, EXIT_NO_TELEMETRY  # noqa: F401 (the fly API)
 from ttl_drake.hardware.config import MavlinkVehicle
+from ttl_drake.localization.localizer import refused_fixes_summary
 from ttl_drake.scenario import Scenario, ScenarioError, ValidateScenario
 
 _PHASES = ("connecting", "engaging", "engaged", "hold")
@@ -333,6 +334,8 @@ def _summary(hw, signals, snap, wall: float, start: float, summary_skips=()) -> 
         "max_speed_m_s": float(np.nanmax(np.linalg.norm(state[:, 6:9], axis=1))) if len(state) else None,
         "localized_fraction": float(localized.mean()) if len(localized) else 0.0,
         "height_estimate_m": float(loc[localized][-1, 3]) if localized.any() else None,
+        # Fixes that could not be a person (localizer.implausible_fix), never handed on.
+        "refused_fixes": refused_fixes_summary(hw.diagram.GetSubsystemByName("subject_localizer")),
         "distance_flown_m": float(np.nansum(np.linalg.norm(np.diff(state[:, :3], axis=0), axis=1)))
         if len(state) > 1
         else 0.0,

@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from ttl_drake import skeleton as sk
 from ttl_drake.diagrams import MakeSimDiagram, SimDiagram
-from ttl_drake.localization.localizer import LocalizationStatus
+from ttl_drake.localization.localizer import LocalizationStatus, refused_fixes_summary
 from ttl_drake.localization.subject_filter import (
     STATE_ACCEPTED,
     STATE_POSITION_STD,
@@ -296,11 +296,6 @@ def planning_responses(s: dict[str, np.ndarray]) -> list[dict]:
     return out
 
 
-def _refused_fixes(localizer) -> dict:
-    refused = localizer.refused_fixes
-    return {"count": len(refused), "first": [[round(t, 2), why] for t, why in refused[:5]]}
-
-
 def summarize(sim: SimDiagram, s: dict[str, np.ndarray], wall_seconds: float) -> dict:
     scenario = sim.scenario
     state, setpoint = s["vehicle_state"], s["setpoint"]
@@ -361,7 +356,7 @@ def summarize(sim: SimDiagram, s: dict[str, np.ndarray], wall_seconds: float) ->
         "localization": {
             **_localization_summary(s, sim.scenario.subject.height),
             # Fixes that could not be a person (localizer.implausible_fix), never handed on.
-            "refused_fixes": _refused_fixes(sim.diagram.GetSubsystemByName("subject_localizer")),
+            "refused_fixes": refused_fixes_summary(sim.diagram.GetSubsystemByName("subject_localizer")),
         },
         # How often the safety layer changed the plan's targets, and why (seconds per reason).
         "safety_layer": interventions_summary(

@@ -75,9 +75,9 @@ _PUBLISH_DELAY = 1e-4
 # Below this height above the local origin the vehicle is on the ground [m].
 _LANDED_HEIGHT = 0.5
 _EPS = 1e-9
-# How late a plan's sample may come and still be taken on to real time along the plan; later,
-# the loop brakes to a hold for it (and past LINK_TARGET_HOLD_TIME the targets restart).
-CATCH_UP_TIME = 0.15
+# How late a plan's sample may come and still be taken on to real time along the plan (as long
+# as the link itself extrapolates a target); later, the loop brakes to a hold for it.
+CATCH_UP_TIME = LINK_TARGET_HOLD_TIME
 
 
 # --- Telemetry and supervision -----------------------------------------------------------------
@@ -244,9 +244,10 @@ def supervise(
     # time between steps, which brings it back to zero; a simulator that cannot keep up lets it
     # grow). More than a target period behind, the plan's sample is in the past: up to
     # CATCH_UP_TIME it is taken on to real time along its own derivatives (a min-snap plan's Taylor
-    # step: at the 8 m/s^3 jerk limit, 8 x 0.15^3 / 6 = 5 mm off); further behind it is stale:
-    # brake to a hold for it. Measured on 2 cores with BlazePose in the loop: updates 0.05-0.16 s
-    # late every few; braking for each cut a 1.2 m manoeuvre to 0.2 m.
+    # step: at the 8 m/s^3 jerk limit, 8 x 0.3^3 / 6 = 36 mm off at most); further behind it is
+    # stale: brake to a hold for it. Measured on 2 cores with BlazePose and the renderer in the
+    # loop: each perception frame puts the update 0.15-0.3 s behind; braking for each cut a 1.2 m
+    # manoeuvre to 0.2 m and braked 527 of 900 updates of an ArduCopter SITL flight.
     known = math.isfinite(diagram_time) and math.isfinite(sup.last_diagram_time)
     diagram_since = diagram_time - sup.last_diagram_time if known else period
     lag = 0.0 if math.isnan(sup.last_update) else max(sup.loop_lag + since - diagram_since, 0.0)

@@ -333,6 +333,12 @@ def implausible_fix(p_WS, height: float, p_WC, R_WC, focal: float, limits: FixLi
     return ""
 
 
+def refused_fixes_summary(localizer) -> dict:
+    """How many fixes a SubjectLocalizer refused, and the first few with their reasons."""
+    refused = localizer.refused_fixes
+    return {"count": len(refused), "first": [[round(t, 2), why] for t, why in refused[:5]]}
+
+
 class SubjectLocalizer(LeafSystem):
     """Localizes the subject in world every frame once the scale is known (Eq. 6).
 
