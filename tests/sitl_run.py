@@ -495,6 +495,7 @@ def _measure(obs: Observer, link: MavlinkLink, summary: dict, scenario, events: 
         result["mode_while_cut"] = events.get("mode_while_cut")
         if "restored_at" in events:
             restored = events["restored_at"]
+
             # Each mode change with the landed state the autopilot reported just before it
             # (EXTENDED_SYS_STATE; 1 on the ground), as PX4 shows OFFBOARD again once landed.
             def landed_at(ti):
