@@ -667,6 +667,14 @@ def no_fix_reasons(rec: Recording, clock: FrameClock, lifter_window: int, scale,
             f"in {100 * odd:.0f} % of the frames the camera is rolled > 30 deg or upside down: check the "
             "quaternion order (qw, qx, qy, qz) and the camera frame (+z optical axis, +y image down)"
         )
+    if not reasons and len(state.window) < n:
+        # Enough frames and travel in all, but not spread as the window takes them (a camera
+        # that moves in jumps, as a cut between views does, gives little travel between frames).
+        reasons.append(
+            f"the recording ended with {len(state.window)} of the {n} poses a scale window needs: a "
+            f"pose is taken {spacing:.3f} s or {step} m of camera travel after the previous one, "
+            f"after the lifter's warm-up; {duration:.2f} s of footage held no more"
+        )
     if not reasons:
         reasons.append(f"no scale window accepted yet: {state.last_reason}")
     return {
