@@ -39,10 +39,10 @@ SCENARIO = REPO / "diagrams" / "sitl.yaml"
 NETNS_ADDRESS = "10.77.0.1"
 ORBIT_DEG = 40.0  # the dragged view: counter-clockwise from the drone's own view
 AWAY_DEG = -30.0  # the orbit away before the shot is recalled
-# Seconds of the flight's own clock (its diagram's sim time) for the flight to the dragged view. Not
-# wall seconds: on a loaded machine the diagram runs behind real time and the flight takes longer in
-# wall time (a fixed 9 s wait judged the vehicle 7.4 deg short, still at 0.69 m/s).
-VIEW_SETTLE_S = 9.0
+# Seconds of the flight's own clock for the flight to the dragged view. ttl-drake fly keeps its
+# clock on the wall clock, and a loop that falls behind brakes its targets for it, so on a loaded
+# 2-core machine the flight takes longer (at 9 s: still at 0.72 m/s in one run of four).
+VIEW_SETTLE_S = 13.0
 STOP_CYCLES = 5  # Stop, Engage, ... : the Stop latency's spread
 
 

@@ -695,9 +695,12 @@ def test_closed_loop_from_the_ground_to_a_waypoint(cleanup):
     assert abs(frames.yaw_ned_to_world(s["yaw"]) - 0.5) < 0.05
     np.testing.assert_allclose(rig.out("vehicle_state")[0:3], [3.0, 2.0, 2.5], atol=0.1)
     assert emu.rejected_targets == 0 and len(emu.targets) > 40
-    assert all(
-        t["type_mask"] == TYPE_MASK_FULL and t["frame"] == mavlink.MAV_FRAME_LOCAL_NED for t in emu.targets
-    )
+    # Full targets in LOCAL_NED; a loop hiccup longer than LINK_TARGET_HOLD_TIME (a loaded machine)
+    # makes the link send position-only stop points meanwhile, by design: a few at most.
+    assert all(t["frame"] == mavlink.MAV_FRAME_LOCAL_NED for t in emu.targets)
+    stops = [t for t in emu.targets if t["type_mask"] != TYPE_MASK_FULL]
+    assert all(t["type_mask"] == TYPE_MASK_POSITION_YAW for t in stops)
+    assert len(stops) <= 0.1 * len(emu.targets), len(stops)
     # Streamed at >= 20 Hz, never faster than max_speed, never below 1 m (z <= -1 in NED).
     times = np.array([t["time"] for t in emu.targets])
     assert np.median(np.diff(times)) < 0.06
