@@ -111,8 +111,11 @@ def test_fly_with_the_ui(vehicle):
     segment = r["segment"]
     video = cv2.VideoCapture(str(out / "run" / segment["file"]))
     frames = int(video.get(cv2.CAP_PROP_FRAME_COUNT))
-    assert frames == segment["frames"] and 10 <= frames <= 40, segment
-    assert 1.0 <= segment["end_time"] - segment["start_time"] <= 4.0, segment
+    duration = segment["end_time"] - segment["start_time"]
+    assert 1.0 <= duration <= 4.0, segment
+    # diagrams/sitl.yaml's camera runs at 10 fps; a loop that falls behind real time drops the
+    # frames of the time its clock skips (summary.json: clock_skips), at most half of them here.
+    assert frames == segment["frames"] and 0.5 * 10 * duration <= frames <= 10 * duration + 1, segment
 
     # A second browser is view only: its page says so, its commands are refused (409).
     second = r["second_browser"]
