@@ -114,8 +114,9 @@ def test_fly_with_the_ui(vehicle):
     duration = segment["end_time"] - segment["start_time"]
     assert 1.0 <= duration <= 4.0, segment
     # diagrams/sitl.yaml's camera runs at 10 fps; a loop that falls behind real time drops the
-    # frames of the time its clock skips (summary.json: clock_skips), at most half of them here.
-    assert frames == segment["frames"] and 0.5 * 10 * duration <= frames <= 10 * duration + 1, segment
+    # frames of the time its clock skips (summary.json: clock_skips): on 2 cores fly --ui kept
+    # 53-56 % of them (10 in 1.9 s, 9 in 1.6 s), so at least a quarter, at most all.
+    assert frames == segment["frames"] and 0.25 * 10 * duration <= frames <= 10 * duration + 1, segment
 
     # A second browser is view only: its page says so, its commands are refused (409).
     second = r["second_browser"]
