@@ -20,7 +20,7 @@ from pydrake.systems.analysis import SimulatorConfig
 
 from ttl_drake.control.autopilot_model import ArduCopterGuided, Px4Offboard
 from ttl_drake.errors import UserError
-from ttl_drake.hardware.config import CheckMavlinkVehicle, MavlinkVehicle
+from ttl_drake.hardware.config import CheckMavlinkVehicle, MavlinkVehicle, SafetyEnvelope
 from ttl_drake.localization.scale_math import SCALE_METHODS
 from ttl_drake.resources import scenarios_dir
 
@@ -82,7 +82,7 @@ class IdealTracking:
 
 
 @dataclass(kw_only=True)
-class SimVehicle:
+class SimVehicle(SafetyEnvelope):
     """The simulated quadrotor (pydrake.examples.QuadrotorPlant) behind a simulated autopilot.
 
     The plan reaches it as it reaches a real one: a safety layer streams limited targets at
@@ -97,19 +97,7 @@ class SimVehicle:
     autopilot: ArduCopterGuided | Px4Offboard | IdealTracking = field(default_factory=ArduCopterGuided)
     # Rate of the target stream [Hz] (the MAVLink link's SET_POSITION_TARGET_LOCAL_NED rate).
     stream_rate_hz: float = _bounded(20.0, 5.0, 100.0)
-    # The safety limits of every target (as MavlinkVehicle's): a cylinder about the launch point,
-    # an altitude band, the distance to the localized subject, speed, acceleration, yaw rate.
-    geofence_radius: float = _bounded(30.0, 1.0, 10000.0)
-    max_altitude: float = _bounded(10.0, 1.5, 1000.0)
-    min_altitude: float = _bounded(1.0, 1.0, 100.0)
-    min_subject_distance: float = _bounded(2.0, 0.0, 100.0)
-    max_speed: float = _bounded(1.5, 0.1, 20.0)
-    max_acceleration: float = _bounded(2.5, 0.1, 20.0)
-    max_yaw_rate_deg: float = _bounded(90.0, 1.0, 720.0)
-    # How fast the sent acceleration may change [m/s^3]: within the autopilot's own shaping (ArduCopter
-    # PSC_JERK_NE 5 m/s^3), so its position-tracking shaper follows the targets instead of lagging
-    # and then overshooting them.
-    max_jerk: float = _bounded(5.0, 0.5, 50.0)
+    # The safety limits of every target: SafetyEnvelope's fields (hardware/config.py), inherited.
 
 
 @dataclass(kw_only=True)

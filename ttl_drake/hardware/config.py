@@ -25,7 +25,28 @@ def _bounded(default, lo: float, hi: float, **kwargs):
 
 
 @dataclass(kw_only=True)
-class MavlinkVehicle:
+class SafetyEnvelope:
+    """The safety limits of every target, the same for a real vehicle (MavlinkVehicle) and the
+    simulated one (scenario.SimVehicle): a cylinder about the start point, an altitude band, the
+    distance to the subject, speed, acceleration, yaw rate and jerk."""
+
+    geofence_radius: float = _bounded(30.0, 1.0, 10000.0)
+    # A height to film people from, not to get lost at: perception that puts the subject in the air
+    # cannot take the drone up further than this (PX4 SITL climbed to 20.6 m under a 20 m default).
+    max_altitude: float = _bounded(10.0, 1.5, 1000.0)
+    min_altitude: float = _bounded(1.0, 1.0, 100.0)
+    min_subject_distance: float = _bounded(2.0, 0.0, 100.0)
+    max_speed: float = _bounded(1.5, 0.1, 20.0)
+    max_acceleration: float = _bounded(2.5, 0.1, 20.0)
+    max_yaw_rate_deg: float = _bounded(90.0, 1.0, 720.0)
+    # How fast the sent acceleration may change [m/s^3]: within the autopilot's own shaping (ArduCopter
+    # PSC_JERK_NE 5 m/s^3), so its position-tracking shaper follows the targets instead of lagging
+    # and then overshooting them.
+    max_jerk: float = _bounded(5.0, 0.5, 50.0)
+
+
+@dataclass(kw_only=True)
+class MavlinkVehicle(SafetyEnvelope):
     """A MAVLink vehicle (ArduPilot or PX4), its gimbal and its video stream."""
 
     # pymavlink connection string: "udpin:0.0.0.0:14550" (listen, as a GCS does), "udpout:HOST:PORT",
@@ -48,21 +69,6 @@ class MavlinkVehicle:
     takeoff_altitude: float = _bounded(2.5, 1.0, 100.0)
     # Switch to GUIDED/OFFBOARD and fly as soon as telemetry is good (else wait for RequestEngage()).
     engage_on_start: bool = True
-    # Safety limits on every target sent: a cylinder about the start point, altitude band, distance to
-    # the subject, speed, acceleration, yaw rate.
-    geofence_radius: float = _bounded(30.0, 1.0, 10000.0)
-    # A height to film people from, not to get lost at: perception that puts the subject in the air
-    # cannot take the drone up further than this (PX4 SITL climbed to 20.6 m under a 20 m default).
-    max_altitude: float = _bounded(10.0, 1.5, 1000.0)
-    min_altitude: float = _bounded(1.0, 1.0, 100.0)
-    min_subject_distance: float = _bounded(2.0, 0.0, 100.0)
-    max_speed: float = _bounded(1.5, 0.1, 20.0)
-    max_acceleration: float = _bounded(2.5, 0.1, 20.0)
-    max_yaw_rate_deg: float = _bounded(90.0, 1.0, 720.0)
-    # How fast the sent acceleration may change [m/s^3]: within the autopilot's own shaping (ArduCopter
-    # PSC_JERK_NE 5 m/s^3), so its position-tracking shaper follows the targets instead of lagging
-    # and then overshooting them.
-    max_jerk: float = _bounded(5.0, 0.5, 50.0)
     # Set the autopilot's own speed, acceleration and target-timeout parameters to ours while
     # engaging (ArduCopter WPNAV_*, GUID_TIMEOUT; PX4 MPC_*: hardware/mavlink_protocol.py), each
     # confirmed, and restore them at the end of the run; engagement is refused if one cannot be.
